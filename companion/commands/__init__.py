@@ -1,0 +1,1 @@
+"""Thin CLI front ends; each module: add_arguments(parser), run(args) -> int."""

@@ -1,0 +1,423 @@
+"""The one typed configuration object of companion.
+
+Every tunable of the on-board package lives here, in a section dataclass, declared with
+:func:`param`: its default, its unit and what it does stand beside it, and its allowed range is
+checked by :meth:`Config.validate`. A TOML file (``companion.toml``) maps one table to one section::
+
+    [surf]
+    octaves = 4
+
+    [adaptive]
+    range_min = 700
+
+Unknown tables or keys, wrong types, out-of-range values and impossible combinations raise
+:class:`ConfigError` with the file, the key and what is allowed. ``companion check-config FILE``
+prints the effective configuration (defaults filled in).
+
+Pure: no I/O here except :func:`load_config`, which reads one file.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, get_type_hints
+
+__all__ = [
+    "ConfigError",
+    "param",
+    "CameraConfig",
+    "RectifyConfig",
+    "AttitudeConfig",
+    "SurfConfig",
+    "AdaptiveConfig",
+    "OdometryConfig",
+    "MavlinkConfig",
+    "FramesConfig",
+    "OutputConfig",
+    "LogConfig",
+    "TelemetryConfig",
+    "Config",
+    "load_config",
+]
+
+
+class ConfigError(ValueError):
+    """A configuration value is wrong. The message names the source, the key and what is allowed."""
+
+
+def param(default: Any, doc: str, unit: str = "", *, min: float | None = None,
+          max: float | None = None, choices: tuple | None = None,
+          min_open: bool = False, max_open: bool = False):
+    """Declare one tunable: default, documentation, unit and allowed range.
+
+    ``min``/``max`` are inclusive unless ``min_open``/``max_open``. ``choices`` lists the allowed
+    values of a string or enumerated field. Lists/tuples are stored as tuples (immutable).
+    """
+    meta = dict(doc=doc, unit=unit, min=min, max=max, choices=choices,
+                min_open=min_open, max_open=max_open)
+    if isinstance(default, list):
+        default = tuple(default)
+    return field(default=default, metadata=meta)
+
+
+# --------------------------------------------------------------------------------------------
+# Sections. Each field: default, unit and meaning beside it.
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Intrinsics and mount of the downward camera (see :class:`companion.geometry.Camera`)."""
+    width: int = param(640, "image width", "px", min=16, max=8192)
+    height: int = param(480, "image height", "px", min=16, max=8192)
+    fx: float = param(500.0, "focal length along x", "px", min=0.0, min_open=True)
+    fy: float = param(500.0, "focal length along y", "px", min=0.0, min_open=True)
+    cx: float = param(319.5, "principal point x (pixel centres at integer coordinates)", "px")
+    cy: float = param(239.5, "principal point y", "px")
+    dist: tuple = param((0.0, 0.0, 0.0, 0.0, 0.0),
+                        "OpenCV distortion coefficients k1, k2, p1, p2, k3", "")
+    mount: tuple = param((0.0, 0.0, 0.0),
+                         "camera rotation relative to the default nadir mount (image top toward "
+                         "the nose), roll/pitch/yaw", "deg")
+
+
+@dataclass(frozen=True)
+class RectifyConfig:
+    """Perspective correction to a virtual nadir camera."""
+    method: str = param("exact", "homography: 'exact' rotation homography or the paper's eqs. 3-5",
+                        choices=("exact", "paper"))
+    derotate_yaw: bool = param(False, "also de-rotate by yaw so the virtual image is north-up")
+    canvas_scale: float = param(1.0, "virtual camera focal length as a fraction of the real one "
+                                "(< 1 keeps more of a tilted view on the canvas)", "",
+                                min=0.1, max=4.0)
+    cache_tol_deg: float = param(0.01, "reuse the cached remap while attitude changes less "
+                                 "than this", "deg", min=0.0)
+
+
+@dataclass(frozen=True)
+class AttitudeConfig:
+    """Timestamped attitude buffer, interpolated to each frame's capture time."""
+    capacity: int = param(512, "attitude samples kept", "samples", min=2)
+    tolerance_s: float = param(0.1, "how far outside the buffered span a frame may be before it "
+                               "gets a 'no attitude' error instead of a value", "s", min=0.0)
+    source: str = param("ATTITUDE", "attitude used to rectify: the autopilot's ATTITUDE, AHRS2, "
+                        "or the companion's own filter on SCALED_IMU", choices=("ATTITUDE", "AHRS2", "IMU"))
+    sigma_deg: float = param(1.5, "1-sigma attitude error assumed in the position covariance "
+                             "(altitude x sigma)", "deg", min=0.0)
+
+
+@dataclass(frozen=True)
+class SurfConfig:
+    """SURF detector/descriptor (Bay et al. 2008 as OpenCV's xfeatures2d implements it)."""
+    octaves: int = param(4, "number of octaves (nOctaves)", "", min=1, max=8)
+    layers: int = param(3, "layers per octave (nOctaveLayers)", "", min=1, max=8)
+    extended: bool = param(False, "128-d descriptor instead of 64-d")
+    upright: bool = param(False, "U-SURF: skip orientation (angle 0)")
+
+
+@dataclass(frozen=True)
+class AdaptiveConfig:
+    """The paper's adaptive Hessian threshold (eq. 2)."""
+    mode: str = param("in-frame", "'fixed', 'per-frame' (paper: one detection, adapts over "
+                      "frames), 'in-frame' (re-threshold cached responses until N in band), "
+                      "'one-pass' (threshold from the response distribution)",
+                      choices=("fixed", "per-frame", "in-frame", "one-pass"))
+    initial: float = param(400.0, "starting Hessian threshold (OpenCV hessianThreshold units)", "",
+                           min=0.0)
+    range_min: int = param(700, "lower end of the wanted keypoint count band", "keypoints", min=0)
+    range_max: int = param(1300, "upper end of the wanted keypoint count band", "keypoints", min=1)
+    h_min: float = param(0.1, "threshold floor", "", min=0.0)
+    k: float = param(0.8, "adaptation factor", "", min=0.0, max=1.0, min_open=True, max_open=True)
+    max_iterations: int = param(8, "in-frame mode: re-threshold passes at most", "", min=1)
+    grid: tuple = param((0, 0), "even spatial spread: grid buckets (cols, rows); (0, 0) = off", "")
+
+    def check(self) -> list[str]:
+        if self.range_min > self.range_max:
+            return [f"range_min ({self.range_min}) must not exceed range_max ({self.range_max})"]
+        return []
+
+
+@dataclass(frozen=True)
+class OdometryConfig:
+    """Keyframe visual odometry."""
+    tracker: str = param("klt", "features between keyframes: 'surf' (paper) or 'klt'",
+                         choices=("surf", "klt"))
+    estimator: str = param("clustered", "robust 2-D fit: 'clustered' RANSAC, 'ransac' "
+                           "(cv2.estimateAffinePartial2D), 'magsac' (USAC_MAGSAC)",
+                           choices=("clustered", "ransac", "magsac"))
+    model: str = param("similarity", "2-D motion model", choices=("similarity", "affine", "homography"))
+    keyframe_policy: str = param("overlap", "'overlap' (new keyframe when overlap or inliers "
+                                 "fall) or 'fixed' step (paper's baseline)",
+                                 choices=("overlap", "fixed"))
+    fixed_step: int = param(1, "fixed-step policy: frames between keyframes", "frames", min=1)
+    ratio: float = param(0.8, "Lowe ratio test", "", min=0.0, max=1.0, min_open=True)
+    inlier_px: float = param(2.0, "inlier threshold on the rectified image", "px", min=0.0, min_open=True)
+    min_inliers: int = param(25, "fewer inliers than this is a lost frame", "", min=3)
+    keyframe_min_inliers: int = param(80, "new keyframe when inliers fall below this", "", min=3)
+    keyframe_max_shift: float = param(0.3, "new keyframe when the view moved more than this "
+                                      "fraction of the image width", "", min=0.0, max=1.0)
+    keyframe_max_scale: float = param(0.2, "new keyframe when |log altitude ratio| exceeds this", "",
+                                      min=0.0)
+    keyframe_max_rot_deg: float = param(30.0, "new keyframe after this much yaw change", "deg", min=0.0)
+    sigma_px: float = param(0.5, "floor of the image-fit 1-sigma in the covariance", "px", min=0.0)
+
+
+@dataclass(frozen=True)
+class MavlinkConfig:
+    """MAVLink link to the autopilot."""
+    url: str = param("udpin:127.0.0.1:14550", "udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT "
+                     "or serial:DEVICE:BAUD")
+    autopilot: str = param("ardupilot", "timestamp and parameter conventions",
+                           choices=("ardupilot", "px4"))
+    target_system: int = param(0, "autopilot system id; 0 = the first autopilot heard", "", min=0, max=255)
+    system_id: int = param(0, "our system id; 0 = the autopilot's", "", min=0, max=255)
+    component_id: int = param(197, "our component id (MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY)", "",
+                              min=1, max=255)
+    attitude_hz: float = param(50.0, "requested ATTITUDE rate", "Hz", min=1.0)
+    signing_key: str = param("", "MAVLink 2 signing key file (32 bytes or hex); empty = off")
+    altitude_source: str = param("DISTANCE_SENSOR", "altitude above ground used for scale",
+                                 choices=("DISTANCE_SENSOR", "GLOBAL_POSITION_INT", "ALTITUDE",
+                                          "LOCAL_POSITION_NED"))
+    origin: tuple = param((), "EKF origin (lat deg, lon deg, alt m) sent as SET_GPS_GLOBAL_ORIGIN "
+                          "until the autopilot reports a position; empty = do not send", "")
+
+
+@dataclass(frozen=True)
+class FramesConfig:
+    """Where frames come from."""
+    source: str = param("", "camera device (/dev/video0 or an index), video file, flight/image "
+                        "folder, 'zenoh:KEY', or 'picamera2'; empty = none configured")
+    fps: float = param(30.0, "requested camera frame rate", "Hz", min=1.0)
+    realtime: bool = param(False, "pace a folder or video by its timestamps")
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    """What is sent to the autopilot."""
+    rate_hz: float = param(30.0, "minimum VISION_POSITION_ESTIMATE rate (kept while hovering)", "Hz",
+                           min=1.0)
+    speed: bool = param(False, "also send VISION_SPEED_ESTIMATE")
+    odometry: bool = param(False, "also send ODOMETRY (331)")
+    when_lost: str = param("silent", "when VO is lost: 'silent' (send nothing) or 'inflate' "
+                           "(send with a covariance that says so)", choices=("silent", "inflate"))
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    """Flight log on disk."""
+    dir: str = param("", "flight log directory; empty = no flight log")
+    max_bytes: int = param(64 << 20, "rotate the log file beyond this size", "bytes", min=1024)
+    fsync_s: float = param(1.0, "fsync at least this often", "s", min=0.0, min_open=True)
+    json_stderr: bool = param(False, "log JSON lines to stderr instead of human text")
+
+
+@dataclass(frozen=True)
+class TelemetryConfig:
+    """VO telemetry on Zenoh, for a dashboard."""
+    enabled: bool = param(False, "publish VO telemetry on Zenoh")
+    key: str = param("companion/{vehicle}/vo", "Zenoh key expression")
+    vehicle: str = param("uav1", "vehicle name used in Zenoh keys")
+    listen: tuple = param(("tcp/127.0.0.1:0",), "Zenoh listen endpoints (never empty)")
+    connect: tuple = param((), "Zenoh connect endpoints")
+
+
+_SECTIONS = {
+    "camera": CameraConfig,
+    "rectify": RectifyConfig,
+    "attitude": AttitudeConfig,
+    "surf": SurfConfig,
+    "adaptive": AdaptiveConfig,
+    "odometry": OdometryConfig,
+    "mavlink": MavlinkConfig,
+    "frames": FramesConfig,
+    "output": OutputConfig,
+    "log": LogConfig,
+    "telemetry": TelemetryConfig,
+}
+
+
+@dataclass(frozen=True)
+class Config:
+    """Every tunable of companion, one section per subsystem."""
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    rectify: RectifyConfig = field(default_factory=RectifyConfig)
+    attitude: AttitudeConfig = field(default_factory=AttitudeConfig)
+    surf: SurfConfig = field(default_factory=SurfConfig)
+    adaptive: AdaptiveConfig = field(default_factory=AdaptiveConfig)
+    odometry: OdometryConfig = field(default_factory=OdometryConfig)
+    mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
+    frames: FramesConfig = field(default_factory=FramesConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+    log: LogConfig = field(default_factory=LogConfig)
+    telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
+
+    # ----------------------------------------------------------------------------------------
+    def validate(self, source: str = "config") -> "Config":
+        """Check every value against its declared range; raise one ConfigError listing all."""
+        errors: list[str] = []
+        for name in _SECTIONS:
+            section = getattr(self, name)
+            errors += [f"{source}: [{name}] {e}" for e in _check_section(section)]
+            check = getattr(section, "check", None)
+            if check is not None:
+                errors += [f"{source}: [{name}] {e}" for e in check()]
+        if errors:
+            raise ConfigError("\n".join(errors))
+        return self
+
+    def replace(self, **sections: Any) -> "Config":
+        """A copy with whole sections, or ``section={key: value}`` updates, replaced."""
+        kw = {}
+        for name, value in sections.items():
+            if name not in _SECTIONS:
+                raise ConfigError(f"unknown section {name!r}; known: {', '.join(_SECTIONS)}")
+            if isinstance(value, dict):
+                new = _section_from_dict(_SECTIONS[name], value, f"[{name}]", "override")
+                value = dataclasses.replace(getattr(self, name),
+                                            **{k: getattr(new, k) for k in value})
+            kw[name] = value
+        return dataclasses.replace(self, **kw).validate("override")
+
+    @classmethod
+    def from_dict(cls, data: dict, source: str = "config") -> "Config":
+        """Build from a TOML-like dict; unknown sections/keys and wrong types are errors."""
+        if not isinstance(data, dict):
+            raise ConfigError(f"{source}: expected a table of sections, got {type(data).__name__}")
+        unknown = sorted(set(data) - set(_SECTIONS))
+        if unknown:
+            raise ConfigError(f"{source}: unknown section(s) {', '.join(f'[{u}]' for u in unknown)}; "
+                              f"known sections: {', '.join(_SECTIONS)}")
+        kw = {}
+        errors = []
+        for name, value in data.items():
+            try:
+                kw[name] = _section_from_dict(_SECTIONS[name], value, f"[{name}]", source)
+            except ConfigError as e:
+                errors.append(str(e))
+        if errors:
+            raise ConfigError("\n".join(errors))
+        return cls(**kw).validate(source)
+
+    def to_dict(self) -> dict:
+        return {name: {f.name: _plain(getattr(getattr(self, name), f.name))
+                       for f in fields(_SECTIONS[name])} for name in _SECTIONS}
+
+    def to_toml(self, with_docs: bool = True) -> str:
+        """The effective configuration as TOML, each key with its unit and meaning as a comment."""
+        lines = []
+        for name, cls in _SECTIONS.items():
+            section = getattr(self, name)
+            lines.append(f"[{name}]")
+            for f in fields(cls):
+                value = _toml_value(getattr(section, f.name))
+                if with_docs:
+                    unit = f" [{f.metadata['unit']}]" if f.metadata.get("unit") else ""
+                    lines.append(f"{f.name} = {value}  # {f.metadata.get('doc', '')}{unit}")
+                else:
+                    lines.append(f"{f.name} = {value}")
+            lines.append("")
+        return "\n".join(lines)
+
+
+def load_config(path: str | Path | None = None, overrides: dict | None = None) -> Config:
+    """Read and validate a TOML file (None = defaults), then apply ``{section: {key: value}}``."""
+    data: dict = {}
+    source = "defaults"
+    if path is not None:
+        p = Path(path)
+        source = str(p)
+        if not p.is_file():
+            raise ConfigError(f"{p}: no such config file")
+        try:
+            data = tomllib.loads(p.read_text(encoding="utf-8"))
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{p}: not valid TOML: {e}") from None
+    for sec, kv in (overrides or {}).items():
+        data.setdefault(sec, {}).update(kv)
+    return Config.from_dict(data, source)
+
+
+# --------------------------------------------------------------------------------------------
+def _section_from_dict(cls, value, where: str, source: str):
+    if not isinstance(value, dict):
+        raise ConfigError(f"{source}: {where} must be a table, got {type(value).__name__}")
+    known = {f.name: f for f in fields(cls)}
+    hints = get_type_hints(cls)
+    errors = []
+    kw = {}
+    for key, v in value.items():
+        if key not in known:
+            errors.append(f"{source}: {where} unknown key {key!r}; known keys: {', '.join(known)}")
+            continue
+        want = hints[key]
+        try:
+            kw[key] = _coerce(v, want)
+        except TypeError:
+            errors.append(f"{source}: {where} {key} = {v!r} has the wrong type; "
+                          f"expected {getattr(want, '__name__', want)}")
+    if errors:
+        raise ConfigError("\n".join(errors))
+    return cls(**kw)
+
+
+def _coerce(v, want):
+    if want is bool:
+        if isinstance(v, bool):
+            return v
+        raise TypeError
+    if want is int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise TypeError
+        return v
+    if want is float:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise TypeError
+        return float(v)
+    if want is str:
+        if not isinstance(v, str):
+            raise TypeError
+        return v
+    if want is tuple:
+        if not isinstance(v, (list, tuple)):
+            raise TypeError
+        return tuple(v)
+    return v
+
+
+def _check_section(section) -> list[str]:
+    errors = []
+    for f in fields(section):
+        v = getattr(section, f.name)
+        m = f.metadata
+        if isinstance(v, float) and not math.isfinite(v):
+            errors.append(f"{f.name} = {v} must be a finite number")
+            continue
+        if m.get("choices") is not None and v not in m["choices"]:
+            errors.append(f"{f.name} = {v!r} is not allowed; choose one of "
+                          f"{', '.join(map(repr, m['choices']))}")
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            lo, hi = m.get("min"), m.get("max")
+            unit = f" {m['unit']}" if m.get("unit") else ""
+            if lo is not None and (v < lo or (m.get("min_open") and v == lo)):
+                op = ">" if m.get("min_open") else ">="
+                errors.append(f"{f.name} = {v}{unit} is out of range; must be {op} {lo}")
+            if hi is not None and (v > hi or (m.get("max_open") and v == hi)):
+                op = "<" if m.get("max_open") else "<="
+                errors.append(f"{f.name} = {v}{unit} is out of range; must be {op} {hi}")
+    return errors
+
+
+def _plain(v):
+    return list(v) if isinstance(v, tuple) else v
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return repr(v)

@@ -1,0 +1,60 @@
+"""Small shared value types of the pure core (no I/O, no clocks)."""
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["Attitude", "Status", "Estimate"]
+
+
+@dataclass(frozen=True)
+class Attitude:
+    """Vehicle attitude in the MAVLink ATTITUDE convention: body FRD relative to local NED,
+    intrinsic Z-Y-X (yaw, then pitch, then roll), radians."""
+    roll: float
+    pitch: float
+    yaw: float
+
+
+class Status(enum.Enum):
+    """What the odometry could make of a frame. Anything but OK/KEYFRAME/INIT means no position."""
+    INIT = "init"                    # first keyframe taken; position is the origin (or last good)
+    OK = "ok"                        # tracked against the current keyframe
+    LOST = "lost"                    # too few inliers / no consistent motion
+    BLANK = "blank"                  # empty, uniform or textureless frame
+    BAD_FRAME = "bad_frame"          # wrong size, wrong dtype, NaN pixels
+    NO_ATTITUDE = "no_attitude"      # attitude missing or NaN
+    BAD_ALTITUDE = "bad_altitude"    # altitude <= 0, NaN or implausible
+    BAD_TIME = "bad_time"            # timestamp not after the previous one
+
+    @property
+    def has_position(self) -> bool:
+        return self in (Status.INIT, Status.OK)
+
+
+@dataclass
+class Estimate:
+    """One frame's result of :meth:`companion.odometry.VisualOdometry.process`.
+
+    position: (3,) NED metres relative to the start (z = -altitude above the start ground level
+    is filled from the altitude source). yaw: rad. covariance: (21,) upper triangle of the 6x6
+    pose covariance (x, y, z, roll, pitch, yaw) in MAVLink's row-major order, m^2 / rad^2;
+    NaN where unknown. timings: stage -> milliseconds.
+    """
+    t: float
+    position: np.ndarray
+    yaw: float
+    covariance: np.ndarray
+    status: Status
+    keyframe: bool = False
+    features: int = 0
+    threshold: float = float("nan")
+    inliers: int = 0
+    inlier_ratio: float = 0.0
+    residual_px: float = float("nan")
+    reset_counter: int = 0
+    velocity: np.ndarray | None = None
+    message: str = ""
+    timings: dict = field(default_factory=dict)
