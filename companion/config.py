@@ -182,6 +182,54 @@ class MavlinkConfig:
                                           "LOCAL_POSITION_NED"))
     origin: tuple = param((), "EKF origin (lat deg, lon deg, alt m) sent as SET_GPS_GLOBAL_ORIGIN "
                           "until the autopilot reports a position; empty = do not send", "")
+    heartbeat_hz: float = param(1.0, "our HEARTBEAT rate", "Hz", min=0.2, max=10.0)
+    timeout_s: float = param(3.0, "no HEARTBEAT from the autopilot for this long = link lost "
+                             "(streams are re-requested when it comes back)", "s", min=0.5)
+    reconnect_min_s: float = param(0.5, "first retry delay after a tcp/serial link drops", "s",
+                                   min=0.05)
+    reconnect_max_s: float = param(5.0, "retry delay cap (doubles from reconnect_min_s)", "s", min=0.05)
+    timesync_hz: float = param(4.0, "TIMESYNC request rate (10x this for the first 2 s)", "Hz",
+                               min=0.0, max=50.0)
+    timesync_window: int = param(64, "TIMESYNC/arrival samples kept by the clock filter", "samples",
+                                 min=4, max=4096)
+    stream_check_s: float = param(5.0, "re-send SET_MESSAGE_INTERVAL this often while a wanted "
+                                  "stream is missing or slow", "s", min=0.5)
+    distance_sensor_hz: float = param(20.0, "requested DISTANCE_SENSOR rate", "Hz", min=0.0)
+    altitude_hz: float = param(20.0, "requested rate of the altitude message when it is not "
+                               "DISTANCE_SENSOR", "Hz", min=0.0)
+    imu_hz: float = param(100.0, "requested SCALED_IMU rate ([attitude] source = 'IMU')", "Hz", min=1.0)
+    altitude_min_m: float = param(0.3, "altitudes below this are implausible (no estimate)", "m",
+                                  min=0.0)
+    altitude_max_m: float = param(500.0, "altitudes above this are implausible", "m", min=0.0,
+                                  min_open=True)
+    altitude_timeout_s: float = param(0.5, "an altitude older than this is missing", "s",
+                                      min=0.0, min_open=True)
+    altitude_max_rate_mps: float = param(30.0, "altitude changes faster than this are glitches",
+                                         "m/s", min=0.0, min_open=True)
+    imu_kp: float = param(0.5, "own IMU filter: Mahony proportional gain on the accelerometer", "1/s",
+                          min=0.0)
+    imu_ki: float = param(0.02, "own IMU filter: Mahony integral gain (gyro bias)", "1/s^2", min=0.0)
+    origin_interval_s: float = param(1.0, "SET_GPS_GLOBAL_ORIGIN re-send interval", "s", min=0.1)
+
+    def check(self) -> list[str]:
+        errs = []
+        if self.reconnect_min_s > self.reconnect_max_s:
+            errs.append(f"reconnect_min_s ({self.reconnect_min_s}) must not exceed "
+                        f"reconnect_max_s ({self.reconnect_max_s})")
+        if self.altitude_min_m >= self.altitude_max_m:
+            errs.append(f"altitude_min_m ({self.altitude_min_m}) must be below altitude_max_m "
+                        f"({self.altitude_max_m})")
+        if self.origin and (len(self.origin) != 3 or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) for v in self.origin)):
+            errs.append(f"origin = {list(self.origin)!r} must be [lat_deg, lon_deg, alt_m] or []")
+        elif self.origin and not (-90 <= self.origin[0] <= 90 and -180 <= self.origin[1] <= 180):
+            errs.append(f"origin = {list(self.origin)!r}: latitude must be in [-90, 90] and "
+                        f"longitude in [-180, 180]")
+        scheme = self.url.split(":", 1)[0]
+        if scheme not in ("udpin", "udpout", "udp", "tcp", "serial"):
+            errs.append(f"url = {self.url!r}: scheme must be udpin, udpout, tcp or serial "
+                        f"(e.g. 'udpin:127.0.0.1:14550', 'serial:/dev/serial0:921600')")
+        return errs
 
 
 @dataclass(frozen=True)
@@ -191,6 +239,17 @@ class FramesConfig:
                         "folder, 'zenoh:KEY', or 'picamera2'; empty = none configured")
     fps: float = param(30.0, "requested camera frame rate", "Hz", min=1.0)
     realtime: bool = param(False, "pace a folder or video by its timestamps")
+    zenoh_listen: tuple = param(("tcp/127.0.0.1:0",), "Zenoh listen endpoints of the frame "
+                                "subscriber (never empty; port 0 = any free port)")
+    zenoh_connect: tuple = param((), "Zenoh endpoints to connect to for 'zenoh:KEY' frames, e.g. "
+                                 "['tcp/127.0.0.1:7447'] (the SITL's frame publisher)")
+    timeout_s: float = param(1.0, "no frame for this long = camera stalled (reported, reopened)",
+                             "s", min=0.05)
+    exposure: float = param(-1.0, "V4L2 exposure (cv2.CAP_PROP_EXPOSURE units); -1 = automatic", "")
+    latency_s: float = param(0.0, "fixed delay from mid-exposure to when the frame is read "
+                             "(subtracted from the capture time; measure it, see docs)", "s",
+                             min=0.0, max=1.0)
+    reopen_s: float = param(2.0, "retry delay when a camera fails to open or stalls", "s", min=0.1)
 
 
 @dataclass(frozen=True)
@@ -202,6 +261,25 @@ class OutputConfig:
     odometry: bool = param(False, "also send ODOMETRY (331)")
     when_lost: str = param("silent", "when VO is lost: 'silent' (send nothing) or 'inflate' "
                            "(send with a covariance that says so)", choices=("silent", "inflate"))
+    lost_sigma_m: float = param(100.0, "'inflate': 1-sigma sent with the last good position "
+                                "while lost", "m", min=1.0)
+    min_sigma_m: float = param(0.05, "floor of the position 1-sigma sent (a VO covariance below it "
+                               "is raised to it)", "m", min=0.0)
+    fallback_sigma_m: float = param(2.0, "position 1-sigma used when the VO covariance is missing "
+                                    "or not finite (plus altitude x [attitude] sigma_deg)", "m",
+                                    min=0.01)
+    fill: str = param("extrapolate", "between VO results (frames skipped/dropped): 'extrapolate' "
+                      "the last good estimate at rate_hz, or 'none'", choices=("extrapolate", "none"))
+    hold_s: float = param(0.3, "'extrapolate' at most this long after the last VO result", "s",
+                          min=0.0)
+    jump_m: float = param(5.0, "a position jump larger than this without a VO reset is sent with "
+                          "reset_counter + 1", "m", min=0.0, min_open=True)
+    time_base: str = param("auto", "VISION_* usec: 'autopilot' boot time (mapped via TIMESYNC), "
+                           "'companion' monotonic time, or 'auto' (ardupilot -> autopilot, px4 -> "
+                           "companion; see docs/service.md)",
+                           choices=("auto", "autopilot", "companion"))
+    statustext_interval_s: float = param(2.0, "at most one STATUSTEXT per this interval", "s",
+                                         min=0.0)
 
 
 @dataclass(frozen=True)
@@ -211,6 +289,10 @@ class LogConfig:
     max_bytes: int = param(64 << 20, "rotate the log file beyond this size", "bytes", min=1024)
     fsync_s: float = param(1.0, "fsync at least this often", "s", min=0.0, min_open=True)
     json_stderr: bool = param(False, "log JSON lines to stderr instead of human text")
+    keep_files: int = param(50, "rotated log files kept (oldest deleted); 0 = keep all", "files",
+                            min=0)
+    frames_every: int = param(0, "also store every Nth frame as PNG beside the log (0 = none)",
+                              "frames", min=0)
 
 
 @dataclass(frozen=True)
@@ -221,6 +303,8 @@ class TelemetryConfig:
     vehicle: str = param("uav1", "vehicle name used in Zenoh keys")
     listen: tuple = param(("tcp/127.0.0.1:0",), "Zenoh listen endpoints (never empty)")
     connect: tuple = param((), "Zenoh connect endpoints")
+    rate_hz: float = param(30.0, "at most this many telemetry samples per second", "Hz",
+                           min=0.1)
 
 
 _SECTIONS = {
