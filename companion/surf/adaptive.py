@@ -1,0 +1,3 @@
+class AdaptiveThreshold: pass
+class SurfDetector: pass
+class SurfResult: pass

@@ -1,0 +1,240 @@
+"""SURF detection: integral image, box-filter Hessian pyramid, 3x3x3 NMS, interpolation, orientation.
+
+Follows OpenCV 4.x xfeatures2d ``surf.cpp`` (Bay et al. 2008 with Brown-Lowe interpolation):
+filter sizes ``(9 + 6*l) << octave`` for l = 0 .. layers+1, sampling step ``1 << octave``,
+det = Dxx*Dyy - 0.81*Dxy**2 of area-normalised box responses, compared with ``threshold``
+(OpenCV ``hessianThreshold`` units, uint8 intensity scale). Pure: no I/O, no clocks.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from . import _kernels as K
+from .keypoints import Keypoints
+
+__all__ = ["HessianPyramid", "responses", "detect", "check_image", "check_pyramid_args"]
+
+_ORI_RADIUS = 6
+_ORI_SIGMA = 2.5
+_INT32_LIMIT = (2 ** 31 - 1) // 255
+
+
+def check_image(image, name: str = "image") -> np.ndarray:
+    """Validate a gray image: 2-D uint8, or 2-D float32 on the uint8 intensity scale (0-255,
+    finite). Returns a C-contiguous view/copy. Raises TypeError/ValueError saying what is wrong."""
+    if not isinstance(image, np.ndarray):
+        raise TypeError(f"{name}: expected a numpy array (uint8 or float32 gray), got {type(image).__name__}")
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if image.ndim != 2:
+        raise ValueError(f"{name}: expected a 2-D gray image, got shape {image.shape}; "
+                         "convert colour with cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)")
+    if image.dtype == np.uint8:
+        return np.ascontiguousarray(image)
+    if image.dtype == np.float32:
+        if not np.isfinite(image).all():
+            bad = int((~np.isfinite(image)).sum())
+            raise ValueError(f"{name}: {bad} pixel(s) are NaN or infinite; SURF needs finite "
+                             "intensities (replace them, e.g. np.nan_to_num, and pass a mask)")
+        return np.ascontiguousarray(image)
+    raise TypeError(f"{name}: dtype {image.dtype} is not supported; pass uint8, or float32 on the "
+                    "0-255 intensity scale (e.g. img.astype(np.float32) or 255*img01)")
+
+
+def check_pyramid_args(octaves, layers) -> tuple[int, int]:
+    for nm, v, hi in (("octaves", octaves, 8), ("layers", layers, 8)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 1 <= int(v) <= hi:
+            raise ValueError(f"{nm} must be an integer in 1..{hi}, got {v!r}")
+    return int(octaves), int(layers)
+
+
+def _check_threshold(threshold) -> float:
+    try:
+        t = float(threshold)
+    except (TypeError, ValueError):
+        raise TypeError(f"threshold must be a number, got {threshold!r}") from None
+    if not np.isfinite(t) or t < 0:
+        raise ValueError(f"threshold must be finite and >= 0 (OpenCV hessianThreshold units), got {threshold!r}")
+    return t
+
+
+def _check_mask(mask, shape) -> np.ndarray | None:
+    if mask is None:
+        return None
+    if not isinstance(mask, np.ndarray) or mask.dtype != np.uint8:
+        raise TypeError(f"mask must be a uint8 numpy array (0 = excluded), got "
+                        f"{getattr(mask, 'dtype', type(mask).__name__)}")
+    if mask.shape != tuple(shape):
+        raise ValueError(f"mask shape {mask.shape} differs from the image shape {tuple(shape)}")
+    return mask
+
+
+def integral(img: np.ndarray) -> np.ndarray:
+    """(H+1, W+1) integral image: int32 for uint8 images whose total fits, float64 otherwise."""
+    if img.dtype == np.uint8 and img.size <= _INT32_LIMIT:
+        return cv2.integral(img, sdepth=cv2.CV_32S)
+    return cv2.integral(img.astype(np.float64) if img.dtype != np.float64 else img, sdepth=cv2.CV_64F)
+
+
+def _ori_table():
+    g = cv2.getGaussianKernel(2 * _ORI_RADIUS + 1, _ORI_SIGMA, ktype=cv2.CV_32F)[:, 0]
+    pts, w = [], []
+    for i in range(-_ORI_RADIUS, _ORI_RADIUS + 1):
+        for j in range(-_ORI_RADIUS, _ORI_RADIUS + 1):
+            if i * i + j * j <= _ORI_RADIUS * _ORI_RADIUS:
+                pts.append((i, j))
+                w.append(g[i + _ORI_RADIUS] * g[j + _ORI_RADIUS])
+    return np.array(pts, np.float64), np.array(w, np.float64)
+
+
+_APT, _APTW = _ori_table()
+
+
+class HessianPyramid:
+    """The determinant-of-Hessian response pyramid of one image, computed once.
+
+    ``keypoints(threshold)`` and ``count(threshold)`` re-threshold the cached responses without
+    recomputing the Hessian: the local maxima (NMS + interpolation) found at the lowest threshold
+    asked so far are cached, sorted by response, so a higher threshold is a prefix of them.
+
+    Attributes: ``image`` (validated), ``sum`` (integral), ``octaves``, ``layers``,
+    ``dets[o]`` (layers+2, H>>o, W>>o) float32 and ``sizes[o]`` (filter sizes) per octave.
+    """
+
+    def __init__(self, image, octaves: int = 4, layers: int = 3):
+        self.image = check_image(image)
+        self.octaves, self.layers = check_pyramid_args(octaves, layers)
+        self.shape = self.image.shape
+        self.sum = integral(self.image)
+        H, W = self.shape
+        self.dets: list[np.ndarray] = []
+        self.sizes: list[np.ndarray] = []
+        for o in range(self.octaves):
+            step = 1 << o
+            sizes = np.array([(9 + 6 * l) << o for l in range(self.layers + 2)], np.int64)
+            d = np.zeros((self.layers + 2, H // step, W // step), np.float32)
+            for l, size in enumerate(sizes):
+                g = K.hessian_geometry(int(size))
+                K.hessian_layer(self.sum, int(size), step, *g[:7], g[7], g[8], d[l])
+            self.dets.append(d)
+            self.sizes.append(sizes)
+        self._floor = np.inf          # candidates cached for responses > _floor
+        self._cf = np.zeros((0, 4), np.float32)
+        self._ci = np.zeros((0, 4), np.int64)
+        self._lap = np.zeros(0, np.int8)
+        self._neg_resp = np.zeros(0, np.float32)
+        self._mask_cache: tuple | None = None
+        self.nms_passes = 0           # how often the NMS ran (tests/benchmarks)
+
+    # ------------------------------------------------------------------------------------
+    def _ensure(self, thr: float) -> None:
+        if thr >= self._floor:
+            return
+        cap = 4096
+        while True:
+            cf = np.empty((cap, 4), np.float32)
+            ci = np.empty((cap, 4), np.int64)
+            n = 0
+            for o in range(self.octaves):
+                if self.dets[o].shape[1] < 3 or self.dets[o].shape[2] < 3:
+                    continue
+                n = K.find_maxima(self.dets[o], self.sizes[o], 1 << o, o, np.float32(thr), cf, ci, n)
+                if n < 0:
+                    break
+            if n >= 0:
+                break
+            cap *= 4
+        self.nms_passes += 1
+        cf, ci = cf[:n], ci[:n]
+        keep = np.empty(n, np.bool_)
+        lap = np.empty(n, np.int8)
+        K.mask_and_sign(self.sum, self.sum, ci, False, keep, lap)
+        # OpenCV's order: response, size, octave descending, then y descending, x ascending
+        order = np.lexsort((cf[:, 0], -cf[:, 1], -ci[:, 0], -cf[:, 2], -cf[:, 3]))
+        self._cf, self._ci, self._lap = cf[order], ci[order], lap[order]
+        self._neg_resp = -self._cf[:, 3]
+        self._floor = thr
+        self._mask_cache = None
+
+    def _mask_keep(self, mask: np.ndarray, n: int) -> np.ndarray:
+        """OpenCV's mask test (mean of the mask over the filter box >= 0.5) and a valid centre
+        pixel, for the first n cached candidates."""
+        if self._mask_cache is not None and self._mask_cache[0] is mask and len(self._mask_cache[1]) >= n:
+            return self._mask_cache[1][:n]
+        ms = cv2.integral(np.minimum(mask, 1), sdepth=cv2.CV_32S)
+        keep = np.empty(len(self._cf), np.bool_)
+        lap = np.empty(len(self._cf), np.int8)
+        K.mask_and_sign(self.sum, ms, self._ci, True, keep, lap)
+        H, W = self.shape
+        xi = np.clip(np.rint(self._cf[:, 0]).astype(np.int64), 0, W - 1)
+        yi = np.clip(np.rint(self._cf[:, 1]).astype(np.int64), 0, H - 1)
+        keep &= mask[yi, xi] != 0
+        self._mask_cache = (mask, keep)
+        return keep[:n]
+
+    def _n_above(self, thr: float) -> int:
+        return int(np.searchsorted(self._neg_resp, -np.float32(thr), side="left"))
+
+    def count(self, threshold: float, mask: np.ndarray | None = None) -> int:
+        """Number of keypoints ``keypoints(threshold, mask)`` would return, before the orientation
+        step (which drops only keypoints with no orientation sample inside the image: rare)."""
+        thr = _check_threshold(threshold)
+        mask = _check_mask(mask, self.shape)
+        self._ensure(thr)
+        n = self._n_above(thr)
+        if mask is None:
+            return n
+        return int(self._mask_keep(mask, n).sum())
+
+    def responses_above(self, floor: float) -> np.ndarray:
+        """Responses (descending) of all interpolated local maxima above ``floor`` (one-pass mode)."""
+        thr = _check_threshold(floor)
+        self._ensure(thr)
+        return self._cf[: self._n_above(thr), 3]
+
+    def keypoints(self, threshold: float, mask: np.ndarray | None = None, *,
+                  upright: bool = False) -> Keypoints:
+        """Keypoints with response > ``threshold`` (OpenCV order: strongest first), oriented
+        (OpenCV's angle; 270 deg when ``upright``). Keypoints whose orientation cannot be sampled
+        are dropped, as OpenCV does."""
+        thr = _check_threshold(threshold)
+        mask = _check_mask(mask, self.shape)
+        self._ensure(thr)
+        n = self._n_above(thr)
+        idx = np.arange(n)
+        if mask is not None:
+            idx = idx[self._mask_keep(mask, n)]
+        cf = self._cf[idx]
+        x, y, size, resp = (np.ascontiguousarray(cf[:, c]) for c in range(4))
+        angle = np.full(len(idx), 270.0 if upright else -1.0, np.float32)
+        valid = np.ones(len(idx), np.bool_)
+        if not upright and len(idx):
+            a64 = np.zeros(len(idx))
+            K.orientation(self.sum, x.astype(np.float64), y.astype(np.float64),
+                          size.astype(np.float64), _APT, _APTW, a64, valid)
+            angle = a64.astype(np.float32)
+        elif len(idx):
+            s = size * np.float32(1.2) / np.float32(9.0)
+            g = 2 * np.rint(2 * s)
+            valid = (g <= self.sum.shape[0]) & (g <= self.sum.shape[1])
+        kp = Keypoints(x, y, size, angle, resp, self._ci[idx, 0].astype(np.int32),
+                       self._lap[idx].copy())
+        return kp if valid.all() else kp.subset(np.flatnonzero(valid))
+
+
+def responses(image, octaves: int = 4, layers: int = 3) -> HessianPyramid:
+    """The response pyramid of ``image`` (see :class:`HessianPyramid`)."""
+    return HessianPyramid(image, octaves, layers)
+
+
+def detect(image, threshold: float, octaves: int = 4, layers: int = 3,
+           mask: np.ndarray | None = None, *, upright: bool = False) -> Keypoints:
+    """SURF keypoints of a gray ``image`` (uint8, or float32 on the 0-255 scale) whose Hessian
+    response exceeds ``threshold`` (OpenCV ``hessianThreshold`` units). Orientation is computed
+    here (as OpenCV's detect does); ``upright=True`` sets angle 270 as OpenCV's U-SURF.
+    ``mask`` (uint8, same shape, 0 = excluded): OpenCV's test plus a valid centre pixel.
+    Images too small for the first filters give an empty result."""
+    thr = _check_threshold(threshold)
+    pyr = HessianPyramid(image, octaves, layers)
+    return pyr.keypoints(thr, mask, upright=upright)
