@@ -1,0 +1,201 @@
+"""Missions for the SITL vehicle and the setpoint generator that flies them.
+
+A mission is take-off to the first waypoint's altitude, a list of waypoints flown in straight
+legs at each waypoint's speed (the setpoint is a carrot moving along the leg, with velocity
+feed-forward), optional holds, and a landing at the last waypoint. Positions are local NED, m
+(z negative up). The runner flies on what the autopilot *believes* (its estimate); whether a
+waypoint was really reached is judged on the truth by :func:`waypoints_reached`.
+
+Missions (``MISSIONS``):
+
+* ``square`` -- 60 m square at 40 m (the issue's acceptance mission): 5 waypoints (the point
+  above home, three corners, home again), then land.
+* ``urban`` -- like the paper's Fig. 5 route: legs with 90 deg turns (heading follows the
+  track), then a spiral climb (1.5 turns, r = 12 m, 30 -> 50 m), home, land.
+* ``tilt`` -- like the paper's Fig. 3: hard back-and-forth sprints at 8 m/s so the vehicle
+  pitches and rolls up to the tilt limit.
+* ``hover`` -- hover at 20 m, slow climb to 50 m at 0.5 m/s, hover, land.
+* ``short`` -- a 20 m leg at 15 m and back, for quick tests.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["Waypoint", "Mission", "MissionRunner", "MISSIONS", "get_mission", "waypoints_reached"]
+
+
+@dataclass(frozen=True)
+class Waypoint:
+    """Target position NED (m), leg speed (m/s) to get there, hold time (s) once there, yaw
+    (rad; None = face along the leg), acceptance radius (m)."""
+    position: tuple
+    speed: float = 5.0
+    hold: float = 0.0
+    yaw: float | None = 0.0
+    radius: float = 1.0
+
+
+@dataclass(frozen=True)
+class Mission:
+    name: str
+    waypoints: tuple
+    climb_rate: float = 2.0       # take-off, m/s
+    land_rate: float = 0.8        # m/s
+    description: str = ""
+
+    @property
+    def home(self) -> np.ndarray:
+        return np.array([0.0, 0.0, 0.0])
+
+
+def _square(alt: float = 40.0, side: float = 60.0, speed: float = 5.0) -> Mission:
+    z = -alt
+    pts = [(0.0, 0.0, z), (side, 0.0, z), (side, side, z), (0.0, side, z), (0.0, 0.0, z)]
+    wps = tuple(Waypoint(p, speed, hold=2.0 if i in (0, len(pts) - 1) else 0.0) for i, p in enumerate(pts))
+    return Mission("square", wps, description=f"{side:.0f} m square at {alt:.0f} m, {speed} m/s")
+
+
+def _urban() -> Mission:
+    z = -30.0
+    pts = [(0, 0, z), (40, 0, z), (40, 30, z), (10, 30, z), (10, 55, z)]
+    wps = [Waypoint(tuple(map(float, p)), 5.0, yaw=None) for p in pts]
+    wps[0] = Waypoint(pts[0], 5.0, hold=2.0, yaw=0.0)
+    cx, cy, r = 10.0, 67.0, 12.0
+    n = 18
+    for k in range(1, n + 1):          # 1.5 turns from the bottom of the circle, 30 -> 50 m
+        a = -math.pi / 2 + 3 * math.pi * k / n
+        zz = -30.0 - 20.0 * k / n
+        wps.append(Waypoint((cx + r * math.cos(a), cy + r * math.sin(a), zz), 4.0, yaw=None,
+                            radius=2.0))
+    wps.append(Waypoint((0.0, 0.0, -50.0), 5.0, hold=2.0, yaw=0.0))
+    return Mission("urban", tuple(wps), description="Fig. 5-like: 90 deg turns, spiral climb 30->50 m")
+
+
+def _tilt() -> Mission:
+    z = -25.0
+    pts = [(0, 0, z), (40, 0, z), (0, 0, z), (0, 40, z), (0, 0, z), (30, 30, z), (0, 0, z)]
+    wps = [Waypoint(tuple(map(float, p)), 8.0, hold=1.0) for p in pts]
+    return Mission("tilt", tuple(wps), description="Fig. 3-like: 8 m/s sprints, hard stops (tilt)")
+
+
+def _hover() -> Mission:
+    wps = (Waypoint((0.0, 0.0, -20.0), 2.0, hold=8.0),
+           Waypoint((0.0, 0.0, -50.0), 0.5, hold=5.0))
+    return Mission("hover", wps, description="hover at 20 m, climb at 0.5 m/s to 50 m, hover")
+
+
+def _short() -> Mission:
+    wps = (Waypoint((0.0, 0.0, -15.0), 4.0, hold=1.0), Waypoint((20.0, 0.0, -15.0), 4.0),
+           Waypoint((0.0, 0.0, -15.0), 4.0, hold=1.0))
+    return Mission("short", wps, climb_rate=2.5, land_rate=1.0, description="20 m out and back at 15 m")
+
+
+MISSIONS = {"square": _square, "urban": _urban, "tilt": _tilt, "hover": _hover, "short": _short}
+
+
+def get_mission(name: str) -> Mission:
+    try:
+        return MISSIONS[name]()
+    except KeyError:
+        raise ValueError(f"unknown mission {name!r}; choose one of: {', '.join(MISSIONS)}") from None
+
+
+class MissionRunner:
+    """Setpoint generator. :meth:`update` (sim time s, believed position NED, believed vertical
+    speed) -> (position setpoint, velocity feed-forward, yaw setpoint, idle). ``phase`` is
+    'takeoff', 'wp', 'land' or 'done'; ``reached`` lists (index, sim time) of waypoints the
+    autopilot believed it reached."""
+
+    def __init__(self, mission: Mission):
+        self.m = mission
+        self.phase = "takeoff"
+        self.index = 0
+        self.leg_start = mission.home.copy()
+        self.leg_t0 = 0.0
+        self.hold_until: float | None = None
+        self.reached: list[tuple[int, float]] = []
+        self.yaw = 0.0
+        self.land_xy = np.zeros(2)
+        self.land_z = 0.0
+        self._still_since: float | None = None
+        self._last_t = 0.0
+
+    @property
+    def done(self) -> bool:
+        return self.phase == "done"
+
+    def update(self, t: float, pos: np.ndarray, vz: float):
+        m = self.m
+        dt = max(t - self._last_t, 0.0)
+        self._last_t = t
+        zero = np.zeros(3)
+        if self.phase == "done":
+            return np.array([*self.land_xy, 0.0]), zero, self.yaw, True
+        if self.phase == "takeoff":
+            target = np.array(m.waypoints[0].position, float)
+            z = max(target[2], -m.climb_rate * t)
+            sp = np.array([0.0, 0.0, z])
+            if pos[2] <= target[2] + 1.0:
+                self.phase = "wp"
+                self.leg_start = np.array([0.0, 0.0, target[2]])
+                self.leg_t0 = t
+            return sp, np.array([0.0, 0.0, -m.climb_rate if z > target[2] else 0.0]), self.yaw, False
+        if self.phase == "wp":
+            wp = m.waypoints[self.index]
+            tgt = np.array(wp.position, float)
+            d = tgt - self.leg_start
+            L = float(np.linalg.norm(d))
+            if L > 1e-6:
+                s = min(wp.speed * (t - self.leg_t0), L)
+                sp = self.leg_start + d * (s / L)
+                ff = d / L * wp.speed if s < L else zero
+                if wp.yaw is None and math.hypot(d[0], d[1]) > 1.0:
+                    self.yaw = math.atan2(d[1], d[0])
+            else:
+                sp, ff = tgt, zero
+            if wp.yaw is not None:
+                self.yaw = wp.yaw
+            if self.hold_until is None and np.linalg.norm(pos - tgt) <= wp.radius:
+                self.reached.append((self.index, t))
+                self.hold_until = t + wp.hold
+            if self.hold_until is not None and t >= self.hold_until:
+                self.hold_until = None
+                self.index += 1
+                self.leg_start = tgt
+                self.leg_t0 = t
+                if self.index >= len(m.waypoints):
+                    self.phase = "land"
+                    self.land_xy = tgt[:2].copy()
+                    self.land_z = tgt[2]
+            return sp, ff, self.yaw, False
+        # land: descend at land_rate below the ground until still on the ground for 1 s
+        self.land_z = min(self.land_z + m.land_rate * dt, 2.0)
+        sp = np.array([*self.land_xy, self.land_z])
+        ff = np.array([0.0, 0.0, m.land_rate])
+        if pos[2] > -1.0 and abs(vz) < 0.15:
+            if self._still_since is None:
+                self._still_since = t
+            elif t - self._still_since > 1.0:
+                self.phase = "done"
+        else:
+            self._still_since = None
+        return sp, ff, self.yaw, False
+
+
+def waypoints_reached(mission: Mission, t: np.ndarray, truth: np.ndarray, radius: float = 2.0) -> list[bool]:
+    """For each waypoint in order, whether the TRUE track (t (N,), positions (N, 3) NED) came
+    within ``radius`` m of it, after the previous waypoint was reached."""
+    out = []
+    k0 = 0
+    for wp in mission.waypoints:
+        d = np.linalg.norm(truth[k0:] - np.asarray(wp.position, float), axis=1)
+        hit = np.nonzero(d <= max(radius, wp.radius))[0]
+        if hit.size:
+            out.append(True)
+            k0 += int(hit[0])
+        else:
+            out.append(False)
+    return out

@@ -1,0 +1,77 @@
+"""JSBSim F450 + our cascaded controller, flown on the TRUE state (no estimator)."""
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("jsbsim")
+
+from sim.airframe import F450, CascadedController, nav_from_truth
+from sim.missions import MissionRunner, get_mission, waypoints_reached
+
+
+def _fly(mission_name, t_max=200.0):
+    m = get_mission(mission_name)
+    a = F450()
+    c = CascadedController(dt=a.dt)
+    r = MissionRunner(m)
+    ts, pos, att = [], [], []
+    while not r.done and a.t < t_max:
+        s = a.state()
+        sp, ff, yaw, idle = r.update(a.t, s.position, s.velocity[2])
+        a.set_motors(*c.update(nav_from_truth(s), sp, yaw, ff, idle))
+        a.step()
+        ts.append(s.t), pos.append(s.position), att.append(s.attitude)
+    return m, r, np.array(ts), np.array(pos), np.array(att)
+
+
+def test_mixer_signs_match_body_rates():
+    for axis, cmd in enumerate([(0.02, 0, 0), (0, 0.02, 0), (0, 0, 0.05)]):
+        a = F450(start_agl=20.0)
+        a.set_motors(0.45, *cmd)
+        for _ in range(60):
+            a.step()
+        rates = a.state().rates
+        assert rates[axis] > 0.05, (axis, rates)
+        others = np.delete(np.abs(rates), axis)
+        assert np.all(others < 0.1 * rates[axis]), (axis, rates)
+
+
+def test_bad_physics_step_is_refused():
+    with pytest.raises(ValueError, match="dt"):
+        F450(dt=1 / 120)
+
+
+def test_hover_is_stable_and_accelerometer_reads_gravity():
+    a = F450()
+    c = CascadedController(dt=a.dt)
+    sp = np.array([0.0, 0.0, -10.0])
+    f, p = [], []
+    for k in range(int(20 / a.dt)):
+        s = a.state()
+        a.set_motors(*c.update(nav_from_truth(s), sp, 0.0))
+        a.step()
+        if s.t > 12:
+            f.append(s.specific_force), p.append(s.position)
+    p, f = np.array(p), np.array(f)
+    assert np.max(np.abs(p - sp)) < 0.1
+    assert abs(np.mean(f[:, 2]) + 9.81) < 0.05      # hover: accelerometer reads -g on body z
+    assert np.max(np.abs(f[:, :2])) < 0.2
+
+
+def test_square_mission_on_truth_reaches_all_waypoints_and_lands_home():
+    m, r, t, pos, att = _fly("square")
+    assert r.done
+    assert all(waypoints_reached(m, t, pos, radius=1.0))
+    assert np.linalg.norm(pos[-1, :2]) < 0.3
+    # 40 m cruise altitude held within 1 m along the square's legs
+    legs = (t > t[np.argmax(-pos[:, 2] > 39.5)] + 3) & (r.reached[-1][1] > t)
+    assert np.max(np.abs(pos[legs, 2] + 40.0)) < 1.0
+
+
+def test_urban_route_turns_heading_and_climbs():
+    m, r, t, pos, att = _fly("urban", t_max=250.0)
+    assert all(waypoints_reached(m, t, pos))
+    yaw = np.unwrap(att[:, 2])
+    assert np.ptp(yaw) > math.radians(300)            # turns plus the 1.5-turn spiral
+    assert -pos[:, 2].min() > 49.0
