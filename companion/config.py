@@ -94,6 +94,8 @@ class RectifyConfig:
                                 min=0.1, max=4.0)
     cache_tol_deg: float = param(0.01, "reuse the cached remap while attitude changes less "
                                  "than this", "deg", min=0.0)
+    mask_erode_px: int = param(1, "erode the validity mask by this much so interpolated border "
+                               "pixels do not count as valid", "px", min=0, max=16)
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,19 @@ __all__ = [
     "rotation_ned_body",
     "euler_from_rotation",
     "Camera",
+    "distort_normalized",
+    "undistort_normalized",
+    "distort_pixels",
+    "undistort_pixels",
+    "virtual_camera",
+    "rotation_virtual_camera",
+    "rectifying_homography",
+    "paper_homography",
+    "apply_homography",
+    "nadir_pixels_to_ned",
+    "ned_to_nadir_pixels",
+    "RectifiedFrame",
+    "Rectifier",
 ]
 
 R_BC_DEFAULT = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
@@ -171,3 +184,458 @@ def distort_normalized(x: np.ndarray, y: np.ndarray, dist) -> tuple[np.ndarray, 
     xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
     yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
     return xd, yd
+
+
+def undistort_normalized(xd: np.ndarray, yd: np.ndarray, dist, iterations: int = 20,
+                         tol: float = 1e-12) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of :func:`distort_normalized` by Gauss-Newton with the analytic Jacobian.
+
+    Converges to ~1e-12 (normalized units) for the moderate lenses seen on small UAVs
+    (|k1| < ~0.5 over the image); points that do not converge are returned as NaN rather than
+    as a wrong value.
+    """
+    xd = np.asarray(xd, float)
+    yd = np.asarray(yd, float)
+    k1, k2, p1, p2, k3 = dist
+    x, y = xd.copy(), yd.copy()
+    for _ in range(iterations):
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        drad = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)          # d radial / d r2
+        fx_ = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - xd
+        fy_ = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - yd
+        a = radial + 2.0 * x * x * drad + 2.0 * p1 * y + 6.0 * p2 * x
+        b = 2.0 * x * y * drad + 2.0 * p1 * x + 2.0 * p2 * y
+        c = 2.0 * x * y * drad + 2.0 * p1 * x + 2.0 * p2 * y
+        d = radial + 2.0 * y * y * drad + 6.0 * p1 * y + 2.0 * p2 * x
+        det = a * d - b * c
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dx = (d * fx_ - b * fy_) / det
+            dy = (-c * fx_ + a * fy_) / det
+        x = x - dx
+        y = y - dy
+        if np.all(np.abs(dx) < tol) and np.all(np.abs(dy) < tol):
+            break
+    xr, yr = distort_normalized(x, y, dist)
+    bad = ~((np.abs(xr - xd) < 1e-9) & (np.abs(yr - yd) < 1e-9))
+    x = np.where(bad, np.nan, x)
+    y = np.where(bad, np.nan, y)
+    return x, y
+
+
+def undistort_pixels(camera: Camera, uv: np.ndarray) -> np.ndarray:
+    """Raw (distorted) pixels (N, 2) -> undistorted pixels (N, 2) of the same K. NaN where the
+    lens model cannot be inverted (far outside the calibrated field)."""
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    if not camera.distorted:
+        return uv.copy()
+    x = (uv[:, 0] - camera.cx) / camera.fx
+    y = (uv[:, 1] - camera.cy) / camera.fy
+    x, y = undistort_normalized(x, y, camera.dist)
+    return np.stack([camera.fx * x + camera.cx, camera.fy * y + camera.cy], axis=1)
+
+
+def distort_pixels(camera: Camera, uv: np.ndarray) -> np.ndarray:
+    """Undistorted pixels (N, 2) -> raw (distorted) pixels (N, 2) of the same K."""
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    if not camera.distorted:
+        return uv.copy()
+    x = (uv[:, 0] - camera.cx) / camera.fx
+    y = (uv[:, 1] - camera.cy) / camera.fy
+    x, y = distort_normalized(x, y, camera.dist)
+    return np.stack([camera.fx * x + camera.cx, camera.fy * y + camera.cy], axis=1)
+
+
+# --------------------------------------------------------------------------------------------
+# Virtual nadir camera and the rectifying homography
+# --------------------------------------------------------------------------------------------
+
+def virtual_camera(camera: Camera, scale: float = 1.0, size: tuple[int, int] | None = None) -> Camera:
+    """The virtual nadir camera the rectified images are drawn with.
+
+    No distortion, default mount, focal lengths ``camera.fx * scale``, ``camera.fy * scale``,
+    principal point at the canvas centre ((W-1)/2, (H-1)/2). ``size`` = (W, H) of the canvas
+    (default: the real camera's). ``scale < 1`` keeps more of a tilted view on the canvas.
+    """
+    scale = float(scale)
+    if not (math.isfinite(scale) and scale > 0):
+        raise ValueError(f"virtual_camera: scale = {scale!r} must be a finite number > 0")
+    w, h = (camera.width, camera.height) if size is None else (int(size[0]), int(size[1]))
+    return Camera(w, h, camera.fx * scale, camera.fy * scale, (w - 1) / 2.0, (h - 1) / 2.0)
+
+
+def _angle(name: str, v) -> float:
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} = {v!r} is not a number (radians expected)") from None
+    if not math.isfinite(v):
+        raise ValueError(f"{name} = {v} rad is not finite; the attitude is missing or invalid -- "
+                         f"skip the frame or wait for a valid ATTITUDE")
+    return v
+
+
+def _check_virtual(virtual: Camera) -> None:
+    if not isinstance(virtual, Camera):
+        raise ValueError(f"virtual must be a companion.geometry.Camera, got {type(virtual).__name__}")
+    if virtual.distorted:
+        raise ValueError(f"virtual camera has distortion {virtual.dist}; a virtual nadir camera is an "
+                         f"ideal pinhole: use geometry.virtual_camera(...)")
+    if any(m != 0.0 for m in virtual.mount):
+        raise ValueError(f"virtual camera has mount {virtual.mount}; the virtual nadir camera uses the "
+                         f"default mount (0, 0, 0): use geometry.virtual_camera(...)")
+
+
+def rotation_virtual_camera(camera: Camera, roll: float, pitch: float,
+                            yaw: float | None = None) -> np.ndarray:
+    """R_vc (3, 3): real camera frame -> virtual nadir camera frame (same optical centre).
+
+    ``R_vc = R_nv^T @ R_nb(roll, pitch, yaw) @ R_bc``; with ``yaw=None`` the virtual camera keeps
+    the vehicle's heading (``R_nv = Rz(yaw) @ R_bc_default``, yaw cancels), with a yaw it is
+    north-up (``R_nv = R_bc_default``).
+    """
+    roll = _angle("roll", roll)
+    pitch = _angle("pitch", pitch)
+    y = 0.0 if yaw is None else _angle("yaw", yaw)
+    return R_BC_DEFAULT.T @ rotation_ned_body(roll, pitch, y) @ camera.R_bc
+
+
+def paper_homography(camera: Camera, roll: float, pitch: float, yaw: float | None = None,
+                     virtual: Camera | None = None, principal_shift: bool = True) -> np.ndarray:
+    """The paper's eqs. 3-5, as written: ``H = K_v @ R.T @ inv(K_r)``.
+
+    * ``K_v``: focal lengths of ``virtual``, principal point (W/2, H/2) of the virtual canvas.
+    * ``K_r``: focal lengths of ``camera``, principal point (δx, δy) with
+      ``δx = w/2 - fx sin α``, ``δy = h/2 - fy sin β`` (α = roll, β = pitch).
+    * ``R = R_α @ R_β``: the tilt of a nadir-mounted camera written in camera axes,
+      ``R_α = rot_y(α)`` (roll turns about body x = camera -y), ``R_β = rot_x(-β)`` (pitch turns
+      about body y = camera +x). For the default mount ``R.T`` equals the exact ``R_vc``.
+    * yaw (optional): the same north-up de-rotation about the optical axis as the exact method.
+
+    Approximate by design, kept to compare with the exact form (docs/geometry.md): the principal
+    point shift moves the input by ~f·sin(angle) on top of the rotation, which already accounts
+    for the tilt, so the result is displaced by ~f·sin(angle) (~130 px at 15 deg, f = 500 px);
+    the principal point is taken as (w/2, h/2) instead of the calibrated (cx, cy) (>= half a
+    pixel off), and mount offsets are ignored. ``principal_shift=False`` drops the δ terms
+    (diagnostic: isolates the error of the shift).
+    """
+    roll = _angle("roll", roll)
+    pitch = _angle("pitch", pitch)
+    virtual = camera if virtual is None else virtual
+    w, h = camera.width, camera.height
+    if principal_shift:
+        dx = w / 2.0 - camera.fx * math.sin(roll)
+        dy = h / 2.0 - camera.fy * math.sin(pitch)
+    else:
+        dx, dy = w / 2.0, h / 2.0
+    K_r = np.array([[camera.fx, 0.0, dx], [0.0, camera.fy, dy], [0.0, 0.0, 1.0]])
+    K_v = np.array([[virtual.fx, 0.0, virtual.width / 2.0],
+                    [0.0, virtual.fy, virtual.height / 2.0], [0.0, 0.0, 1.0]])
+    R = rot_y(roll) @ rot_x(-pitch)
+    Rt = R.T
+    if yaw is not None:
+        Rt = R_BC_DEFAULT.T @ rot_z(_angle("yaw", yaw)) @ R_BC_DEFAULT @ Rt
+    H = K_v @ Rt @ np.linalg.inv(K_r)
+    return H / H[2, 2]
+
+
+def rectifying_homography(camera: Camera, roll: float, pitch: float, yaw: float | None = None,
+                          virtual: Camera | None = None, method: str = "exact") -> np.ndarray:
+    """(3, 3) homography: pixels of the real *undistorted* image -> pixels of the virtual nadir
+    camera at the same optical centre.
+
+    roll, pitch, yaw: vehicle attitude, radians, MAVLink ZYX. ``yaw=None``: the virtual camera
+    keeps the vehicle's heading (image top toward the nose; only roll and pitch are removed).
+    ``yaw`` given: de-rotated to north-up (image top toward north).
+    virtual: the virtual camera (see :func:`virtual_camera`); None = ``camera``'s own intrinsics.
+    method: ``"exact"`` -- ``H = K_v @ R_vc @ inv(K)`` with ``R_vc`` from
+    :func:`rotation_virtual_camera` (mount included); ``"paper"`` -- :func:`paper_homography`.
+    Normalized so that ``H[2, 2] = 1`` when possible.
+    """
+    if not isinstance(camera, Camera):
+        raise ValueError(f"camera must be a companion.geometry.Camera, got {type(camera).__name__}")
+    if virtual is None:
+        virtual = camera
+        K_v = camera.K
+    else:
+        _check_virtual(virtual)
+        K_v = virtual.K
+    if method == "paper":
+        return paper_homography(camera, roll, pitch, yaw, virtual)
+    if method != "exact":
+        raise ValueError(f"method = {method!r} is not known; use 'exact' or 'paper'")
+    H = K_v @ rotation_virtual_camera(camera, roll, pitch, yaw) @ np.linalg.inv(camera.K)
+    if abs(H[2, 2]) > 1e-12:
+        H = H / H[2, 2]
+    return H
+
+
+def apply_homography(H: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Map pixels (N, 2) through a homography; points sent to infinity or behind come out NaN."""
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    p = uv @ H[:, :2].T + H[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = p[:, :2] / p[:, 2:3]
+    out[~(p[:, 2] > 1e-12)] = np.nan
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Ground <-> nadir pixel helpers (for the VO on rectified images)
+# --------------------------------------------------------------------------------------------
+
+def nadir_pixels_to_ned(virtual: Camera, uv: np.ndarray, altitude: float, yaw: float) -> np.ndarray:
+    """Pixels (N, 2) of a virtual nadir image -> (N, 2) ground offsets (north, east) in metres of
+    the ground point from the point straight below the camera.
+
+    altitude: height of the optical centre above the (flat) ground, m, > 0. yaw: the heading the
+    virtual image was made with, rad (the vehicle yaw for heading-up images, 0 for north-up).
+    Image top points along ``yaw``, image right 90 deg clockwise of it (seen from above).
+
+    Example: virtual 640x480, f = 500, principal point (319.5, 239.5), altitude 10 m:
+    pixel (319.5, 189.5) (50 px above the centre) -> (+1.0, 0.0) with yaw = 0 (1 m north),
+    -> (0.0, +1.0) with yaw = +pi/2 (heading east: 1 m east); pixel (369.5, 239.5)
+    (50 px right) -> (0.0, +1.0) with yaw = 0 (1 m east).
+    """
+    _check_virtual(virtual)
+    altitude = float(altitude)
+    if not (math.isfinite(altitude) and altitude > 0):
+        raise ValueError(f"altitude = {altitude!r} m must be a finite number > 0")
+    yaw = _angle("yaw", yaw)
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    x = (uv[:, 0] - virtual.cx) / virtual.fx
+    y = (uv[:, 1] - virtual.cy) / virtual.fy
+    fwd, right = -y * altitude, x * altitude
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.stack([c * fwd - s * right, s * fwd + c * right], axis=1)
+
+
+def ned_to_nadir_pixels(virtual: Camera, ne: np.ndarray, altitude: float, yaw: float) -> np.ndarray:
+    """Inverse of :func:`nadir_pixels_to_ned`: (N, 2) ground offsets (north, east) in metres from
+    the point below the camera -> (N, 2) pixels of the virtual nadir image."""
+    _check_virtual(virtual)
+    altitude = float(altitude)
+    if not (math.isfinite(altitude) and altitude > 0):
+        raise ValueError(f"altitude = {altitude!r} m must be a finite number > 0")
+    yaw = _angle("yaw", yaw)
+    ne = np.asarray(ne, float).reshape(-1, 2)
+    c, s = math.cos(yaw), math.sin(yaw)
+    fwd = c * ne[:, 0] + s * ne[:, 1]
+    right = -s * ne[:, 0] + c * ne[:, 1]
+    return np.stack([virtual.fx * right / altitude + virtual.cx,
+                     virtual.fy * (-fwd) / altitude + virtual.cy], axis=1)
+
+
+# --------------------------------------------------------------------------------------------
+# Rectifier: one warp per frame, undistortion folded in, maps cached per attitude
+# --------------------------------------------------------------------------------------------
+
+try:  # numba is a core dependency; the pure-numpy fallback only keeps imports working without it
+    from numba import njit as _njit
+except ImportError:  # pragma: no cover
+    _njit = None
+
+
+def _build_maps_py(Hinv, fx, fy, cx, cy, k1, k2, p1, p2, k3, r2max, w, h, mapx, mapy, valid):
+    Hv, Wv = mapx.shape
+    for v in range(Hv):
+        for u in range(Wv):
+            X = Hinv[0, 0] * u + Hinv[0, 1] * v + Hinv[0, 2]
+            Y = Hinv[1, 0] * u + Hinv[1, 1] * v + Hinv[1, 2]
+            W = Hinv[2, 0] * u + Hinv[2, 1] * v + Hinv[2, 2]
+            ok = W > 1e-12
+            px = -1.0e6
+            py = -1.0e6
+            if ok:
+                x = (X / W - cx) / fx
+                y = (Y / W - cy) / fy
+                r2 = x * x + y * y
+                if r2 > r2max:
+                    ok = False
+                else:
+                    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+                    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+                    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+                    px = fx * xd + cx
+                    py = fy * yd + cy
+                    ok = (px >= 0.0) and (py >= 0.0) and (px <= w - 1.0) and (py <= h - 1.0)
+            mapx[v, u] = px
+            mapy[v, u] = py
+            valid[v, u] = 255 if ok else 0
+
+
+_build_maps = (_njit(cache=True, nogil=True)(_build_maps_py) if _njit is not None else _build_maps_py)
+
+
+@dataclass
+class RectifiedFrame:
+    """A frame drawn with the virtual nadir camera.
+
+    image: uint8 (Hv, Wv). mask: uint8 (Hv, Wv), 255 = pixel interpolated entirely from the real
+    image (eroded by ``mask_erode_px`` so border blends are excluded), 0 = outside (image is 0
+    there). H: (3, 3) real-undistorted -> virtual pixels. virtual: the virtual camera.
+    cache_hit: the warp maps were reused from the previous attitude.
+    """
+    image: np.ndarray
+    mask: np.ndarray
+    H: np.ndarray
+    virtual: Camera
+    cache_hit: bool = False
+
+
+class Rectifier:
+    """Perspective correction of each frame to a virtual nadir camera, in one warp.
+
+    camera: the real camera; virtual: the virtual camera (default ``virtual_camera(camera)``);
+    method: "exact" or "paper" (see :func:`rectifying_homography`); derotate_yaw: north-up
+    output (else heading-up); cache_tol_deg: the maps of the last attitude are reused while
+    roll, pitch (and yaw when de-rotating) each differ by less than this; mask_erode_px:
+    erosion of the validity mask, px.
+
+    With distortion, undistortion is folded into the one ``cv2.remap``: for every virtual pixel
+    the map holds ``distort(H^-1 · q)`` in raw-image pixels (exact, closed form). Without
+    distortion, ``cv2.warpPerspective`` with H does the same job faster. Pure: no clocks, no I/O.
+    """
+
+    def __init__(self, camera: Camera, virtual: Camera | None = None, method: str = "exact",
+                 derotate_yaw: bool = False, cache_tol_deg: float = 0.01, mask_erode_px: int = 1):
+        if not isinstance(camera, Camera):
+            raise ValueError(f"camera must be a companion.geometry.Camera, got {type(camera).__name__}")
+        if method not in ("exact", "paper"):
+            raise ValueError(f"method = {method!r} is not known; use 'exact' or 'paper'")
+        tol = float(cache_tol_deg)
+        if not (math.isfinite(tol) and tol >= 0):
+            raise ValueError(f"cache_tol_deg = {cache_tol_deg!r} must be a finite number >= 0")
+        if int(mask_erode_px) != mask_erode_px or mask_erode_px < 0:
+            raise ValueError(f"mask_erode_px = {mask_erode_px!r} must be a whole number >= 0")
+        self.camera = camera
+        self.virtual = virtual_camera(camera) if virtual is None else virtual
+        _check_virtual(self.virtual)
+        self.method = method
+        self.derotate_yaw = bool(derotate_yaw)
+        self.cache_tol = math.radians(tol)
+        self.mask_erode_px = int(mask_erode_px)
+        self._key: tuple | None = None
+        self._entry: dict | None = None
+        self._r2max = self._radius2_limit() if camera.distorted else float("inf")
+        self._kernel = np.ones((3, 3), np.uint8)
+
+    @classmethod
+    def from_config(cls, cfg) -> "Rectifier":
+        """From a :class:`companion.config.Config` ([camera] and [rectify] sections)."""
+        cam = Camera.from_config(cfg.camera)
+        r = cfg.rectify
+        return cls(cam, virtual_camera(cam, r.canvas_scale), method=r.method,
+                   derotate_yaw=r.derotate_yaw, cache_tol_deg=r.cache_tol_deg,
+                   mask_erode_px=getattr(r, "mask_erode_px", 1))
+
+    # ----------------------------------------------------------------------------------------
+    def _radius2_limit(self) -> float:
+        """Largest undistorted normalized r^2 of the real image border (+10 %): beyond it the
+        polynomial lens model folds back and must not be evaluated."""
+        c = self.camera
+        n = 64
+        us = np.linspace(0, c.width - 1, n)
+        vs = np.linspace(0, c.height - 1, n)
+        border = np.concatenate([np.stack([us, np.zeros(n)], 1), np.stack([us, np.full(n, c.height - 1.0)], 1),
+                                 np.stack([np.zeros(n), vs], 1), np.stack([np.full(n, c.width - 1.0), vs], 1)])
+        und = undistort_pixels(c, border)
+        x = (und[:, 0] - c.cx) / c.fx
+        y = (und[:, 1] - c.cy) / c.fy
+        r2 = x * x + y * y
+        if not np.all(np.isfinite(r2)):
+            raise ValueError(f"Camera dist = {c.dist}: the lens model cannot be inverted at the image "
+                             f"border; check the calibration")
+        return float(np.max(r2)) * 1.21
+
+    def homography(self, attitude) -> np.ndarray:
+        """(3, 3) real-undistorted -> virtual pixels for an Attitude (radians)."""
+        yaw = attitude.yaw if self.derotate_yaw else None
+        return rectifying_homography(self.camera, attitude.roll, attitude.pitch, yaw,
+                                     self.virtual, self.method)
+
+    def _key_of(self, attitude) -> tuple:
+        r = _angle("attitude.roll", attitude.roll)
+        p = _angle("attitude.pitch", attitude.pitch)
+        y = _angle("attitude.yaw", attitude.yaw) if self.derotate_yaw else 0.0
+        return (r, p, y)
+
+    def _hit(self, key: tuple) -> bool:
+        if self._key is None:
+            return False
+        dy = (key[2] - self._key[2] + math.pi) % (2 * math.pi) - math.pi
+        return (abs(key[0] - self._key[0]) <= self.cache_tol and abs(key[1] - self._key[1]) <= self.cache_tol
+                and abs(dy) <= self.cache_tol)
+
+    def _build(self, key: tuple) -> dict:
+        c, v = self.camera, self.virtual
+        yaw = key[2] if self.derotate_yaw else None
+        H = rectifying_homography(c, key[0], key[1], yaw, v, self.method)
+        entry: dict = {"H": H}
+        corners = np.array([[0, 0], [c.width - 1, 0], [c.width - 1, c.height - 1], [0, c.height - 1]], float)
+        w_corners = corners @ H[2, :2] + H[2, 2]
+        if not c.distorted and np.all(w_corners > 1e-9):
+            q = apply_homography(H, corners)
+            mask = np.zeros((v.height, v.width), np.uint8)
+            lim = 4 * max(v.width, v.height)
+            q = np.clip(q, -lim, lim)
+            import cv2
+            cv2.fillConvexPoly(mask, np.round(q * 16).astype(np.int32), 255, lineType=cv2.LINE_8, shift=4)
+            entry["mode"] = "warp"
+        else:
+            mapx = np.empty((v.height, v.width), np.float32)
+            mapy = np.empty((v.height, v.width), np.float32)
+            mask = np.empty((v.height, v.width), np.uint8)
+            k1, k2, p1, p2, k3 = c.dist
+            _build_maps(np.linalg.inv(H), c.fx, c.fy, c.cx, c.cy, k1, k2, p1, p2, k3,
+                        self._r2max, float(c.width), float(c.height), mapx, mapy, mask)
+            entry.update(mode="remap", mapx=mapx, mapy=mapy)
+        if self.mask_erode_px:
+            import cv2
+            mask = cv2.erode(mask, self._kernel, iterations=self.mask_erode_px,
+                             borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        entry["mask"] = mask
+        return entry
+
+    def maps(self, attitude) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(map_x, map_y, mask) float32/uint8 (Hv, Wv): raw-image pixel sampled for each virtual
+        pixel (the remap the rectifier performs, also built when it would use warpPerspective);
+        for tests and tools."""
+        c, v = self.camera, self.virtual
+        key = self._key_of(attitude)
+        H = rectifying_homography(c, key[0], key[1], key[2] if self.derotate_yaw else None, v, self.method)
+        mapx = np.empty((v.height, v.width), np.float32)
+        mapy = np.empty((v.height, v.width), np.float32)
+        mask = np.empty((v.height, v.width), np.uint8)
+        k1, k2, p1, p2, k3 = c.dist
+        _build_maps(np.linalg.inv(H), c.fx, c.fy, c.cx, c.cy, k1, k2, p1, p2, k3,
+                    self._r2max, float(c.width), float(c.height), mapx, mapy, mask)
+        return mapx, mapy, mask
+
+    def rectify(self, image: np.ndarray, attitude) -> RectifiedFrame:
+        """Draw ``image`` (uint8 (h, w), the raw frame of ``camera``) with the virtual nadir camera,
+        for the vehicle ``attitude`` (:class:`companion.types.Attitude`, radians) at capture time."""
+        import cv2
+        c = self.camera
+        if not isinstance(image, np.ndarray):
+            raise ValueError(f"image must be a numpy array, got {type(image).__name__}")
+        if image.dtype != np.uint8:
+            raise ValueError(f"image dtype = {image.dtype}; expected uint8 (8-bit gray)")
+        if image.shape != (c.height, c.width):
+            raise ValueError(f"image shape = {image.shape}; expected ({c.height}, {c.width}) "
+                             f"(8-bit gray, the camera's {c.width}x{c.height}); convert colour frames "
+                             f"to gray and check [camera] width/height")
+        key = self._key_of(attitude)
+        hit = self._hit(key)
+        if not hit:
+            self._entry = self._build(key)
+            self._key = key
+        e = self._entry
+        v = self.virtual
+        if e["mode"] == "warp":
+            out = cv2.warpPerspective(image, e["H"], (v.width, v.height), flags=cv2.INTER_LINEAR,
+                                      borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        else:
+            out = cv2.remap(image, e["mapx"], e["mapy"], cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        return RectifiedFrame(out, e["mask"], e["H"], v, hit)
