@@ -96,6 +96,9 @@ class RectifyConfig:
                                  "than this", "deg", min=0.0)
     mask_erode_px: int = param(1, "erode the validity mask by this much so interpolated border "
                                "pixels do not count as valid", "px", min=0, max=16)
+    map_step: int = param(4, "with lens distortion: evaluate the remap exactly every map_step px and "
+                          "interpolate between (1 = every pixel; 4 = within ~0.01 px)", "px",
+                          choices=(1, 2, 4, 8, 16))
 
 
 @dataclass(frozen=True)
@@ -160,10 +163,40 @@ class OdometryConfig:
     keyframe_min_inliers: int = param(80, "new keyframe when inliers fall below this", "", min=3)
     keyframe_max_shift: float = param(0.3, "new keyframe when the view moved more than this "
                                       "fraction of the image width", "", min=0.0, max=1.0)
-    keyframe_max_scale: float = param(0.2, "new keyframe when |log altitude ratio| exceeds this", "",
+    keyframe_max_scale: float = param(0.45, "new keyframe when |log altitude ratio| exceeds this", "",
                                       min=0.0)
     keyframe_max_rot_deg: float = param(30.0, "new keyframe after this much yaw change", "deg", min=0.0)
     sigma_px: float = param(0.5, "floor of the image-fit 1-sigma in the covariance", "px", min=0.0)
+    detector: str = param("surf", "keypoints on keyframes: 'surf' (companion.surf; ORB stands in "
+                          "while it is not importable) or 'orb'", choices=("surf", "orb"))
+    tilt_from_image: bool = param(True, "measure the residual tilt keyframe -> frame from the images "
+                                  "(plane homography) and weigh it against the telemetry")
+    tilt_sigma_deg: float = param(0.25, "1-sigma noise of the attitude telemetry frame to frame, "
+                                  "weighs telemetry against the image tilt", "deg", min=0.0, min_open=True)
+    tilt_relief: float = param(0.05, "model error of the image tilt per unit of translation/altitude "
+                               "(relief, slopes)", "rad", min=0.0)
+    tilt_gain: float = param(0.05, "per keyframe, pull of the chained tilt estimate toward the "
+                             "telemetry", "", min=0.0, max=1.0)
+    yaw_gain: float = param(0.05, "per keyframe, pull of the chained yaw estimate toward the "
+                            "telemetry yaw", "", min=0.0, max=1.0)
+    sigma_yaw_deg: float = param(0.5, "1-sigma yaw error of a keyframe, for the covariance", "deg",
+                                 min=0.0)
+    klt_max_points: int = param(300, "KLT: keyframe points tracked at most (spread on a grid)", "",
+                                min=8)
+    klt_window: int = param(21, "KLT window side", "px", min=5)
+    klt_levels: int = param(3, "KLT pyramid levels above the base", "", min=0, max=6)
+    klt_fb_px: float = param(0.5, "KLT forward-backward error limit", "px", min=0.0, min_open=True)
+    guided_radius_px: float = param(0.0, "SURF mode: match only within this radius of the predicted "
+                                    "position; 0 = unguided", "px", min=0.0)
+    blank_std: float = param(3.0, "a frame whose grey-level standard deviation is below this is "
+                             "blank", "grey levels", min=0.0)
+    alt_gate: float = param(0.15, "reject a range reading further than this fraction from the "
+                            "image-predicted altitude (rangefinder glitch)", "", min=0.0, min_open=True)
+    alt_prior_weight: float = param(10.0, "weight, in range samples, of the image-chained altitude "
+                                    "of a new keyframe", "samples", min=0.0)
+    alt_max_rejects: int = param(8, "accept the rangefinder again after this many rejections in a "
+                                 "row (a real step of the ground)", "samples", min=1)
+    timings: bool = param(True, "measure per-stage times (the only clock use of the core)")
 
 
 @dataclass(frozen=True)

@@ -436,35 +436,44 @@ except ImportError:  # pragma: no cover
     _njit = None
 
 
-def _build_maps_py(Hinv, fx, fy, cx, cy, k1, k2, p1, p2, k3, r2max, w, h, mapx, mapy, valid):
-    Hv, Wv = mapx.shape
-    for v in range(Hv):
-        for u in range(Wv):
+def _build_map_py(Hinv, fx, fy, cx, cy, k1, k2, p1, p2, k3, r2max, step, offset, out):
+    """out (ny, nx, 2) float32: raw-image pixel (x, y) sampled for virtual pixel
+    (i*step + offset, j*step + offset); -1e6 where the ray points away from the camera or beyond
+    the lens model's valid radius."""
+    ny, nx = out.shape[0], out.shape[1]
+    for j in range(ny):
+        v = j * step + offset
+        for i in range(nx):
+            u = i * step + offset
             X = Hinv[0, 0] * u + Hinv[0, 1] * v + Hinv[0, 2]
             Y = Hinv[1, 0] * u + Hinv[1, 1] * v + Hinv[1, 2]
             W = Hinv[2, 0] * u + Hinv[2, 1] * v + Hinv[2, 2]
-            ok = W > 1e-12
             px = -1.0e6
             py = -1.0e6
-            if ok:
+            if W > 1e-12:
                 x = (X / W - cx) / fx
                 y = (Y / W - cy) / fy
                 r2 = x * x + y * y
-                if r2 > r2max:
-                    ok = False
-                else:
+                if r2 <= r2max:
                     radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
                     xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
                     yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
                     px = fx * xd + cx
                     py = fy * yd + cy
-                    ok = (px >= 0.0) and (py >= 0.0) and (px <= w - 1.0) and (py <= h - 1.0)
-            mapx[v, u] = px
-            mapy[v, u] = py
-            valid[v, u] = 255 if ok else 0
+            out[j, i, 0] = px
+            out[j, i, 1] = py
 
 
-_build_maps = (_njit(cache=True, nogil=True)(_build_maps_py) if _njit is not None else _build_maps_py)
+if _njit is not None:
+    _build_map = _njit(cache=True, nogil=True)(_build_map_py)
+else:  # pragma: no cover
+    _build_map = _build_map_py
+
+
+def _mask_from_map(m: np.ndarray, w: int, h: int) -> np.ndarray:
+    """uint8 mask: 255 where the (Hv, Wv, 2) map samples inside the raw image [0, w-1] x [0, h-1]."""
+    import cv2
+    return cv2.inRange(m, (0.0, 0.0), (w - 1.0, h - 1.0))
 
 
 @dataclass
@@ -490,15 +499,18 @@ class Rectifier:
     method: "exact" or "paper" (see :func:`rectifying_homography`); derotate_yaw: north-up
     output (else heading-up); cache_tol_deg: the maps of the last attitude are reused while
     roll, pitch (and yaw when de-rotating) each differ by less than this; mask_erode_px:
-    erosion of the validity mask, px.
+    erosion of the validity mask, px; map_step: with distortion, the remap is evaluated exactly
+    every ``map_step`` px and bilinearly interpolated in between (1 = every pixel; 4 keeps the
+    map within ~0.01 px of the exact one for ordinary lenses, see docs/geometry.md).
 
     With distortion, undistortion is folded into the one ``cv2.remap``: for every virtual pixel
-    the map holds ``distort(H^-1 · q)`` in raw-image pixels (exact, closed form). Without
+    q the map holds ``distort(H^-1 · q)`` in raw-image pixels (closed form, no iteration). Without
     distortion, ``cv2.warpPerspective`` with H does the same job faster. Pure: no clocks, no I/O.
     """
 
     def __init__(self, camera: Camera, virtual: Camera | None = None, method: str = "exact",
-                 derotate_yaw: bool = False, cache_tol_deg: float = 0.01, mask_erode_px: int = 1):
+                 derotate_yaw: bool = False, cache_tol_deg: float = 0.01, mask_erode_px: int = 1,
+                 map_step: int = 4):
         if not isinstance(camera, Camera):
             raise ValueError(f"camera must be a companion.geometry.Camera, got {type(camera).__name__}")
         if method not in ("exact", "paper"):
@@ -508,6 +520,10 @@ class Rectifier:
             raise ValueError(f"cache_tol_deg = {cache_tol_deg!r} must be a finite number >= 0")
         if int(mask_erode_px) != mask_erode_px or mask_erode_px < 0:
             raise ValueError(f"mask_erode_px = {mask_erode_px!r} must be a whole number >= 0")
+        if map_step not in (1, 2, 4, 8, 16):
+            raise ValueError(f"map_step = {map_step!r} must be 1, 2, 4, 8 or 16 px (a power of two keeps "
+                             f"OpenCV's 1/32 px interpolation grid exact)")
+        self.map_step = int(map_step)
         self.camera = camera
         self.virtual = virtual_camera(camera) if virtual is None else virtual
         _check_virtual(self.virtual)
@@ -517,6 +533,7 @@ class Rectifier:
         self.mask_erode_px = int(mask_erode_px)
         self._key: tuple | None = None
         self._entry: dict | None = None
+        self._border_und = self._border()
         self._r2max = self._radius2_limit() if camera.distorted else float("inf")
         self._kernel = np.ones((3, 3), np.uint8)
 
@@ -527,26 +544,51 @@ class Rectifier:
         r = cfg.rectify
         return cls(cam, virtual_camera(cam, r.canvas_scale), method=r.method,
                    derotate_yaw=r.derotate_yaw, cache_tol_deg=r.cache_tol_deg,
-                   mask_erode_px=getattr(r, "mask_erode_px", 1))
+                   mask_erode_px=getattr(r, "mask_erode_px", 1), map_step=getattr(r, "map_step", 4))
 
     # ----------------------------------------------------------------------------------------
-    def _radius2_limit(self) -> float:
-        """Largest undistorted normalized r^2 of the real image border (+10 %): beyond it the
-        polynomial lens model folds back and must not be evaluated."""
+    def _border(self) -> np.ndarray:
+        """(N, 2) the raw image's border [0, w-1] x [0, h-1], undistorted, in order around it (a
+        polygon; 64 samples per side when distorted, the 4 corners otherwise)."""
         c = self.camera
-        n = 64
-        us = np.linspace(0, c.width - 1, n)
-        vs = np.linspace(0, c.height - 1, n)
-        border = np.concatenate([np.stack([us, np.zeros(n)], 1), np.stack([us, np.full(n, c.height - 1.0)], 1),
-                                 np.stack([np.zeros(n), vs], 1), np.stack([np.full(n, c.width - 1.0), vs], 1)])
-        und = undistort_pixels(c, border)
-        x = (und[:, 0] - c.cx) / c.fx
-        y = (und[:, 1] - c.cy) / c.fy
-        r2 = x * x + y * y
-        if not np.all(np.isfinite(r2)):
+        W, H = c.width - 1.0, c.height - 1.0
+        if not c.distorted:
+            return np.array([[0.0, 0.0], [W, 0.0], [W, H], [0.0, H]])
+        t = np.linspace(0.0, 1.0, 64, endpoint=False)
+        raw = np.concatenate([np.stack([t * W, np.zeros_like(t)], 1), np.stack([np.full_like(t, W), t * H], 1),
+                              np.stack([(1 - t) * W, np.full_like(t, H)], 1),
+                              np.stack([np.zeros_like(t), (1 - t) * H], 1)])
+        und = undistort_pixels(c, raw)
+        if not np.all(np.isfinite(und)):
             raise ValueError(f"Camera dist = {c.dist}: the lens model cannot be inverted at the image "
                              f"border; check the calibration")
-        return float(np.max(r2)) * 1.21
+        return und
+
+    def _radius2_limit(self) -> float:
+        """Largest undistorted normalized r^2 of the real image border (+10 % radius): beyond it the
+        polynomial lens model folds back and must not be evaluated."""
+        c = self.camera
+        und = self._border()
+        x = (und[:, 0] - c.cx) / c.fx
+        y = (und[:, 1] - c.cy) / c.fy
+        return float(np.max(x * x + y * y)) * 1.21
+
+    def _polygon_mask(self, H: np.ndarray) -> np.ndarray | None:
+        """Validity mask as the filled image of the real image's border under H, or None when the
+        border does not map to a bounded polygon on/near the canvas (horizon in view)."""
+        import cv2
+        v = self.virtual
+        b = self._border_und
+        w = b @ H[2, :2] + H[2, 2]
+        if not np.all(w > 1e-9):
+            return None
+        q = apply_homography(H, b)
+        lim = 8.0 * max(v.width, v.height)
+        if not np.all(np.abs(q) < lim):
+            return None
+        mask = np.zeros((v.height, v.width), np.uint8)
+        cv2.fillPoly(mask, [np.round(q * 16).astype(np.int32)], 255, lineType=cv2.LINE_8, shift=4)
+        return mask
 
     def homography(self, attitude) -> np.ndarray:
         """(3, 3) real-undistorted -> virtual pixels for an Attitude (radians)."""
@@ -572,24 +614,14 @@ class Rectifier:
         yaw = key[2] if self.derotate_yaw else None
         H = rectifying_homography(c, key[0], key[1], yaw, v, self.method)
         entry: dict = {"H": H}
-        corners = np.array([[0, 0], [c.width - 1, 0], [c.width - 1, c.height - 1], [0, c.height - 1]], float)
-        w_corners = corners @ H[2, :2] + H[2, 2]
-        if not c.distorted and np.all(w_corners > 1e-9):
-            q = apply_homography(H, corners)
-            mask = np.zeros((v.height, v.width), np.uint8)
-            lim = 4 * max(v.width, v.height)
-            q = np.clip(q, -lim, lim)
-            import cv2
-            cv2.fillConvexPoly(mask, np.round(q * 16).astype(np.int32), 255, lineType=cv2.LINE_8, shift=4)
+        mask = self._polygon_mask(H)
+        if not c.distorted and mask is not None:
             entry["mode"] = "warp"
         else:
-            mapx = np.empty((v.height, v.width), np.float32)
-            mapy = np.empty((v.height, v.width), np.float32)
-            mask = np.empty((v.height, v.width), np.uint8)
-            k1, k2, p1, p2, k3 = c.dist
-            _build_maps(np.linalg.inv(H), c.fx, c.fy, c.cx, c.cy, k1, k2, p1, p2, k3,
-                        self._r2max, float(c.width), float(c.height), mapx, mapy, mask)
-            entry.update(mode="remap", mapx=mapx, mapy=mapy)
+            m = self._map(H, self.map_step)
+            if mask is None:
+                mask = _mask_from_map(m, c.width, c.height)
+            entry.update(mode="remap", map=m)
         if self.mask_erode_px:
             import cv2
             mask = cv2.erode(mask, self._kernel, iterations=self.mask_erode_px,
@@ -597,20 +629,38 @@ class Rectifier:
         entry["mask"] = mask
         return entry
 
-    def maps(self, attitude) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(map_x, map_y, mask) float32/uint8 (Hv, Wv): raw-image pixel sampled for each virtual
-        pixel (the remap the rectifier performs, also built when it would use warpPerspective);
-        for tests and tools."""
+    def _map(self, H: np.ndarray, step: int) -> np.ndarray:
+        """(Hv, Wv, 2) float32 remap of the virtual canvas for homography H (see map_step)."""
+        import cv2
+        c, v = self.camera, self.virtual
+        k1, k2, p1, p2, k3 = c.dist
+        Hinv = np.linalg.inv(H)
+        if step == 1:
+            m = np.empty((v.height, v.width, 2), np.float32)
+            _build_map(Hinv, c.fx, c.fy, c.cx, c.cy, k1, k2, p1, p2, k3, self._r2max, 1.0, 0.0, m)
+            return m
+        # Coarse samples at u_i = step*(i-1) + (step-1)/2: cv2.resize(INTER_LINEAR, x step) maps
+        # output pixel x to coarse index (x + 0.5)/step - 0.5, i.e. virtual u = x - step, so the
+        # crop [step:, step:] is aligned exactly (power-of-two steps: exact weights).
+        off = (step - 1) / 2.0 - step
+        nx = int(math.ceil((v.width - 1 - off) / step)) + 1
+        ny = int(math.ceil((v.height - 1 - off) / step)) + 1
+        coarse = np.empty((ny, nx, 2), np.float32)
+        _build_map(Hinv, c.fx, c.fy, c.cx, c.cy, k1, k2, p1, p2, k3, self._r2max, float(step), off, coarse)
+        fine = cv2.resize(coarse, (nx * step, ny * step), interpolation=cv2.INTER_LINEAR)
+        return fine[step:step + v.height, step:step + v.width]   # row-strided view; cv2 accepts it
+
+    def maps(self, attitude, step: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(map_x, map_y, mask) float32/uint8 (Hv, Wv): the raw-image pixel sampled for each virtual
+        pixel and its validity (before erosion), as the remap path builds them (also for cameras
+        without distortion, which the rectifier warps with warpPerspective). ``step`` defaults to
+        ``map_step``; 1 = exact at every pixel. For tests and tools."""
         c, v = self.camera, self.virtual
         key = self._key_of(attitude)
         H = rectifying_homography(c, key[0], key[1], key[2] if self.derotate_yaw else None, v, self.method)
-        mapx = np.empty((v.height, v.width), np.float32)
-        mapy = np.empty((v.height, v.width), np.float32)
-        mask = np.empty((v.height, v.width), np.uint8)
-        k1, k2, p1, p2, k3 = c.dist
-        _build_maps(np.linalg.inv(H), c.fx, c.fy, c.cx, c.cy, k1, k2, p1, p2, k3,
-                    self._r2max, float(c.width), float(c.height), mapx, mapy, mask)
-        return mapx, mapy, mask
+        m = self._map(H, self.map_step if step is None else int(step))
+        mask = _mask_from_map(m, c.width, c.height)
+        return m[..., 0].copy(), m[..., 1].copy(), mask
 
     def rectify(self, image: np.ndarray, attitude) -> RectifiedFrame:
         """Draw ``image`` (uint8 (h, w), the raw frame of ``camera``) with the virtual nadir camera,
@@ -636,6 +686,6 @@ class Rectifier:
             out = cv2.warpPerspective(image, e["H"], (v.width, v.height), flags=cv2.INTER_LINEAR,
                                       borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         else:
-            out = cv2.remap(image, e["mapx"], e["mapy"], cv2.INTER_LINEAR,
+            out = cv2.remap(image, e["map"], None, cv2.INTER_LINEAR,
                             borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         return RectifiedFrame(out, e["mask"], e["H"], v, hit)

@@ -94,7 +94,8 @@ def test_rectifier_maps_land_on_projected_ground_points(cam):
     virt = rect.virtual
     att = Attitude(D(13.0), D(-8.0), 2.0)
     pos = np.array([5.0, -3.0, -15.0])
-    mx, my, mk = rect.maps(att)
+    mx, my, mk = rect.maps(att, step=1)                   # exact at every pixel
+    mx4, my4, _ = rect.maps(att)                          # default: exact every 4 px, bilinear between
     # ground points straight under virtual pixel centres
     vv, uu = np.mgrid[0:virt.height:7, 0:virt.width:7]
     q = np.c_[uu.ravel(), vv.ravel()].astype(float)
@@ -108,6 +109,8 @@ def test_rectifier_maps_land_on_projected_ground_points(cam):
     m = np.c_[mx[vv.ravel(), uu.ravel()], my[vv.ravel(), uu.ravel()]]
     err = np.linalg.norm(m[valid] - raw[valid], axis=1)
     assert err.max() < 1e-3                               # float32 maps
+    m4 = np.c_[mx4[vv.ravel(), uu.ravel()], my4[vv.ravel(), uu.ravel()]]
+    assert np.linalg.norm(m4[valid] - raw[valid], axis=1).max() < 0.02
 
 
 def _textured(shape, seed=3):
@@ -233,3 +236,15 @@ def test_from_config():
     assert rect.method == "paper" and rect.derotate_yaw
     assert rect.virtual.fx == pytest.approx(250.0) and not rect.virtual.distorted
     assert rect.camera.dist[0] == pytest.approx(-0.2)
+
+
+def test_polygon_mask_agrees_with_per_pixel_validity():
+    for cam in (CAM, DIST):
+        rect = Rectifier(cam, virtual_camera(cam, 0.7), mask_erode_px=1)
+        att = Attitude(D(17.0), D(-12.0), 0.0)
+        out = rect.rectify(np.zeros((480, 640), np.uint8), att)
+        _, _, exact = rect.maps(att, step=1)
+        assert not np.any((out.mask > 0) & (exact == 0))           # never claims an invalid pixel
+        lost = ((exact > 0) & (out.mask == 0)).sum()
+        perimeter = 2 * (rect.virtual.width + rect.virtual.height)
+        assert lost < 3 * perimeter                                 # only a thin border band
