@@ -1,0 +1,166 @@
+"""companion replay FLIGHT: run the VO over a flight folder, write estimate.tum, metrics.json and
+trajectory.png, and print the metrics (``--json``: metrics.json on stdout)."""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+__all__ = ["add_arguments", "run", "make_vo", "replay_and_evaluate", "write_outputs", "json_safe"]
+
+
+def add_arguments(p):
+    p.add_argument("flight", help="flight folder (camera.yaml, frames.csv, telemetry.csv or .tlog, "
+                   "optional groundtruth.tum; see docs/flight-format.md)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default: FLIGHT/replay, or "
+                   "FLIGHT/replay-baseline with --baseline)")
+    p.add_argument("--json", action="store_true", help="print metrics.json to stdout (and nothing else)")
+    p.add_argument("--config", metavar="FILE", help="companion TOML config for the VO (the camera "
+                   "section is taken from the flight's camera.yaml)")
+    p.add_argument("--baseline", action="store_true", help="run the OpenCV baseline "
+                   "(ORB + estimateAffinePartial2D) instead of our VO")
+    p.add_argument("--frames", type=int, metavar="N", help="only the first N frames")
+    p.add_argument("--lookahead", type=float, default=0.05, metavar="S",
+                   help="telemetry stamped up to t + S is available at frame t (default 0.05 s)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-plot", action="store_true", help="skip trajectory.png")
+
+
+def json_safe(v):
+    """Plain JSON types (NaN/inf -> None, numpy -> Python)."""
+    import numpy as np
+    if isinstance(v, dict):
+        return {str(k): json_safe(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [json_safe(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return json_safe(v.tolist())
+    if isinstance(v, np.generic):
+        v = v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def make_vo(kind: str, camera, config=None):
+    """Our VO (kind 'vo') or the OpenCV baseline (kind 'baseline') for this camera.
+
+    config: a companion Config (None = defaults); its camera section is replaced by ``camera``."""
+    from companion.config import Config
+    cfg = config if config is not None else Config()
+    cfg = cfg.replace(camera={"width": camera.width, "height": camera.height, "fx": camera.fx,
+                              "fy": camera.fy, "cx": camera.cx, "cy": camera.cy,
+                              "dist": list(camera.dist), "mount": list(camera.mount)})
+    if kind == "baseline":
+        from companion.odometry.baseline import BaselineVO
+        try:
+            return BaselineVO(cfg)
+        except TypeError:
+            return BaselineVO(camera)
+    from companion.odometry import VisualOdometry
+    return VisualOdometry(cfg)
+
+
+def replay_and_evaluate(flight, vo, label: str, progress: bool = True, lookahead: float = 0.05,
+                        stop=None):
+    """(ReplayResult, metrics dict) for one VO over one flight."""
+    from companion.evaluation import evaluate
+    from companion.replay import replay
+    t0 = time.perf_counter()
+    res = replay(flight, vo, progress=progress, attitude_lookahead_s=lookahead, stop=stop,
+                 desc=label)
+    wall = time.perf_counter() - t0
+    m: dict = {"vo": label, "vo_class": res.vo_name, "flight": str(flight.root),
+               "frames": len(res)}
+    if flight.groundtruth is not None and res.valid.sum() >= 2:
+        m.update(evaluate(res.t, res.positions, res.yaws, flight.groundtruth,
+                          statuses=res.statuses, keyframes=res.keyframes))
+    else:
+        m["frames_lost"] = int(len(res) - res.valid.sum())
+        m["keyframes"] = int(res.keyframes.sum())
+        m["status_counts"] = res.status_counts()
+        if flight.groundtruth is None:
+            m["note"] = "no groundtruth.tum: no accuracy metrics"
+    m["timings"] = res.timings
+    m["ms_per_frame"] = res.timings["process"]["mean_ms"]
+    m["replay_wall_s"] = wall
+    if flight.meta:
+        m["flight_meta"] = flight.meta
+    return res, m
+
+
+def write_outputs(out: Path, flight, runs, title: str = "", plot: bool = True) -> dict:
+    """Write estimate(-LABEL).tum per run, metrics.json and trajectory.png. runs: list of
+    (label, ReplayResult, metrics). One run -> estimate.tum and a flat metrics.json; several ->
+    estimate-LABEL.tum and metrics.json {label: metrics}."""
+    import numpy as np
+    from companion.flight import write_tum
+    from companion.replay import result_quaternions
+    out.mkdir(parents=True, exist_ok=True)
+    for label, res, m in runs:
+        name = "estimate.tum" if len(runs) == 1 else f"estimate-{label}.tum"
+        ok = res.valid
+        q = result_quaternions(res, flight)
+        write_tum(out / name, res.t[ok], res.positions[ok], q[ok])
+        m["estimate_file"] = str(out / name)
+    if plot:
+        from companion.plots import plot_trajectory
+        plot_trajectory(out / "trajectory.png", runs, flight.groundtruth, title=title)
+    docs = {label: json_safe({k: v for k, v in m.items() if k != "errors"}) for label, _, m in runs}
+    doc = docs[runs[0][0]] if len(runs) == 1 else docs
+    (out / "metrics.json").write_text(json.dumps(doc, indent=1) + "\n")
+    return doc
+
+
+def format_metrics(m: dict) -> str:
+    if "ate_rmse_m" not in m:
+        return (f"{m.get('vo')}: {m.get('frames')} frames, {m.get('keyframes')} keyframes, "
+                f"{m.get('frames_lost')} without position; {m.get('note', m.get('error', ''))}")
+    rpe = f"{m['rpe10_rmse_m']:.3f} m ({m['rpe10_pct']:.2f} %)" if "rpe10_rmse_m" in m else "n/a"
+    return "\n".join([
+        f"{m['vo']}: {m['frames']} frames over {m['path_length_m']:.0f} m in {m['duration_s']:.0f} s",
+        f"  ATE RMSE      {m['ate_rmse_m']:.3f} m  ({m['ate_pct']:.3f} % of path; xy {m['ate_xy_rmse_m']:.3f} m)",
+        f"  final drift   {m['final_drift_m']:.3f} m  ({m['final_drift_pct']:.3f} % of path)",
+        f"  RPE per 10 m  {rpe}",
+        f"  max frame err {m['max_frame_error_m']:.3f} m  (at t = {m['max_frame_error_t']:.2f} s)",
+        f"  keyframes {m.get('keyframes')}, frames without position {m.get('frames_lost')}, "
+        f"{m['ms_per_frame']:.1f} ms/frame",
+    ])
+
+
+def run(args) -> int:
+    from companion.config import ConfigError, load_config
+    from companion.flight import FlightFormatError, load_flight
+    try:
+        flight = load_flight(args.flight)
+    except FlightFormatError as e:
+        print(f"companion replay: {e}", file=sys.stderr)
+        return 2
+    try:
+        cfg = load_config(args.config) if args.config else None
+    except ConfigError as e:
+        print(f"companion replay: {e}", file=sys.stderr)
+        return 2
+    kind = "baseline" if args.baseline else "vo"
+    try:
+        vo = make_vo(kind, flight.camera, cfg)
+    except ConfigError as e:
+        print(f"companion replay: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else Path(args.flight) / ("replay-baseline" if args.baseline else "replay")
+    try:
+        res, m = replay_and_evaluate(flight, vo, kind, progress=not args.no_progress and not args.json,
+                                     lookahead=args.lookahead, stop=args.frames)
+    except FlightFormatError as e:
+        print(f"companion replay: {e}", file=sys.stderr)
+        return 2
+    doc = write_outputs(out, flight, [(kind, res, m)], title=f"companion replay {flight.root.name} ({kind})",
+                        plot=not args.no_plot)
+    if args.json:
+        print(json.dumps(doc, indent=1))
+    else:
+        print(format_metrics(m))
+        print(f"wrote {out}/estimate.tum, metrics.json" + ("" if args.no_plot else ", trajectory.png"))
+    return 0

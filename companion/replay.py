@@ -1,0 +1,187 @@
+"""Run a visual odometry over a recorded or rendered flight (shell code: files, wall clock).
+
+:func:`replay` feeds each frame of a :class:`companion.flight.Flight` to ``vo.process(frame, t,
+attitude, altitude)`` exactly as the on-board service would, and collects the estimates.
+
+What the VO gets at a frame captured at time t (seconds, the flight's clock):
+
+* **attitude**: from a :class:`companion.attitude.AttitudeBuffer` holding the telemetry attitude
+  samples stamped up to ``t + attitude_lookahead_s`` (default 0.05 s) and nothing later --
+  what a real-time system has when it processes the frame after waiting for the next ATTITUDE
+  message (20 ms at 50 Hz) plus transport. The buffer interpolates (slerp) between the samples
+  around t. Samples are used as stamped: any latency in the telemetry (the hard preset's 10 ms)
+  is the VO's problem, as on a real vehicle. If no sample is close enough the VO receives
+  ``attitude=None`` and must say so in its status (NO_ATTITUDE).
+* **altitude**: the raw altitude samples (rangefinder or relative altitude) linearly
+  interpolated to t, glitches included (the VO must reject them); NaN when t is outside the
+  altitude samples' span by more than ``altitude_tolerance_s``. Interpolation uses the one
+  sample after t too (at most one rangefinder period, 50 ms at 20 Hz, in the future), which is
+  the same wait as for the attitude.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from companion.attitude import AttitudeBuffer, AttitudeUnavailable
+from companion.types import Estimate
+
+__all__ = ["ReplayResult", "replay", "altitude_at", "result_quaternions"]
+
+
+@dataclass
+class ReplayResult:
+    """Per-frame results of a replay (N frames).
+
+    estimates: the N Estimate objects. t (N,) s; positions (N, 3) NED m (NaN where the status has
+    no position); yaws (N,) rad; statuses: list of Status; features, thresholds, inliers (N,);
+    keyframes (N,) bool; altitudes (N,) the altitude handed to the VO; wall_ms (N,) wall time of
+    each ``process`` call; timings: summary {stage: {"mean_ms", "median_ms", "p90_ms"}} of the
+    Estimate.timings plus "process" (wall) and "fps" (frames per second of process time).
+    """
+    estimates: list
+    t: np.ndarray
+    positions: np.ndarray
+    yaws: np.ndarray
+    statuses: list
+    features: np.ndarray
+    thresholds: np.ndarray
+    keyframes: np.ndarray
+    inliers: np.ndarray
+    altitudes: np.ndarray
+    wall_ms: np.ndarray
+    timings: dict = field(default_factory=dict)
+    vo_name: str = ""
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    @property
+    def valid(self) -> np.ndarray:
+        """(N,) bool: frames whose status carries a position."""
+        return np.array([s.has_position for s in self.statuses], bool) & np.isfinite(self.positions).all(axis=1)
+
+    def status_counts(self) -> dict:
+        out: dict = {}
+        for s in self.statuses:
+            out[s.value] = out.get(s.value, 0) + 1
+        return out
+
+
+def altitude_at(t_samples: np.ndarray, alt_samples: np.ndarray, t: float, tolerance_s: float = 0.2) -> float:
+    """Raw altitude linearly interpolated at t (NaN outside the samples' span + tolerance)."""
+    if len(t_samples) == 0 or not (t_samples[0] - tolerance_s <= t <= t_samples[-1] + tolerance_s):
+        return math.nan
+    return float(np.interp(t, t_samples, alt_samples))
+
+
+def _summary(values) -> dict:
+    a = np.asarray([v for v in values if v is not None and math.isfinite(v)], float)
+    if a.size == 0:
+        return {"mean_ms": math.nan, "median_ms": math.nan, "p90_ms": math.nan}
+    return {"mean_ms": float(a.mean()), "median_ms": float(np.median(a)),
+            "p90_ms": float(np.percentile(a, 90))}
+
+
+def replay(flight, vo, progress: bool = True, attitude_lookahead_s: float = 0.05,
+           altitude_tolerance_s: float = 0.2, attitude_buffer: AttitudeBuffer | None = None,
+           start: int = 0, stop: int | None = None, desc: str | None = None) -> ReplayResult:
+    """Run ``vo`` over ``flight`` (frames[start:stop]) and collect the results.
+
+    vo: anything with ``process(frame, t, attitude, altitude) -> Estimate`` (e.g.
+    companion.odometry.VisualOdometry(config) or the OpenCV baseline). progress: tqdm bar on
+    stderr. attitude_lookahead_s: telemetry stamped up to t + this is available at frame t (see
+    the module docstring). attitude_buffer: the buffer to fill (default AttitudeBuffer with a
+    capacity of 512 and the default 0.1 s tolerance).
+    """
+    if not attitude_lookahead_s >= 0:
+        raise ValueError(f"attitude_lookahead_s = {attitude_lookahead_s!r} must be >= 0 s")
+    tel = flight.telemetry
+    ta, rpy = tel.attitude_samples()
+    th, hh = tel.altitude_samples()
+    buf = attitude_buffer if attitude_buffer is not None else AttitudeBuffer()
+    n_total = len(flight) if stop is None else min(stop, len(flight))
+    n = max(0, n_total - start)
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=n, unit="frame", desc=desc or f"replay {flight.root.name}", leave=False,
+                   dynamic_ncols=True)
+    estimates: list[Estimate] = []
+    alts, wall = [], []
+    k = 0                       # next attitude sample to push
+    last_pushed = -math.inf
+    try:
+        for t, img in flight.iter_frames(start, stop):
+            while k < len(ta) and ta[k] <= t + attitude_lookahead_s:
+                if ta[k] > last_pushed:          # the buffer rejects repeated stamps
+                    buf.push(ta[k], *rpy[k])
+                    last_pushed = ta[k]
+                k += 1
+            try:
+                att = buf.at(t)
+            except AttitudeUnavailable:
+                att = None
+            alt = altitude_at(th, hh, t, altitude_tolerance_s)
+            t0 = time.perf_counter()
+            est = vo.process(img, t, att, alt)
+            wall.append((time.perf_counter() - t0) * 1e3)
+            estimates.append(est)
+            alts.append(alt)
+            if bar is not None:
+                bar.update(1)
+                if len(estimates) % 15 == 0:
+                    bar.set_postfix_str(f"{est.status.value} N={est.features} inl={est.inliers}",
+                                        refresh=False)
+    finally:
+        if bar is not None:
+            bar.close()
+    return _collect(estimates, alts, wall, type(vo).__name__)
+
+
+def _collect(estimates, alts, wall, name) -> ReplayResult:
+    N = len(estimates)
+    pos = np.full((N, 3), np.nan)
+    yaws = np.full(N, np.nan)
+    for i, e in enumerate(estimates):
+        if e.status.has_position:
+            pos[i] = np.asarray(e.position, float).reshape(3)
+            yaws[i] = e.yaw
+    stages: dict = {}
+    for e in estimates:
+        for k, v in (e.timings or {}).items():
+            stages.setdefault(k, []).append(v)
+    timings = {k: _summary(v) for k, v in stages.items()}
+    timings["process"] = _summary(wall)
+    total_s = float(np.sum(wall)) / 1e3 if wall else 0.0
+    timings["fps"] = N / total_s if total_s > 0 else math.nan
+    return ReplayResult(
+        estimates=estimates,
+        t=np.array([e.t for e in estimates], float),
+        positions=pos, yaws=yaws,
+        statuses=[e.status for e in estimates],
+        features=np.array([e.features for e in estimates], int),
+        thresholds=np.array([e.threshold for e in estimates], float),
+        keyframes=np.array([bool(e.keyframe) for e in estimates], bool),
+        inliers=np.array([e.inliers for e in estimates], int),
+        altitudes=np.asarray(alts, float), wall_ms=np.asarray(wall, float),
+        timings=timings, vo_name=name)
+
+
+def result_quaternions(result: ReplayResult, flight) -> np.ndarray:
+    """(N, 4) qx qy qz qw for estimate.tum: the estimate's yaw with the telemetry roll/pitch
+    (interpolated at the frame times; identity roll/pitch where unavailable)."""
+    from companion.flight import quat_xyzw_from_euler
+    ta, rpy = flight.telemetry.attitude_samples()
+    if len(ta):
+        roll = np.interp(result.t, ta, rpy[:, 0])
+        pitch = np.interp(result.t, ta, rpy[:, 1])
+    else:
+        roll = pitch = np.zeros(len(result))
+    yaw = np.where(np.isfinite(result.yaws), result.yaws, 0.0)
+    return quat_xyzw_from_euler(roll, pitch, yaw)
+

@@ -1,0 +1,407 @@
+"""Scripted flights: smooth multirotor routes and a writer of flight folders rendered over a terrain.
+
+A route is flown by a "turtle" (hover, straight legs, turns, spirals, vertical climbs) or given
+analytically (Lissajous manoeuvres, hover wobble); its position is then smoothed (Gaussian, so
+position, velocity and acceleration are continuous) and the attitude follows from physics:
+
+* a multirotor's thrust is along body -Z, so body -Z points along the specific force
+  ``f = a - g`` (NED, g = (0, 0, 9.81) m/s^2): it banks into turns and pitches to accelerate;
+* yaw follows the path (the turtle's heading) or what the route prescribes.
+
+Everything is computed on a dense 400 Hz grid and sampled (linear interpolation) at frame,
+telemetry and ground-truth times. Deterministic from the seed: the seed moves the start over the
+terrain, turns the route, and drives a small smooth turbulence.
+
+:func:`generate_flight` renders each frame with :class:`sim.render.Renderer` and writes a flight
+folder (docs/flight-format.md) with telemetry as the ``preset`` says:
+
+* ``hard``: attitude at 50 Hz, 10 ms late (the value stamped t is the attitude of t - 10 ms) with
+  0.25 deg 1-sigma noise per axis; rangefinder at 20 Hz with 3 cm + 0.5 % 1-sigma noise and
+  occasional glitches (one sample far off); JPEG frames; the renderer's hard options (relief,
+  blur, exposure, vignetting, noise).
+* ``clean``: exact attitude and altitude at 50 Hz, PNG frames, the renderer's clean options.
+
+Uses only companion's public API (companion.geometry, companion.flight, companion.types).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from companion.flight import FlightWriter, quat_xyzw_from_euler
+from companion.geometry import Camera
+
+__all__ = ["ROUTES", "Trajectory", "make_trajectory", "dense_trajectory", "generate_flight",
+           "default_camera", "G"]
+
+G = 9.80665           # m/s^2
+DENSE_HZ = 400.0      # internal grid rate
+
+
+# --------------------------------------------------------------------------------------------
+@dataclass
+class Trajectory:
+    """Sampled vehicle motion. t (N,) s; position, velocity, acceleration (N, 3) NED m, m/s, m/s^2;
+    attitude (N, 3) roll, pitch, yaw rad (MAVLink Z-Y-X; yaw unwrapped, continuous); rates (N, 3)
+    body angular rates p, q, r rad/s. ``route`` names the route."""
+    t: np.ndarray
+    position: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    attitude: np.ndarray
+    rates: np.ndarray
+    route: str = ""
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1] - self.t[0])
+
+    def path_length(self) -> float:
+        return float(np.linalg.norm(np.diff(self.position, axis=0), axis=1).sum())
+
+    def sample(self, times) -> "Trajectory":
+        """Linear interpolation at ``times`` (s; clipped to the span)."""
+        ts = np.clip(np.asarray(times, float).reshape(-1), self.t[0], self.t[-1])
+
+        def lerp(a):
+            return np.stack([np.interp(ts, self.t, a[:, k]) for k in range(a.shape[1])], axis=1)
+        return Trajectory(ts, lerp(self.position), lerp(self.velocity), lerp(self.acceleration),
+                          lerp(self.attitude), lerp(self.rates), self.route)
+
+    def truncate(self, duration: float) -> "Trajectory":
+        keep = self.t <= self.t[0] + duration + 1e-9
+        return Trajectory(self.t[keep], self.position[keep], self.velocity[keep],
+                          self.acceleration[keep], self.attitude[keep], self.rates[keep], self.route)
+
+
+# --------------------------------------------------------------------------------------------
+# Route building blocks
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class RouteSpec:
+    name: str
+    description: str
+    build: Callable[[np.random.Generator, float], tuple[np.ndarray, np.ndarray, np.ndarray]]
+    # build(rng, scale) -> (t (N,), position (N, 3) NED, yaw (N,)) on the dense grid, before
+    # smoothing; scale multiplies the manoeuvre amplitude (see max_tilt_deg)
+    smooth_s: float = 0.5          # Gaussian sigma of the position/yaw smoothing
+    turbulence_m: float = 0.15     # RMS of the smooth random horizontal disturbance
+    image_format: str = "jpg"      # hard preset: JPEG frames
+    lighting: bool = False         # ask the renderer for lighting changes (see generate_flight)
+    max_tilt_deg: float | None = None  # scale the manoeuvre so max |roll|, |pitch| is this
+
+
+def _turtle(segments, start_xy, start_alt, heading, accel=1.5):
+    """Integrate turtle segments on the dense grid. Returns (t, position NED (N, 3), yaw (N,)).
+
+    segments: ("hover", s) | ("climb", dz_m, s) | ("straight", length_m, speed) |
+              ("turn", angle_deg (+ = right/clockwise seen from above), radius_m, speed) |
+              ("spiral", turns (+ = right), radius_m, climb_m, speed)
+    Speed moves toward each segment's speed with ``accel`` m/s^2 (smoothed later)."""
+    dt = 1.0 / DENSE_HZ
+    x, y = float(start_xy[0]), float(start_xy[1])
+    z = -float(start_alt)
+    psi = float(heading)
+    v = 0.0
+    T, P, Y = [], [], []
+    t = 0.0
+
+    def emit():
+        T.append(t)
+        P.append((x, y, z))
+        Y.append(psi)
+
+    emit()
+    for seg in segments:
+        kind = seg[0]
+        if kind == "hover":
+            # brake to a stop first (the hover time counts from standstill)
+            n = int(round(seg[1] * DENSE_HZ)) + int(math.ceil(v / accel * DENSE_HZ))
+            for _ in range(n):
+                v = max(0.0, v - accel * dt)
+                x += v * math.cos(psi) * dt
+                y += v * math.sin(psi) * dt
+                t += dt
+                emit()
+        elif kind == "climb":
+            dz, secs = float(seg[1]), float(seg[2])
+            n = int(round(secs * DENSE_HZ))
+            z0 = z
+            for i in range(1, n + 1):
+                v = max(0.0, v - accel * dt)
+                x += v * math.cos(psi) * dt
+                y += v * math.sin(psi) * dt
+                s = i / n
+                z = z0 - dz * (s * s * (3 - 2 * s))    # smoothstep in altitude
+                t += dt
+                emit()
+        elif kind in ("straight", "turn", "spiral"):
+            if kind == "straight":
+                length, speed = float(seg[1]), float(seg[2])
+                rate, climb = 0.0, 0.0
+            elif kind == "turn":
+                ang, radius, speed = math.radians(seg[1]), float(seg[2]), float(seg[3])
+                length = abs(ang) * radius
+                rate, climb = math.copysign(1.0 / radius, ang), 0.0
+            else:
+                turns, radius, dz, speed = float(seg[1]), float(seg[2]), float(seg[3]), float(seg[4])
+                length = abs(turns) * 2 * math.pi * radius
+                rate, climb = math.copysign(1.0 / radius, turns), dz / length
+            s = 0.0
+            while s < length:
+                v = min(speed, v + accel * dt) if v < speed else max(speed, v - accel * dt)
+                ds = max(v, 0.2) * dt
+                s += ds
+                psi += rate * ds
+                x += ds * math.cos(psi)
+                y += ds * math.sin(psi)
+                z -= climb * ds
+                t += dt
+                emit()
+        else:
+            raise ValueError(f"unknown turtle segment {seg!r}")
+    return np.asarray(T), np.asarray(P), np.asarray(Y)
+
+
+def _grid(duration):
+    n = int(round(duration * DENSE_HZ)) + 1
+    return np.arange(n) / DENSE_HZ
+
+
+def _start(rng, spread=150.0):
+    return rng.uniform(-spread, spread, 2), rng.uniform(-math.pi, math.pi)
+
+
+def _square(rng, scale=1.0):
+    xy, hdg = _start(rng)
+    R = 10.0
+    segs = [("hover", 3.0)]
+    for _ in range(4):
+        segs += [("straight", 60.0 - 2 * R, 5.0), ("turn", 90.0, R, 5.0)]
+    segs += [("hover", 3.0)]
+    return _turtle(segs, xy, 40.0, hdg)
+
+
+def _fig5(rng, scale=1.0):
+    # Paper Fig. 5-like urban route: straight legs along "streets", turns, a spiral climb
+    # 15 -> 60 m AGL, legs at 60 m; about 1.6 km.
+    xy, hdg = _start(rng)
+    segs = [("hover", 3.0),
+            ("straight", 280.0, 8.0), ("turn", 90.0, 25.0, 8.0),
+            ("straight", 180.0, 8.0), ("turn", -90.0, 25.0, 8.0),
+            ("straight", 100.0, 8.0), ("turn", -90.0, 25.0, 6.0),
+            ("spiral", -3.0, 30.0, 45.0, 6.0),
+            ("straight", 220.0, 8.0), ("turn", 120.0, 25.0, 8.0),
+            ("straight", 160.0, 8.0), ("hover", 3.0)]
+    return _turtle(segs, xy, 15.0, hdg)
+
+
+def _lissajous(rng, alt, ax, wx, ay, wy, drift, duration, yaw_amp):
+    xy, hdg = _start(rng)
+    t = _grid(duration)
+    ph = rng.uniform(0, 2 * math.pi, 3)
+    # ramp the manoeuvre in and out over 8 s (after/before 2 s of hover)
+    ramp = np.clip(np.minimum(t - 2.0, duration - 2.0 - t) / 8.0, 0.0, 1.0)
+    ramp = ramp * ramp * (3 - 2 * ramp)
+    u = ramp * (ax * np.sin(wx * t + ph[0]) - ax * np.sin(ph[0]))
+    w = ramp * (ay * np.sin(wy * t + ph[1]) - ay * np.sin(ph[1]))
+    fwd = np.cumsum(drift * ramp) / DENSE_HZ
+    c, s = math.cos(hdg), math.sin(hdg)
+    x = xy[0] + c * (u + fwd) - s * w
+    y = xy[1] + s * (u + fwd) + c * w
+    z = -(alt + 1.0 * ramp * np.sin(0.2 * t + ph[2]))
+    yaw = hdg + yaw_amp * ramp * np.sin(0.15 * t)
+    return t, np.stack([x, y, z], axis=1), yaw
+
+
+def _fig3(rng, scale=1.0):
+    # Paper Fig. 3-like: 15 m AGL, pitch and roll up to 14.5 deg (within +-15).
+    return _lissajous(rng, 15.0, 8.5 * scale, 0.5, 12.0 * scale, 0.4, 2.0, 60.0, 0.5)
+
+
+def _tilt30(rng, scale=1.0):
+    # Aggressive: pitch and roll up to 29 deg (within +-30), 30 m AGL.
+    return _lissajous(rng, 30.0, 20.0 * scale, 0.5, 28.0 * scale, 0.4, 3.0, 60.0, 0.6)
+
+
+def _hover(rng, scale=1.0):
+    # 60 s hover at 20 -> 30 m (slow smooth 10 m climb) with +-5 deg attitude wobble: the wobble
+    # is what a multirotor does holding position, small horizontal accelerations (g tan 5 deg =
+    # 0.86 m/s^2 at most), plus a +-3 deg yaw wobble.
+    xy, hdg = _start(rng)
+    duration = 60.0
+    t = _grid(duration)
+    freqs = np.array([0.31, 0.53, 0.87])            # Hz
+    acc = scale * np.array([0.38, 0.28, 0.18])      # m/s^2 per component
+    pos = np.zeros((len(t), 2))
+    for k in range(2):
+        ph = rng.uniform(0, 2 * math.pi, 3)
+        for f, a, p in zip(freqs, acc, ph):
+            w = 2 * math.pi * f * (1.0 + 0.05 * k)
+            pos[:, k] += a / w ** 2 * (np.sin(w * t + p) - np.sin(p))
+    s = np.clip((t - 10.0) / 40.0, 0.0, 1.0)
+    z = -(20.0 + 10.0 * s * s * (3 - 2 * s))
+    yaw = hdg + math.radians(3.0) * np.sin(2 * math.pi * 0.13 * t + rng.uniform(0, 6.28))
+    return t, np.stack([xy[0] + pos[:, 0], xy[1] + pos[:, 1], z], axis=1), yaw
+
+
+def _lowtex(rng, scale=1.0):
+    # Straight legs long enough to cross the terrain's low-texture patches (fields, water),
+    # 25 m AGL; see sim.terrain for where they are.
+    xy, hdg = _start(rng)
+    segs = [("hover", 3.0), ("straight", 400.0, 8.0), ("turn", 180.0, 20.0, 6.0),
+            ("straight", 400.0, 8.0), ("hover", 3.0)]
+    return _turtle(segs, xy, 25.0, hdg)
+
+
+def _lighting(rng, scale=1.0):
+    # A rectangle at 30 m flown while the light changes (cloud shadows, exposure steps):
+    # generate_flight asks the renderer for it.
+    xy, hdg = _start(rng)
+    segs = [("hover", 3.0)]
+    for L in (150.0, 80.0, 150.0, 80.0):
+        segs += [("straight", L, 6.0), ("turn", 90.0, 10.0, 6.0)]
+    segs += [("hover", 3.0)]
+    return _turtle(segs, xy, 30.0, hdg)
+
+
+ROUTES: dict[str, RouteSpec] = {
+    "square": RouteSpec("square", "60 m square at 40 m AGL, 5 m/s, rounded corners", _square),
+    "fig5": RouteSpec("fig5", "paper Fig. 5-like urban route: legs, turns, spiral climb 15 -> 60 m, "
+                      "about 1.6 km", _fig5),
+    "fig3": RouteSpec("fig3", "paper Fig. 3-like: 15 m AGL, pitch/roll within +-15 deg, 60 s", _fig3,
+                       max_tilt_deg=14.5),
+    "tilt30": RouteSpec("tilt30", "pitch/roll within +-30 deg at 30 m AGL, 60 s", _tilt30,
+                         max_tilt_deg=29.0),
+    "hover": RouteSpec("hover", "60 s hover at 20 -> 30 m (slow 10 m climb), +-5 deg wobble", _hover,
+                       turbulence_m=0.0, max_tilt_deg=5.0),
+    "lowtex": RouteSpec("lowtex", "2 x 400 m legs at 25 m crossing low-texture areas", _lowtex),
+    "lighting": RouteSpec("lighting", "150 x 80 m rectangle at 30 m under changing light", _lighting,
+                          lighting=True),
+}
+
+
+# --------------------------------------------------------------------------------------------
+def _gauss_smooth(a: np.ndarray, sigma_s: float) -> np.ndarray:
+    """Gaussian smoothing along axis 0 on the dense grid, edges padded with the end values."""
+    if sigma_s <= 0:
+        return a.copy()
+    sig = sigma_s * DENSE_HZ
+    half = int(4 * sig)
+    k = np.exp(-0.5 * (np.arange(-half, half + 1) / sig) ** 2)
+    k /= k.sum()
+    a2 = a.reshape(len(a), -1)
+    out = np.empty_like(a2, dtype=float)
+    for j in range(a2.shape[1]):
+        padded = np.concatenate([np.full(half, a2[0, j]), a2[:, j], np.full(half, a2[-1, j])])
+        out[:, j] = np.convolve(padded, k, mode="valid")
+    return out.reshape(a.shape)
+
+
+def attitude_from_acceleration(acc: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """(N, 3) roll, pitch, yaw such that body -Z is along the specific force a - g (NED).
+
+    acc (N, 3) m/s^2 NED, yaw (N,) rad. With R = Rz(yaw) Ry(pitch) Rx(roll), the body z axis in
+    NED is R e3; in the yaw-rotated frame it is (cos r sin p, -sin r, cos r cos p)."""
+    f = acc - np.array([0.0, 0.0, G])
+    zb = -f / np.linalg.norm(f, axis=1, keepdims=True)
+    c, s = np.cos(yaw), np.sin(yaw)
+    zx = c * zb[:, 0] + s * zb[:, 1]
+    zy = -s * zb[:, 0] + c * zb[:, 1]
+    zz = zb[:, 2]
+    roll = -np.arcsin(np.clip(zy, -1, 1))
+    pitch = np.arctan2(zx, zz)
+    return np.stack([roll, pitch, yaw], axis=1)
+
+
+def _rotations(att: np.ndarray) -> np.ndarray:
+    r, p, y = att[:, 0], att[:, 1], att[:, 2]
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    R = np.empty((len(att), 3, 3))
+    R[:, 0, 0] = cy * cp
+    R[:, 0, 1] = cy * sp * sr - sy * cr
+    R[:, 0, 2] = cy * sp * cr + sy * sr
+    R[:, 1, 0] = sy * cp
+    R[:, 1, 1] = sy * sp * sr + cy * cr
+    R[:, 1, 2] = sy * sp * cr - cy * sr
+    R[:, 2, 0] = -sp
+    R[:, 2, 1] = cp * sr
+    R[:, 2, 2] = cp * cr
+    return R
+
+
+def body_rates(att: np.ndarray, dt: float) -> np.ndarray:
+    """(N, 3) body angular rates p, q, r (rad/s) from attitudes sampled every dt seconds."""
+    R = _rotations(att)
+    dR = np.gradient(R, dt, axis=0)
+    W = np.einsum("nji,njk->nik", R, dR)            # R^T dR/dt = [w]x
+    return np.stack([(W[:, 2, 1] - W[:, 1, 2]) / 2, (W[:, 0, 2] - W[:, 2, 0]) / 2,
+                     (W[:, 1, 0] - W[:, 0, 1]) / 2], axis=1)
+
+
+def dense_trajectory(route: str, seed: int = 0) -> Trajectory:
+    """The route on the dense 400 Hz grid (see module docstring).
+
+    Routes with a tilt target (fig3, tilt30, hover) scale their manoeuvre so that the largest
+    |roll| or |pitch| is that target (bisection on the amplitude; turbulence included)."""
+    if route not in ROUTES:
+        raise ValueError(f"unknown route {route!r}; choose one of: {', '.join(ROUTES)}")
+    spec = ROUTES[route]
+    if spec.max_tilt_deg is None:
+        return _compute(spec, seed, 1.0)
+    lo, hi = 0.0, 3.0
+    best = None
+    for _ in range(20):
+        mid = 0.5 * (lo + hi)
+        tr = _compute(spec, seed, mid)
+        tilt = float(np.degrees(np.abs(tr.attitude[:, :2]).max()))
+        if tilt > spec.max_tilt_deg:
+            hi = mid
+        else:
+            lo, best = mid, tr
+        if best is not None and spec.max_tilt_deg - tilt < 0.05 and tilt <= spec.max_tilt_deg:
+            break
+    return best if best is not None else _compute(spec, seed, lo)
+
+
+def _compute(spec: RouteSpec, seed: int, scale: float) -> Trajectory:
+    rng = np.random.default_rng([seed, sum(map(ord, spec.name))])
+    t, pos, yaw = spec.build(rng, scale)
+    if spec.turbulence_m > 0:
+        noise = _gauss_smooth(rng.standard_normal((len(t), 2)), 1.0)
+        noise *= spec.turbulence_m / max(noise.std(), 1e-9)
+        pos = pos.copy()
+        pos[:, :2] += noise - noise[0]
+    pos = _gauss_smooth(pos, spec.smooth_s)
+    yaw = _gauss_smooth(np.unwrap(yaw), spec.smooth_s)
+    dt = 1.0 / DENSE_HZ
+    vel = np.gradient(pos, dt, axis=0, edge_order=2)
+    acc = np.gradient(vel, dt, axis=0, edge_order=2)
+    acc[:3] = acc[3]            # one-sided differences at the ends: hold the first interior value
+    acc[-3:] = acc[-4]
+    att = attitude_from_acceleration(acc, yaw)
+    rates = body_rates(att, dt)
+    rates[:3] = rates[3]
+    rates[-3:] = rates[-4]
+    return Trajectory(t, pos, vel, acc, att, rates, spec.name)
+
+
+def make_trajectory(route: str, seed: int = 0, fps: float = 30.0) -> Trajectory:
+    """The route sampled at ``fps`` (frame times t = i / fps), see :class:`Trajectory`."""
+    if not fps > 0:
+        raise ValueError(f"fps = {fps!r} must be > 0")
+    d = dense_trajectory(route, seed)
+    n = int(math.floor(d.duration * fps)) + 1
+    return d.sample(np.arange(n) / fps)
+
+
+def default_camera() -> Camera:
+    """640x480, fx = fy = 500 px, nadir mount (the issue's figures use this)."""
+    return Camera(640, 480, 500.0, 500.0, 319.5, 239.5)
