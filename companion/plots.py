@@ -38,6 +38,11 @@ def plot_trajectory(path, runs, groundtruth=None, title: str = "") -> Path:
     from matplotlib.gridspec import GridSpec
 
     gt = None if groundtruth is None else np.asarray(groundtruth, float)
+    if gt is not None and runs:                  # only the span that was replayed
+        t0 = min(float(r.t[0]) for _, r, _ in runs if len(r))
+        t1 = max(float(r.t[-1]) for _, r, _ in runs if len(r))
+        sel = (gt[:, 0] >= t0 - 0.5) & (gt[:, 0] <= t1 + 0.5)
+        gt = gt[sel] if sel.sum() >= 2 else gt
     fig = plt.figure(figsize=(15, 8.5), dpi=110)
     gs = GridSpec(3, 2, figure=fig, width_ratios=[1.0, 1.35], hspace=0.38, wspace=0.18,
                   left=0.05, right=0.94, top=0.90, bottom=0.07)

@@ -119,8 +119,10 @@ def _turtle(segments, start_xy, start_alt, heading, accel=1.5):
         Y.append(psi)
 
     emit()
-    for seg in segments:
+    for si, seg in enumerate(segments):
         kind = seg[0]
+        nxt = segments[si + 1][0] if si + 1 < len(segments) else "hover"
+        stop_at_end = nxt in ("hover", "climb")    # brake to arrive at rest
         if kind == "hover":
             # brake to a stop first (the hover time counts from standstill)
             n = int(round(seg[1] * DENSE_HZ)) + int(math.ceil(v / accel * DENSE_HZ))
@@ -156,7 +158,10 @@ def _turtle(segments, start_xy, start_alt, heading, accel=1.5):
                 rate, climb = math.copysign(1.0 / radius, turns), dz / length
             s = 0.0
             while s < length:
-                v = min(speed, v + accel * dt) if v < speed else max(speed, v - accel * dt)
+                target = speed
+                if stop_at_end:
+                    target = min(speed, math.sqrt(2 * accel * max(length - s, 0.0)))
+                v = min(target, v + accel * dt) if v < target else max(target, v - accel * dt)
                 ds = max(v, 0.2) * dt
                 s += ds
                 psi += rate * ds

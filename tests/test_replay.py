@@ -1,0 +1,182 @@
+"""Replay shell and evaluation.
+
+The evaluation is checked against plain numpy on synthetic trajectories with known errors; the
+replay shell against a recording test double (in this file only: it returns the ground truth and
+records what the VO was handed). The end-to-end test renders a tiny flight and runs the real VO.
+"""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from companion.evaluation import ate_numpy, evaluate
+from companion.flight import FlightWriter, load_flight, quat_xyzw_from_euler
+from companion.geometry import Camera
+from companion.replay import replay
+from companion.types import Estimate, Status
+
+
+def _gt_loop(n=600, radius=40.0, seconds=60.0):
+    t = np.linspace(0, seconds, n)
+    a = 2 * np.pi * t / seconds
+    P = np.stack([radius * np.sin(a), radius * (1 - np.cos(a)) + 3 * t, -20 - 0.1 * t], axis=1)
+    yaw = a
+    gt = np.zeros((n, 8))
+    gt[:, 0] = t
+    gt[:, 1:4] = P
+    gt[:, 4:] = quat_xyzw_from_euler(0.05 * np.sin(a), -0.03 * np.ones(n), yaw)
+    return gt, yaw
+
+
+def test_ate_matches_numpy_and_known_errors():
+    gt, yaw = _gt_loop()
+    t, P = gt[:, 0], gt[:, 1:4]
+    rng = np.random.default_rng(0)
+    drift = np.stack([0.02 * t, -0.01 * t, 0.0 * t], axis=1)
+    est = P + np.array([100.0, -50.0, 3.0]) + drift + rng.normal(0, 0.05, P.shape)
+    m = evaluate(t, est, yaw, gt)
+    ref = ate_numpy(est, P)
+    assert m["ate_rmse_m"] == pytest.approx(ref["rmse"], rel=1e-9)
+    assert m["ate_max_m"] == pytest.approx(ref["max"], rel=1e-9)
+    assert m["final_drift_m"] == pytest.approx(ref["final"], rel=1e-9)
+    L = float(np.linalg.norm(np.diff(P, axis=0), axis=1).sum())
+    assert m["path_length_m"] == pytest.approx(L, rel=1e-9)
+    assert m["final_drift_pct"] == pytest.approx(100 * ref["final"] / L, rel=1e-9)
+    # the drift is known: |(0.02, -0.01)| * 60 s = 1.342 m at the end (plus noise)
+    assert abs(m["final_drift_m"] - math.hypot(1.2, 0.6)) < 0.2
+    # a constant offset alone is no error at all
+    m0 = evaluate(t, P + np.array([5.0, 6.0, 7.0]), yaw, gt)
+    assert m0["ate_rmse_m"] < 1e-9 and m0["final_drift_m"] < 1e-9
+
+
+def test_rpe_scale_error_and_single_frame_glitch():
+    gt, yaw = _gt_loop(n=1200)
+    t, P = gt[:, 0], gt[:, 1:4]
+    est = P[0] + 1.01 * (P - P[0])                 # 1 % scale error
+    m = evaluate(t, est, yaw, gt)
+    assert m["rpe10_rmse_m"] == pytest.approx(0.10, rel=0.08)
+    assert m["rpe10_pct"] == pytest.approx(1.0, rel=0.08)
+    assert m["max_frame_error_m"] < 0.01
+    glitch = P.copy()
+    glitch[500] += [0.0, 0.0, 5.0]                 # one frame 5 m off (rangefinder glitch)
+    mg = evaluate(t, glitch, yaw, gt)
+    assert mg["max_frame_error_m"] == pytest.approx(5.0, rel=1e-6)
+    assert mg["max_frame_error_t"] == pytest.approx(t[500]) or mg["max_frame_error_t"] == pytest.approx(t[501])
+
+
+def test_se3_first_pose_alignment_removes_a_rigid_motion():
+    gt, yaw = _gt_loop()
+    t, P = gt[:, 0], gt[:, 1:4]
+    c, s = math.cos(0.3), math.sin(0.3)
+    Rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    est = P @ Rz.T + [10, 20, 0]
+    m = evaluate(t, est, yaw + 0.3, gt)
+    assert m["ate_se3_rmse_m"] < 1e-6                 # evo's align_origin undoes it exactly
+    assert m["ate_rmse_m"] > 5.0                      # translation-only does not
+
+
+def test_lost_frames_are_counted_not_evaluated():
+    gt, yaw = _gt_loop()
+    t, P = gt[:, 0], gt[:, 1:4]
+    est = P.copy()
+    est[100:110] = np.nan
+    st = [Status.OK] * len(t)
+    st[0] = Status.INIT
+    for i in range(100, 110):
+        st[i] = Status.LOST
+    kf = np.zeros(len(t), bool)
+    kf[::50] = True
+    m = evaluate(t, est, yaw, gt, statuses=st, keyframes=kf)
+    assert m["frames_lost"] == 10 and m["frames_not_evaluated"] == 10
+    assert m["keyframes"] == 12 and m["ate_rmse_m"] < 1e-9
+    assert m["status_counts"] == {"init": 1, "ok": len(t) - 11, "lost": 10}
+
+
+# ------------------------------------------------------------------------------------------------
+class RecordingTruthVO:
+    """Test double (tests only): returns the ground-truth position and records its inputs."""
+
+    def __init__(self, gt):
+        self.gt = gt
+        self.calls = []
+
+    def process(self, frame, t, attitude, altitude):
+        self.calls.append((frame.copy(), t, attitude, altitude))
+        p = np.array([np.interp(t, self.gt[:, 0], self.gt[:, k]) for k in (1, 2, 3)])
+        st = Status.INIT if len(self.calls) == 1 else Status.OK
+        if attitude is None:
+            st = Status.NO_ATTITUDE
+        return Estimate(t=t, position=p, yaw=attitude.yaw if attitude else 0.0,
+                        covariance=np.full(21, np.nan), status=st, keyframe=len(self.calls) % 5 == 1,
+                        features=700 + len(self.calls), threshold=400.0, inliers=100,
+                        timings={"detect": 1.0})
+
+
+def _flight(tmp_path, n=20):
+    cam = Camera(32, 24, 30.0, 30.0, 15.5, 11.5)
+    rng = np.random.default_rng(2)
+    gt, yaw = _gt_loop(n=200, seconds=2.0)
+    with FlightWriter(tmp_path, cam) as w:
+        for i in range(n):
+            w.add_frame(0.05 * i + 0.013, rng.integers(0, 255, (24, 32), dtype=np.uint8))
+        rows = []
+        for k in range(0, 11):                       # attitude every 0.1 s: roll 0, then a step
+            tk = 0.1 * k
+            rows.append((tk, dict(roll=0.0 if tk <= 0.5 + 1e-9 else 1.0, pitch=0.01 * k, yaw=0.3)))
+        for k in range(0, 21):                       # altitude at 20 Hz, one glitch
+            tk = 0.05 * k
+            rows.append((tk + 0.001, dict(altitude=20.0 + tk if k != 7 else 2.0)))
+        for tk, kw in sorted(rows, key=lambda r: r[0]):
+            w.add_telemetry(tk, **kw)
+        for row in gt:
+            w.add_groundtruth(row[0], row[1:4], row[4:])
+    return load_flight(tmp_path)
+
+
+def test_replay_feeds_interpolated_telemetry_without_future_samples(tmp_path):
+    f = _flight(tmp_path)
+    frames = dict((round(t, 3), img) for t, img in f.iter_frames())
+    vo = RecordingTruthVO(f.groundtruth)
+    res = replay(f, vo, progress=False, attitude_lookahead_s=0.05)
+    assert len(res) == len(f) == len(vo.calls)
+    by_t = {round(c[1], 3): c for c in vo.calls}
+    np.testing.assert_array_equal(by_t[0.013][0], frames[0.013])
+    # the first frame only has the sample at t = 0 (held); then pitch = 0.1 t, interpolated or
+    # extrapolated at the constant rate
+    assert vo.calls[0][2].pitch == 0.0
+    for frame, t, att, alt in vo.calls[1:10]:
+        assert att.pitch == pytest.approx(0.1 * t, abs=1e-6), t
+    # at t = 0.513 the roll step (stamped 0.6) is 0.087 s ahead: beyond the 0.05 s lookahead,
+    # so the VO must not see it; at t = 0.563 it is 0.037 s ahead and interpolated
+    assert by_t[0.513][2].roll == pytest.approx(0.0, abs=1e-9)
+    assert by_t[0.563][2].roll == pytest.approx(0.63, abs=1e-3)
+    # altitude: raw linear interpolation, glitch included
+    assert by_t[0.113][3] == pytest.approx(20.112, abs=1e-6)
+    assert by_t[0.363][3] < 15.0                      # next to the 2.0 m glitch at 0.351
+    assert res.keyframes.sum() == 4 and res.features[0] == 701
+    assert res.timings["detect"]["mean_ms"] == 1.0 and res.timings["process"]["mean_ms"] > 0
+    # no lookahead: the frame at 0.963 is past the last sample (1.0 is after it) and gets extrapolated
+    vo0 = RecordingTruthVO(f.groundtruth)
+    replay(f, vo0, progress=False, attitude_lookahead_s=0.0)
+    c0 = {round(c[1], 3): c for c in vo0.calls}
+    assert c0[0.563][2].roll == pytest.approx(0.0, abs=1e-9)
+
+
+def test_replay_command_writes_outputs(tmp_path, monkeypatch, capsys):
+    """The command's output stage (estimate.tum, metrics.json, trajectory.png) on a truth VO."""
+    from companion.commands import replay as cmd
+    f = _flight(tmp_path / "flight")
+    vo = RecordingTruthVO(f.groundtruth)
+    res, m = cmd.replay_and_evaluate(f, vo, "truth", progress=False)
+    out = tmp_path / "out"
+    doc = cmd.write_outputs(out, f, [("truth", res, m)], title="test")
+    assert (out / "trajectory.png").stat().st_size > 10_000
+    est = np.loadtxt(out / "estimate.tum")
+    assert est.shape == (len(f), 8)
+    on_disk = json.loads((out / "metrics.json").read_text())
+    assert on_disk == doc
+    assert on_disk["ate_rmse_m"] < 1e-6 and on_disk["frames"] == len(f)
+    assert on_disk["keyframes"] == 4
