@@ -85,6 +85,8 @@ class F450:
     LAT0 = 44.725801
     LON0 = -93.075866
 
+    GEAR_HEIGHT = 0.1524    # CG above the gear contact points (Gear.xml), m
+
     def __init__(self, dt: float = 1.0 / 400.0, yaw0: float = 0.0, start_agl: float = 0.0):
         if not (0.001 <= dt <= 0.004):
             raise ValueError(f"F450: physics step dt = {dt} s is outside 0.001-0.004 s; the model "
@@ -102,7 +104,7 @@ class F450:
         fdm["ic/lat-geod-deg"] = self.LAT0
         fdm["ic/long-gc-deg"] = self.LON0
         fdm["ic/terrain-elevation-ft"] = 0.0
-        fdm["ic/h-agl-ft"] = start_agl / FT
+        fdm["ic/h-agl-ft"] = max(start_agl, self.GEAR_HEIGHT + 0.002) / FT
         fdm["ic/psi-true-deg"] = math.degrees(yaw0)
         for k in ("ic/u-fps", "ic/v-fps", "ic/w-fps", "ic/p-rad_sec", "ic/q-rad_sec", "ic/r-rad_sec"):
             fdm[k] = 0.0
@@ -119,8 +121,13 @@ class F450:
         self._rn = _A_WGS84 * (1 - _E2_WGS84) / (1 - _E2_WGS84 * s2) ** 1.5   # meridian radius
         self._re = _A_WGS84 / math.sqrt(1 - _E2_WGS84 * s2) * math.cos(lat0)  # parallel radius
         self._h0 = fdm["position/terrain-elevation-asl-ft"] * FT
-        self.t = 0.0
         self.set_motors(0.0, 0.0, 0.0, 0.0)
+        if start_agl <= 0.0:
+            # let the gear take the weight (the model starts with a contact transient), then
+            # call that instant t = 0
+            for _ in range(int(1.5 / dt)):
+                fdm.run()
+        self.t = 0.0
 
     def set_motors(self, collective: float, roll: float, pitch: float, yaw: float) -> None:
         """ESC commands through the FCS: collective 0..1, differential roll/pitch/yaw (norm)."""

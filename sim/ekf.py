@@ -1,0 +1,313 @@
+"""The autopilot stand-in's state estimators.
+
+:class:`InsEkf` -- what the stand-in publishes as ATTITUDE and flies on. A 15-state error-state
+(multiplicative) EKF of the usual strapdown kind, the same structure as ArduPilot's EKF3 core
+without its wind/magnetic-field/terrain states: nominal position p, velocity v (NED), attitude
+R_nb, gyro bias and accelerometer bias; error state [dp, dv, dtheta (NED-frame small rotation),
+dbg, dba]. The IMU drives the prediction; it fuses
+
+* vision position (VISION_POSITION_ESTIMATE) weighted by the covariance it carries, floored at
+  ``pos_noise_floor`` (VISO_POS_M_NSE). ``cov_mode='ardupilot'`` reduces the covariance the way
+  ArduPilot's AP_VisualOdom does (posErr = cbrt(c0^2 + c6^2 + c11^2), clamped to
+  [floor, 100] m, NaN -> floor); ``'diagonal'`` uses the x/y/z variances (PX4-like);
+* the downward rangefinder as height, assuming flat ground (like EK3_SRC1_POSZ=2), and a
+  barometer with a looser weight (so height stays bounded on the ground, below the
+  rangefinder's minimum range);
+* a compass heading (EK3_SRC1_YAW=1);
+* when no position source is fused for a while, a fake "last known position" measurement
+  (EKF3's constant-position mode, AID_NONE), so it stays bounded on the ground.
+
+Because velocity errors couple into tilt through the specific force (the [R f]x term), a vision
+position that is wrong in a way correlated with the tilt drags the estimated attitude -- the
+loop that made a real ArduCopter diverge (issue 6), reproduced here. Vision is fused at its
+capture time against the buffered past position (the error is assumed constant over the delay:
+a simplification of EKF3's delayed-horizon fusion). Innovations beyond ``gate`` sigma are
+rejected; after ``reset_after_s`` of continuous vision rejections the position is reset to the
+measurement, and a reset_counter change resets it too (both like EKF3).
+
+Simplifications (said here, in docs/sitl.md): no Earth rotation, no IMU scale factors, yaw
+Jacobian of the compass update taken at level, flat ground for the rangefinder.
+
+:class:`AttitudeFilter` -- AHRS2: a Mahony/DCM-style complementary filter on gyro + accelerometer
+(+ compass yaw) that fuses no vision. Like ArduPilot's DCM without GPS it assumes the
+accelerometer measures only gravity, so it tilts under sustained acceleration.
+
+Pure: no I/O, no clocks; times are passed in (s).
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.geometry import euler_from_rotation, rotation_ned_body
+
+__all__ = ["EkfParams", "InsEkf", "AttitudeFilter", "vision_sigma"]
+
+G_NED = np.array([0.0, 0.0, 9.80665])
+
+
+def _skew(v):
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _exp_so3(w):
+    th = math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+    K = _skew(w)
+    if th < 1e-9:
+        return np.eye(3) + K
+    return np.eye(3) + math.sin(th) / th * K + (1 - math.cos(th)) / (th * th) * (K @ K)
+
+
+def _orthonormalize(R):
+    u, _, vt = np.linalg.svd(R)
+    return u @ vt
+
+
+def vision_sigma(cov21: np.ndarray, floor: float, mode: str = "ardupilot") -> np.ndarray:
+    """1-sigma (3,) in m used to fuse one vision position with MAVLink covariance ``cov21``."""
+    c = np.asarray(cov21, float)
+    if mode == "ardupilot":
+        e = float(np.cbrt(c[0] ** 2 + c[6] ** 2 + c[11] ** 2)) if c.size >= 12 else float("nan")
+        e = floor if not math.isfinite(e) else min(max(e, floor), 100.0)
+        return np.full(3, e)
+    var = np.array([c[0], c[6], c[11]]) if c.size >= 12 else np.full(3, np.nan)
+    s = np.sqrt(np.where(np.isfinite(var) & (var > 0), var, floor * floor))
+    return np.maximum(s, floor)
+
+
+@dataclass(frozen=True)
+class EkfParams:
+    imu_dt: float = 1.0 / 200.0
+    gyro_noise: float = 0.004         # rad/s per IMU sample (process noise; a bit above the sensor's)
+    accel_noise: float = 0.06         # m/s^2 per sample
+    gyro_bias_rw: float = 2e-5        # rad/s / sqrt(s)
+    accel_bias_rw: float = 2e-4       # m/s^2 / sqrt(s)
+    pos_noise_floor: float = 0.2      # VISO_POS_M_NSE, m
+    cov_mode: str = "ardupilot"
+    range_noise: float = 0.1          # m
+    baro_noise: float = 0.5           # m (lets the rangefinder dominate when it is valid)
+    yaw_noise: float = math.radians(3.0)
+    gate: float = 5.0                 # innovation gate, sigma
+    reset_after_s: float = 3.0
+    fake_pos_noise: float = 0.5       # m, constant-position mode
+    aid_timeout_s: float = 1.0
+
+
+class InsEkf:
+    def __init__(self, params: EkfParams = EkfParams()):
+        self.p = params
+        self.pos = np.zeros(3)
+        self.vel = np.zeros(3)
+        self.R = np.eye(3)
+        self.bg = np.zeros(3)
+        self.ba = np.zeros(3)
+        self.P = np.diag([0.1] * 3 + [0.1] * 3 + [math.radians(2) ** 2] * 2 + [math.radians(10) ** 2]
+                         + [0.005 ** 2] * 3 + [0.1 ** 2] * 3)
+        self.t = 0.0
+        self.initialized = False
+        self._hist: deque = deque(maxlen=400)  # (t, pos) for delayed fusion (2 s at 200 Hz)
+        self.last_aid_t = -1e9
+        self.aiding = False
+        self._reject_since: float | None = None
+        self._reset_counter: int | None = None
+        self.stats = dict(vision_fused=0, vision_rejected=0, vision_resets=0, range_fused=0,
+                          range_rejected=0, fake_pos=0)
+        self.last_gyro = np.zeros(3)
+        self._fake_pos = np.zeros(3)
+        self._fake_t = -1e9
+
+    # ------------------------------------------------------------------------------------------
+    def align(self, t: float, accel: np.ndarray, yaw: float, pos: np.ndarray | None = None) -> None:
+        """Level from one accelerometer sample (at rest), heading from the compass."""
+        a = np.asarray(accel, float)
+        roll = math.atan2(-a[1], -a[2])
+        pitch = math.atan2(a[0], math.hypot(a[1], a[2]))
+        self.R = rotation_ned_body(roll, pitch, yaw)
+        if pos is not None:
+            self.pos = np.asarray(pos, float).copy()
+        self.t = t
+        self.initialized = True
+        self.last_aid_t = t
+
+    @property
+    def attitude(self) -> tuple[float, float, float]:
+        return euler_from_rotation(self.R)
+
+    @property
+    def rates(self) -> np.ndarray:
+        return self.last_gyro - self.bg
+
+    # ------------------------------------------------------------------------------------------
+    def predict(self, t: float, gyro: np.ndarray, accel: np.ndarray) -> None:
+        dt = t - self.t
+        if dt <= 0:
+            return
+        dt = min(dt, 0.05)
+        self.t = t
+        w = np.asarray(gyro, float) - self.bg
+        self.last_gyro = np.asarray(gyro, float)
+        f = np.asarray(accel, float) - self.ba
+        Rf = self.R @ f
+        a = Rf + G_NED
+        self.pos = self.pos + self.vel * dt + 0.5 * a * dt * dt
+        self.vel = self.vel + a * dt
+        self.R = self.R @ _exp_so3(w * dt)
+        F = np.eye(15)
+        F[0:3, 3:6] = np.eye(3) * dt
+        F[3:6, 6:9] = -_skew(Rf) * dt
+        F[3:6, 12:15] = -self.R * dt
+        F[6:9, 9:12] = -self.R * dt
+        p = self.p
+        k = dt / p.imu_dt
+        q = np.zeros(15)
+        q[3:6] = (p.accel_noise * dt) ** 2 * k
+        q[6:9] = (p.gyro_noise * dt) ** 2 * k
+        q[9:12] = p.gyro_bias_rw ** 2 * dt
+        q[12:15] = p.accel_bias_rw ** 2 * dt
+        self.P = F @ self.P @ F.T + np.diag(q)
+        self._hist.append((t, self.pos.copy()))
+        if t - self.last_aid_t > p.aid_timeout_s:
+            # constant-position mode (EKF3 AID_NONE): last known horizontal position, 5 Hz
+            self.aiding = False
+            if t - self._fake_t >= 0.2:
+                self._fake_t = t
+                self._fuse(self._fake_pos[:2] - self.pos[:2], np.eye(2, 15),
+                           np.full(2, p.fake_pos_noise), gate=None)
+                self.stats["fake_pos"] += 1
+        else:
+            self._fake_pos = self.pos.copy()
+
+    def _fuse(self, innov: np.ndarray, H: np.ndarray, sigma: np.ndarray, gate: float | None) -> bool:
+        S = H @ self.P @ H.T + np.diag(np.asarray(sigma, float) ** 2)
+        Si = np.linalg.inv(S)
+        if gate is not None:
+            d2 = float(innov @ Si @ innov)
+            if d2 > gate * gate * len(innov):
+                return False
+        K = self.P @ H.T @ Si
+        dx = K @ innov
+        IKH = np.eye(15) - K @ H
+        self.P = IKH @ self.P @ IKH.T + K @ np.diag(np.asarray(sigma, float) ** 2) @ K.T
+        self.pos = self.pos + dx[0:3]
+        self.vel = self.vel + dx[3:6]
+        self.R = _orthonormalize(_exp_so3(dx[6:9]) @ self.R)
+        self.bg = self.bg + dx[9:12]
+        self.ba = self.ba + dx[12:15]
+        return True
+
+    def _pos_at(self, t: float) -> np.ndarray:
+        if not self._hist or t >= self._hist[-1][0]:
+            return self.pos
+        for i in range(len(self._hist) - 1, 0, -1):
+            t1, p1 = self._hist[i]
+            t0, p0 = self._hist[i - 1]
+            if t0 <= t <= t1:
+                a = (t - t0) / max(t1 - t0, 1e-9)
+                return p0 + a * (p1 - p0)
+        return self._hist[0][1]
+
+    def fuse_vision(self, t_meas: float, pos: np.ndarray, cov21: np.ndarray, reset_counter: int = 0) -> str:
+        """Fuse one vision position (NED m) captured at ``t_meas`` (s). Returns 'fused',
+        'rejected' or 'reset'."""
+        pos = np.asarray(pos, float)
+        if not np.all(np.isfinite(pos)):
+            return "rejected"
+        sigma = vision_sigma(cov21, self.p.pos_noise_floor, self.p.cov_mode)
+        if self._reset_counter is not None and reset_counter != self._reset_counter:
+            self._reset_counter = reset_counter
+            return self._reset_pos(pos, sigma)
+        self._reset_counter = reset_counter
+        innov = pos - self._pos_at(t_meas)
+        ok = self._fuse(innov, np.eye(3, 15), sigma, self.p.gate)
+        self.last_aid_t = self.t
+        if ok:
+            self.aiding = True
+            self._reject_since = None
+            self.stats["vision_fused"] += 1
+            return "fused"
+        self.stats["vision_rejected"] += 1
+        if self._reject_since is None:
+            self._reject_since = self.t
+        elif self.t - self._reject_since > self.p.reset_after_s:
+            self._reject_since = None
+            return self._reset_pos(pos + (self.pos - self._pos_at(t_meas)), sigma)
+        return "rejected"
+
+    def _reset_pos(self, pos: np.ndarray, sigma: np.ndarray) -> str:
+        self.pos = pos.copy()
+        self.P[0:3, :] = 0.0
+        self.P[:, 0:3] = 0.0
+        self.P[0:3, 0:3] = np.diag(sigma ** 2)
+        self._hist.clear()
+        self.stats["vision_resets"] += 1
+        self.last_aid_t = self.t
+        return "reset"
+
+    def fuse_range(self, rng: float) -> bool:
+        """Height from a downward range (m) along body z, flat-ground assumption."""
+        c = self.R[2, 2]
+        if c < 0.5:
+            return False
+        h = rng * c
+        ok = self._fuse(np.array([-h - self.pos[2]]), np.eye(1, 15, 2),
+                        np.array([self.p.range_noise]), self.p.gate)
+        self.stats["range_fused" if ok else "range_rejected"] += 1
+        return ok
+
+    def fuse_baro(self, height: float) -> bool:
+        """Barometric height above the start point (m, up positive)."""
+        return self._fuse(np.array([-height - self.pos[2]]), np.eye(1, 15, 2),
+                          np.array([self.p.baro_noise]), self.p.gate)
+
+    def fuse_yaw(self, yaw: float) -> bool:
+        innov = (yaw - self.attitude[2] + math.pi) % (2 * math.pi) - math.pi
+        return self._fuse(np.array([innov]), np.eye(1, 15, 8), np.array([self.p.yaw_noise]), self.p.gate)
+
+    def sigma_attitude_deg(self) -> np.ndarray:
+        return np.degrees(np.sqrt(np.diag(self.P)[6:9]))
+
+
+class AttitudeFilter:
+    """Complementary (Mahony) attitude filter: gyro integration corrected toward the gravity
+    direction the accelerometer shows (kp, ki in 1/s) and toward the compass heading. Fuses no
+    vision. Publishes AHRS2."""
+
+    def __init__(self, kp: float = 0.4, ki: float = 0.02, kp_yaw: float = 0.3):
+        self.R = np.eye(3)
+        self.kp, self.ki, self.kp_yaw = kp, ki, kp_yaw
+        self.bias = np.zeros(3)
+        self.t = 0.0
+        self.initialized = False
+
+    def align(self, t: float, accel: np.ndarray, yaw: float) -> None:
+        a = np.asarray(accel, float)
+        self.R = rotation_ned_body(math.atan2(-a[1], -a[2]), math.atan2(a[0], math.hypot(a[1], a[2])), yaw)
+        self.t = t
+        self.initialized = True
+
+    def update(self, t: float, gyro: np.ndarray, accel: np.ndarray, yaw: float | None = None) -> None:
+        dt = t - self.t
+        if dt <= 0:
+            return
+        dt = min(dt, 0.05)
+        self.t = t
+        a = np.asarray(accel, float)
+        n = float(np.linalg.norm(a))
+        e = np.zeros(3)
+        if 0.5 * 9.8 < n < 1.5 * 9.8:
+            g_meas = -a / n                                   # "down" seen by the accelerometer
+            g_est = self.R.T @ np.array([0.0, 0.0, 1.0])      # down predicted, body frame
+            e += np.cross(g_meas, g_est)
+        if yaw is not None:
+            dy = (yaw - euler_from_rotation(self.R)[2] + math.pi) % (2 * math.pi) - math.pi
+            e += self.R.T @ np.array([0.0, 0.0, dy]) * (self.kp_yaw / max(self.kp, 1e-9))
+        self.bias -= self.ki * e * dt
+        w = np.asarray(gyro, float) - self.bias + self.kp * e
+        self.R = _orthonormalize(self.R @ _exp_so3(w * dt))
+
+    @property
+    def attitude(self) -> tuple[float, float, float]:
+        return euler_from_rotation(self.R)

@@ -1,0 +1,128 @@
+"""The autopilot stand-in's estimators (sim/ekf.py), flown in the JSBSim world without MAVLink."""
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("jsbsim")
+
+from companion.geometry import rotation_ned_body
+from sim.ekf import AttitudeFilter, InsEkf, vision_sigma
+from sim.world import SimCore, SimSettings
+
+
+def test_vision_sigma_follows_ardupilot_and_floors_nan():
+    cov = np.zeros(21)
+    cov[0] = cov[6] = cov[11] = 0.5 ** 2
+    e = vision_sigma(cov, 0.2, "ardupilot")
+    assert e[0] == pytest.approx(np.cbrt(3 * 0.5 ** 4))
+    assert np.all(vision_sigma(np.full(21, np.nan), 0.2)[0] == 0.2)
+    cov[0] = cov[6] = cov[11] = 0.01 ** 2
+    assert vision_sigma(cov, 0.2)[0] == 0.2                     # floor (VISO_POS_M_NSE)
+    assert vision_sigma(cov, 0.2, "diagonal")[0] == 0.2
+    cov[0] = 1.0
+    assert vision_sigma(cov, 0.2, "diagonal")[0] == pytest.approx(1.0)
+
+
+def test_static_alignment_and_bounded_when_unaided():
+    ekf = InsEkf()
+    rng = np.random.default_rng(0)
+    R = rotation_ned_body(math.radians(3), math.radians(-2), 0.5)
+    f = R.T @ np.array([0.0, 0.0, -9.80665])
+    ekf.align(0.0, f, 0.5)
+    for k in range(1, 2001):                                   # 10 s at rest, no aiding
+        ekf.predict(k / 200, rng.normal(0, 0.003, 3), f + rng.normal(0, 0.04, 3))
+        if k % 20 == 0:
+            ekf.fuse_baro(0.0 + rng.normal(0, 0.1))
+            ekf.fuse_yaw(0.5)
+    r, p, y = ekf.attitude
+    assert abs(math.degrees(r) - 3) < 0.3 and abs(math.degrees(p) + 2) < 0.3
+    assert np.linalg.norm(ekf.pos) < 1.0                        # constant-position mode held it
+    assert ekf.stats["fake_pos"] > 0
+
+
+def test_gate_rejects_an_outlier_and_a_reset_counter_change_resets():
+    ekf = InsEkf()
+    f = np.array([0.0, 0.0, -9.80665])
+    ekf.align(0.0, f, 0.0)
+    cov = np.zeros(21)
+    cov[0] = cov[6] = cov[11] = 0.01
+    t = 0.0
+    for k in range(200):
+        t = (k + 1) / 200
+        ekf.predict(t, np.zeros(3), f)
+        if k % 7 == 0:
+            assert ekf.fuse_vision(t, np.zeros(3), cov, 0) == "fused"
+    assert ekf.fuse_vision(t, np.array([30.0, 0, 0]), cov, 0) == "rejected"
+    assert ekf.fuse_vision(t, np.array([30.0, 0, 0]), cov, 1) == "reset"
+    assert ekf.pos[0] == pytest.approx(30.0)
+
+
+def _fly(mission, vision, t_max=120.0, seed=0):
+    c = SimCore(SimSettings(mission=mission, t_max=t_max, seed=seed))
+    rng = np.random.default_rng(seed + 5)
+    state = dict(drift=np.zeros(2))
+    while not c.finished:
+        c.advance_to(c.camera.next_t)
+        if c.camera.due(c.t) and -c.truth.position[2] > 0.5:
+            p, cov = vision(c, rng, state)
+            c.fuse_vision(c.camera.last, p, cov, 0)
+        c.outbox.clear()
+    return c.metrics()
+
+
+def _truth_vision(c, rng, state):
+    cov = np.zeros(21)
+    cov[0] = cov[6] = cov[11] = 0.05 ** 2
+    return c.truth.position + rng.normal(0, 0.05, 3), cov
+
+
+def test_flies_the_short_mission_on_its_own_estimate_with_truth_as_vision():
+    m = _fly("short", _truth_vision)
+    assert m["mission_complete"] and m["waypoints_reached"] == 3
+    assert m["estimator_error_m"]["mean"] < 0.1 and m["estimator_error_m"]["max"] < 0.3
+    assert m["landing_error_m"] < 0.5
+    assert m["attitude_error_deg"]["ekf_tilt_max"] < 1.5
+    # AHRS2 (no vision, gravity assumption) tilts with the accelerations, the EKF does not
+    assert m["attitude_error_deg"]["ahrs2_tilt_max"] > 3 * m["attitude_error_deg"]["ekf_tilt_max"]
+
+
+def _vo_detilted_with_ekf(sigma_att_deg):
+    """Vision as a VO would measure it when it de-tilts with the EKF's own attitude: the ground
+    point under the camera is found with the true tilt, the vehicle placed with the estimated
+    one, so position error = altitude x tilt error (+ a slow VO drift)."""
+    def d(R):
+        return R[:2, 2] / R[2, 2]
+
+    def vision(c, rng, state):
+        s = c.truth
+        h = -s.position[2]
+        state["drift"] += rng.normal(0, 0.003, 2)
+        p = s.position.copy()
+        p[:2] += h * (d(s.R_nb) - d(c.ekf.R)) + state["drift"] + rng.normal(0, 0.05, 2)
+        if sigma_att_deg is None:
+            return p, np.full(21, np.nan)
+        cov = np.zeros(21)
+        cov[0] = cov[6] = cov[11] = 0.05 ** 2 + (h * math.radians(sigma_att_deg)) ** 2
+        return p, cov
+    return vision
+
+
+def test_attitude_feedback_through_vision_drags_the_ekf_tilt_unless_weighted_honestly():
+    nan_cov = _fly("short", _vo_detilted_with_ekf(None))
+    honest = _fly("short", _vo_detilted_with_ekf(1.5))
+    a, b = nan_cov["attitude_error_deg"], honest["attitude_error_deg"]
+    assert a["ekf_tilt_rms"] > 2.5 * b["ekf_tilt_rms"]
+    assert nan_cov["estimator_error_m"]["mean"] > 2 * honest["estimator_error_m"]["mean"]
+    assert honest["estimator_error_m"]["max"] < 1.0
+
+
+def test_attitude_filter_converges_from_a_wrong_start():
+    af = AttitudeFilter()
+    af.align(0.0, np.array([0.0, 0.0, -9.80665]), 0.0)
+    R = rotation_ned_body(math.radians(10), math.radians(-5), 0.0)
+    f = R.T @ np.array([0.0, 0.0, -9.80665])
+    for k in range(1, 4001):
+        af.update(k / 200, np.zeros(3), f, 0.0 if k % 20 == 0 else None)
+    r, p, _ = af.attitude
+    assert abs(math.degrees(r) - 10) < 1.0 and abs(math.degrees(p) + 5) < 1.0
