@@ -119,7 +119,13 @@ class SurfConfig:
     octaves: int = param(4, "number of octaves (nOctaves)", "", min=1, max=8)
     layers: int = param(3, "layers per octave (nOctaveLayers)", "", min=1, max=8)
     extended: bool = param(False, "128-d descriptor instead of 64-d")
-    upright: bool = param(False, "U-SURF: skip orientation (angle 0)")
+    upright: bool = param(False, "U-SURF: skip orientation (angle 270 as OpenCV sets it)")
+    exact_descriptor: bool = param(False, "describe with OpenCV's exact resampling (slower, cost "
+                                   "grows with scale) instead of the fast constant-cost patch")
+    mask_radius: float = param(14.2, "with a validity mask, drop keypoints whose descriptor region "
+                               "(this radius x SURF scale s = 1.2 size/9; 14.2 = corner of the "
+                               "20s x 20s region) reaches an invalid pixel; 0 = OpenCV's test only",
+                               "s", min=0.0)
 
 
 @dataclass(frozen=True)
@@ -137,11 +143,19 @@ class AdaptiveConfig:
     k: float = param(0.8, "adaptation factor", "", min=0.0, max=1.0, min_open=True, max_open=True)
     max_iterations: int = param(8, "in-frame mode: re-threshold passes at most", "", min=1)
     grid: tuple = param((0, 0), "even spatial spread: grid buckets (cols, rows); (0, 0) = off", "")
+    grid_relax: float = param(0.5, "grid spread: candidates are taken down to grid_relax x h "
+                              "before the per-bucket selection", "", min=0.0, max=1.0, min_open=True)
 
     def check(self) -> list[str]:
+        errors = []
         if self.range_min > self.range_max:
-            return [f"range_min ({self.range_min}) must not exceed range_max ({self.range_max})"]
-        return []
+            errors.append(f"range_min ({self.range_min}) must not exceed range_max ({self.range_max})")
+        g = tuple(self.grid)
+        if (len(g) != 2 or any(isinstance(v, bool) or not isinstance(v, int) or v < 0 for v in g)
+                or (g[0] == 0) != (g[1] == 0)):
+            errors.append(f"grid ({self.grid!r}) must be (cols, rows): two integers >= 0, both 0 (off) "
+                          "or both > 0")
+        return errors
 
 
 @dataclass(frozen=True)

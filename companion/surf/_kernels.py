@@ -15,7 +15,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.extending import overload
 
 _NB = dict(cache=True, nogil=True)
 
@@ -38,53 +39,90 @@ def hessian_geometry(size: int) -> tuple:
     return (t, y0, y1, a1, a4, a5, a8, 1.0 / (t * (y1 - y0)), 1.0 / ((a4 - a1) * (a4 - a1)))
 
 
-@njit(fastmath=True, **_NB)
-def hessian_layer(S, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_xy, out):
-    """Fill ``out`` (H//step, W//step) float32 with det(H) = Dxx*Dyy - 0.81*Dxy**2 of one layer.
+def phase_split(S: np.ndarray, step: int) -> np.ndarray:
+    """(step, H+1, ceil((W+1)/step)) column phases of ``S``: ``P[p, r, k] = S[r, p + k*step]``,
+    so a filter sampled every ``step`` columns reads contiguous memory (vectorisable)."""
+    H1, W1 = S.shape
+    wp = -(-W1 // step)
+    P = np.zeros((step, H1, wp), S.dtype)
+    for p in range(step):
+        col = S[:, p::step]
+        P[p, :, :col.shape[1]] = col
+    return P
 
+
+@njit(fastmath=True, **_NB)
+def hessian_layer(P, H1, W1, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_xy, out):
+    """Fill ``out`` (H//step, W//step) float32 with det(H) = Dxx*Dyy - 0.81*Dxy**2 of one layer;
+    entries whose filter does not fit in the image are set to 0.
+
+    ``P`` = :func:`phase_split` of the (H1, W1) integral image for this ``step``.
     Dxx = (whole 3-lobe box - 3 x middle lobe) / lobe area (the 1,-2,1 weights normalised by
     area as OpenCV does); Dyy likewise transposed; Dxy = 4 boxes +1,-1,-1,+1 / box area.
+    The inner loop runs along a row over shifted contiguous views and keeps the box sums in
+    int32 (exact: a box sum is < 2**31) so LLVM vectorises it.
     """
-    H1, W1 = S.shape
+    R, C = out.shape
     if size > H1 - 1 or size > W1 - 1:
+        out[:, :] = 0.0
         return
     ni = 1 + (H1 - 1 - size) // step
     nj = 1 + (W1 - 1 - size) // step
     m = (size // 2) // step
+    out[:m, :] = 0.0
+    out[m + ni:, :] = 0.0
+    out[:, :m] = 0.0
+    out[:, m + nj:] = 0.0
     fxx = np.float32(inv_xx)
     fxy = np.float32(inv_xy)
     t2 = 2 * t
     for i in range(ni):
         r0 = i * step
-        # rows used by Dxx (y0, y1), Dyy (0, t, 2t, size) and Dxy (a1, a4, a5, a8)
-        Ry0 = S[r0 + y0]
-        Ry1 = S[r0 + y1]
-        R0 = S[r0]
-        Rt = S[r0 + t]
-        Rt2 = S[r0 + t2]
-        Rs = S[r0 + size]
-        Ra1 = S[r0 + a1]
-        Ra4 = S[r0 + a4]
-        Ra5 = S[r0 + a5]
-        Ra8 = S[r0 + a8]
-        orow = out[i + m]
-        for j in range(nj):
-            c = j * step
-            # Dxx: whole box x [0,size) y [y0,y1) minus 3 x middle x [t,2t)
-            btot = Ry0[c] + Ry1[c + size] - Ry1[c] - Ry0[c + size]
-            bmid = Ry0[c + t] + Ry1[c + t2] - Ry1[c + t] - Ry0[c + t2]
-            dxx = np.float32(btot - 3 * bmid) * fxx
-            # Dyy: whole box x [y0,y1) y [0,size) minus 3 x middle y [t,2t)
-            btot = R0[c + y0] + Rs[c + y1] - Rs[c + y0] - R0[c + y1]
-            bmid = Rt[c + y0] + Rt2[c + y1] - Rt2[c + y0] - Rt[c + y1]
-            dyy = np.float32(btot - 3 * bmid) * fxx
-            # Dxy: +[a1,a4)^2 - [a5,a8)x[a1,a4) - [a1,a4)x[a5,a8) + [a5,a8)^2
-            b1 = Ra1[c + a1] + Ra4[c + a4] - Ra4[c + a1] - Ra1[c + a4]
-            b2 = Ra1[c + a5] + Ra4[c + a8] - Ra4[c + a5] - Ra1[c + a8]
-            b3 = Ra5[c + a1] + Ra8[c + a4] - Ra8[c + a1] - Ra5[c + a4]
-            b4 = Ra5[c + a5] + Ra8[c + a8] - Ra8[c + a5] - Ra5[c + a8]
-            dxy = np.float32(b1 - b2 - b3 + b4) * fxy
-            orow[j + m] = dxx * dyy - np.float32(0.81) * dxy * dxy
+        orow = out[i + m, m:]
+        _hrow(_cv(P, r0 + y0, 0, step), _cv(P, r0 + y1, size, step), _cv(P, r0 + y1, 0, step), _cv(P, r0 + y0, size, step),
+              _cv(P, r0 + y0, t, step), _cv(P, r0 + y1, t2, step), _cv(P, r0 + y1, t, step), _cv(P, r0 + y0, t2, step),
+              _cv(P, r0, y0, step), _cv(P, r0 + size, y1, step), _cv(P, r0 + size, y0, step), _cv(P, r0, y1, step),
+              _cv(P, r0 + t, y0, step), _cv(P, r0 + t2, y1, step), _cv(P, r0 + t2, y0, step), _cv(P, r0 + t, y1, step),
+              _cv(P, r0 + a1, a1, step), _cv(P, r0 + a4, a4, step), _cv(P, r0 + a4, a1, step), _cv(P, r0 + a1, a4, step),
+              _cv(P, r0 + a1, a5, step), _cv(P, r0 + a4, a8, step), _cv(P, r0 + a4, a5, step), _cv(P, r0 + a1, a8, step),
+              _cv(P, r0 + a5, a1, step), _cv(P, r0 + a8, a4, step), _cv(P, r0 + a8, a1, step), _cv(P, r0 + a5, a4, step),
+              _cv(P, r0 + a5, a5, step), _cv(P, r0 + a8, a8, step), _cv(P, r0 + a8, a5, step), _cv(P, r0 + a5, a8, step),
+              nj, fxx, fxy, orow)
+
+
+@njit(inline="always", **_NB)
+def _cv(P, r, c, step):
+    """Contiguous view of integral row r from column c on, sampled every ``step`` columns."""
+    return P[c % step, r, c // step:]
+
+
+def _narrow(v, like):
+    """int32 arrays: keep the sum in int32 (lets LLVM use 32-bit lanes); float: unchanged."""
+
+
+@overload(_narrow, inline="always")
+def _narrow_ov(v, like):
+    if isinstance(like, types.Array) and like.dtype == types.int32:
+        return lambda v, like: np.int32(v)
+    return lambda v, like: v
+
+
+@njit(fastmath=True, inline="always", **_NB)
+def _box(a, b, c, d, k):
+    return _narrow(a[k] + b[k] - c[k] - d[k], a)
+
+
+@njit(fastmath=True, **_NB)
+def _hrow(A0, A1, A2, A3, B0, B1, B2, B3, C0, C1, C2, C3, D0, D1, D2, D3,
+          E0, E1, E2, E3, F0, F1, F2, F3, G0, G1, G2, G3, Q0, Q1, Q2, Q3,
+          nj, fxx, fxy, orow):
+    k081 = np.float32(0.81)
+    for j in range(nj):
+        dxx = np.float32(_box(A0, A1, A2, A3, j) - 3 * _box(B0, B1, B2, B3, j)) * fxx
+        dyy = np.float32(_box(C0, C1, C2, C3, j) - 3 * _box(D0, D1, D2, D3, j)) * fxx
+        dxy = np.float32(_box(E0, E1, E2, E3, j) - _box(F0, F1, F2, F3, j)
+                         - _box(G0, G1, G2, G3, j) + _box(Q0, Q1, Q2, Q3, j)) * fxy
+        orow[j] = dxx * dyy - k081 * dxy * dxy
 
 
 @njit(**_NB)
@@ -224,6 +262,31 @@ def mask_and_sign(S, MS, cand_i, use_mask, keep, lap):
         lap[n] = 1 if tr > 0 else (-1 if tr < 0 else 0)
 
 
+@njit(fastmath=True, inline="always", **_NB)
+def _atan2_deg(y, x):
+    """atan2 in degrees, [0, 360); polynomial, |error| < 1e-3 deg (OpenCV's own phase() is an
+    approximation too)."""
+    ax = abs(x)
+    ay = abs(y)
+    mx = max(ax, ay)
+    if mx == 0.0:
+        return 0.0
+    z = min(ax, ay) / mx
+    z2 = z * z
+    a = z * (0.99997726 + z2 * (-0.33262347 + z2 * (0.19354346 + z2 * (-0.11643287
+             + z2 * (0.05265332 + z2 * (-0.01172120))))))
+    a *= 180.0 / math.pi
+    if ay > ax:
+        a = 90.0 - a
+    if x < 0:
+        a = 180.0 - a
+    if y < 0:
+        a = 360.0 - a
+    if a >= 360.0:
+        a -= 360.0
+    return a
+
+
 @njit(fastmath=True, **_NB)
 def orientation(S, xs, ys, sizes, apt, aptw, angles, valid):
     """Dominant orientation per keypoint, as OpenCV: Haar wavelets of size 4s on the grid points
@@ -232,15 +295,17 @@ def orientation(S, xs, ys, sizes, apt, aptw, angles, valid):
     Keypoints without any sample (or whose wavelet exceeds the image) get ``valid = False``.
 
     Implementation: each sample's angle is rounded to whole degrees (as OpenCV does before its
-    window test) and accumulated in a 360-bin histogram; windows are read from its circular
-    prefix sums instead of re-summing every sample for every window (same sums).
+    window test) and accumulated in 5-degree blocks; the 72 windows are slid over the blocks
+    instead of re-summing every sample for every window (same sums, up to float rounding).
     """
     H1, W1 = S.shape
     ns = apt.shape[0]
-    hx = np.zeros(361)
-    hy = np.zeros(361)
-    cx_ = np.zeros(721)
-    cy_ = np.zeros(721)
+    fx = np.zeros(72)
+    fy = np.zeros(72)
+    hix = np.zeros(72)
+    hiy = np.zeros(72)
+    lox = np.zeros(72)
+    loy = np.zeros(72)
     X = np.empty(ns)
     Y = np.empty(ns)
     A = np.empty(ns, np.int64)
@@ -260,18 +325,22 @@ def orientation(S, xs, ys, sizes, apt, aptw, angles, valid):
             if y < 0 or y >= H1 - g or x < 0 or x >= W1 - g:
                 continue
             # dx: right half minus left half; dy: top half minus bottom half (OpenCV's patterns)
-            left = S[y, x] + S[y + g, x + h] - S[y + g, x] - S[y, x + h]
-            right = S[y, x + h] + S[y + g, x + g] - S[y + g, x + h] - S[y, x + g]
-            top = S[y, x] + S[y + h, x + g] - S[y + h, x] - S[y, x + g]
-            bot = S[y + h, x] + S[y + g, x + g] - S[y + g, x] - S[y + h, x + g]
-            vx = float(right - left) * w * aptw[q]
-            vy = float(top - bot) * w * aptw[q]
+            s00 = S[y, x]
+            s0h = S[y, x + h]
+            s0g = S[y, x + g]
+            sh0 = S[y + h, x]
+            shg = S[y + h, x + g]
+            sg0 = S[y + g, x]
+            sgh = S[y + g, x + h]
+            sgg = S[y + g, x + g]
+            # right - left = (s0h + sgg - sgh - s0g) - (s00 + sgh - sg0 - s0h)
+            vx = float((2 * s0h + sgg + sg0) - (2 * sgh + s0g + s00)) * w * aptw[q]
+            # top - bottom = (s00 + shg - sh0 - s0g) - (sh0 + sgg - sg0 - shg)
+            vy = float((s00 + 2 * shg + sg0) - (2 * sh0 + s0g + sgg)) * w * aptw[q]
             X[na] = vx
             Y[na] = vy
-            a = math.atan2(vy, vx) * (180.0 / math.pi)
-            if a < 0:
-                a += 360.0
-            ia = int(np.rint(a))
+            a = _atan2_deg(vy, vx)
+            ia = int(a + 0.5)
             if ia >= 360:
                 ia -= 360
             A[na] = ia
@@ -280,34 +349,50 @@ def orientation(S, xs, ys, sizes, apt, aptw, angles, valid):
             valid[k] = False
             continue
         valid[k] = True
-        for d in range(360):
-            hx[d] = 0.0
-            hy[d] = 0.0
+        # 72 blocks of 5 deg centred on the window centres 0, 5, ..: block b holds degrees
+        # 5b-2 .. 5b+2. The window at 5m (degrees 5m-29 .. 5m+29, OpenCV's |d| < 30 test on
+        # whole degrees) = blocks m-5 .. m+5 + the top two degrees of block m-6 + the bottom
+        # two of block m+6.
+        for q in range(72):
+            fx[q] = 0.0
+            fy[q] = 0.0
+            hix[q] = 0.0
+            hiy[q] = 0.0
+            lox[q] = 0.0
+            loy[q] = 0.0
         for q in range(na):
-            hx[A[q]] += X[q]
-            hy[A[q]] += Y[q]
-        # circular prefix over two turns: window at i covers degrees i-29 .. i+29
-        cx_[0] = 0.0
-        cy_[0] = 0.0
-        for d in range(720):
-            cx_[d + 1] = cx_[d] + hx[d % 360]
-            cy_[d + 1] = cy_[d] + hy[d % 360]
+            ia = A[q]
+            bq = (ia + 2) // 5
+            r = ia - 5 * bq
+            if bq >= 72:
+                bq -= 72
+            fx[bq] += X[q]
+            fy[bq] += Y[q]
+            if r >= 1:
+                hix[bq] += X[q]
+                hiy[bq] += Y[q]
+            elif r <= -1:
+                lox[bq] += X[q]
+                loy[bq] += Y[q]
+        sx = 0.0
+        sy = 0.0
+        for q in range(-5, 6):
+            sx += fx[q % 72]
+            sy += fy[q % 72]
         best = 0.0
         bx = 0.0
         by = 0.0
-        for i in range(0, 360, 5):
-            lo = i - 29 + 360
-            hi = i + 29 + 360 + 1
-            if hi > 720:
-                lo -= 360
-                hi -= 360
-            sx = cx_[hi] - cx_[lo]
-            sy = cy_[hi] - cy_[lo]
-            mod = sx * sx + sy * sy
+        for m in range(72):
+            if m > 0:
+                sx += fx[(m + 5) % 72] - fx[(m - 6) % 72]
+                sy += fy[(m + 5) % 72] - fy[(m - 6) % 72]
+            wx = sx + hix[(m - 6) % 72] + lox[(m + 6) % 72]
+            wy = sy + hiy[(m - 6) % 72] + loy[(m + 6) % 72]
+            mod = wx * wx + wy * wy
             if mod > best:
                 best = mod
-                bx = sx
-                by = sy
+                bx = wx
+                by = wy
         a = math.atan2(-by, bx) * (180.0 / math.pi)
         if a < 0:
             a += 360.0
@@ -500,3 +585,275 @@ def describe_kernel(img, xs, ys, sizes, angles, upright, extended, round8, DW, o
         sc = 1.0 / (math.sqrt(sq) + 1.1920929e-07)
         for q in range(dsize):
             out[k, q] *= sc
+
+
+@njit(fastmath=True, inline="always", **_NB)
+def _sat(S, x, y, W, H):
+    """Integral of the piecewise-constant image over [0, x) x [0, y) (x, y real, clamped to the
+    image): bilinear interpolation of the integral image is exact for that."""
+    if x < 0.0:
+        x = 0.0
+    elif x > W:
+        x = float(W)
+    if y < 0.0:
+        y = 0.0
+    elif y > H:
+        y = float(H)
+    ix = min(int(x), W - 1)
+    iy = min(int(y), H - 1)
+    fx = x - ix
+    fy = y - iy
+    top = S[iy, ix] + (S[iy, ix + 1] - S[iy, ix]) * fx
+    bot = S[iy + 1, ix] + (S[iy + 1, ix + 1] - S[iy + 1, ix]) * fx
+    return top + (bot - top) * fy
+
+
+@njit(fastmath=True, **_NB)
+def _patch_integral(S, x0, y0, angle, c, upright, patch):
+    """21x21 patch: exact means of the image over axis-aligned squares of side sqrt(c**2 + 2)
+    (c upright) centred on OpenCV's rotated patch-pixel centres, from the integral image."""
+    H = S.shape[0] - 1
+    W = S.shape[1] - 1
+    W1 = W + 1
+    Sf = S.ravel()
+    one = np.uint64(1)
+    w1 = np.uint64(W1)
+    P = 20
+    cx = x0 + 0.5          # integral-image coordinates (pixel k covers [k, k+1))
+    cy = y0 + 0.5
+    if upright:
+        sin_d = 1.0
+        cos_d = 0.0
+        half = 0.5 * c
+    else:
+        d = angle * (math.pi / 180.0)
+        sin_d = -math.sin(d)
+        cos_d = math.cos(d)
+        half = 0.5 * math.sqrt(c * c + 2.0)
+    reach = 10.0 * c * 1.4142136 + half + 1.0
+    inside = (cx - reach >= 0.0 and cx + reach <= W - 1.0
+              and cy - reach >= 0.0 and cy + reach <= H - 1.0)
+    inv_area = 1.0 / (4.0 * half * half)
+    for dy in range(P + 1):
+        v = (dy - 10) * c
+        for dx in range(P + 1):
+            u = (dx - 10) * c
+            x = cx + u * cos_d + v * sin_d
+            y = cy - u * sin_d + v * cos_d
+            if inside:
+                # corners shared by the four bilinear reads of the integral image
+                xa = x - half
+                xb = x + half
+                ya = y - half
+                yb = y + half
+                ixa = int(xa)
+                ixb = int(xb)
+                iya = int(ya)
+                iyb = int(yb)
+                fxa = xa - ixa
+                fxb = xb - ixb
+                fya = ya - iya
+                fyb = yb - iyb
+                # flat, unsigned offsets: no negative-index handling in the hot loop
+                pa = np.uint64(iya * W1 + ixa)
+                pb = np.uint64(iya * W1 + ixb)
+                qa = np.uint64(iyb * W1 + ixa)
+                qb = np.uint64(iyb * W1 + ixb)
+                a0a = Sf[pa] + (Sf[pa + one] - Sf[pa]) * fxa
+                a0b = Sf[pb] + (Sf[pb + one] - Sf[pb]) * fxb
+                a1a = Sf[pa + w1] + (Sf[pa + w1 + one] - Sf[pa + w1]) * fxa
+                a1b = Sf[pb + w1] + (Sf[pb + w1 + one] - Sf[pb + w1]) * fxb
+                b0a = Sf[qa] + (Sf[qa + one] - Sf[qa]) * fxa
+                b0b = Sf[qb] + (Sf[qb + one] - Sf[qb]) * fxb
+                b1a = Sf[qa + w1] + (Sf[qa + w1 + one] - Sf[qa + w1]) * fxa
+                b1b = Sf[qb + w1] + (Sf[qb + w1 + one] - Sf[qb + w1]) * fxb
+                sa = (a0b - a0a) + ((a1b - a1a) - (a0b - a0a)) * fya
+                sb = (b0b - b0a) + ((b1b - b1a) - (b0b - b0a)) * fyb
+                patch[dy, dx] = (sb - sa) * inv_area
+                continue
+            xa = max(x - half, 0.0)
+            xb = min(x + half, float(W))
+            ya = max(y - half, 0.0)
+            yb = min(y + half, float(H))
+            area = (xb - xa) * (yb - ya)
+            if xb - xa < 1e-3 or yb - ya < 1e-3:
+                # entirely outside: the nearest border pixel, as OpenCV's clamped sampling
+                ix = min(max(int(x), 0), W - 1)
+                iy = min(max(int(y), 0), H - 1)
+                xa = float(ix)
+                xb = xa + 1.0
+                ya = float(iy)
+                yb = ya + 1.0
+                area = 1.0
+            tot = (_sat(S, xb, yb, W, H) - _sat(S, xa, yb, W, H)
+                   - _sat(S, xb, ya, W, H) + _sat(S, xa, ya, W, H))
+            patch[dy, dx] = tot / area
+
+
+@njit(fastmath=True, **_NB)
+def describe_fast_kernel(S, xs, ys, sizes, angles, upright, extended, DW, out):
+    """SURF descriptor from :func:`_patch_integral` patches (16 integral-image reads per patch
+    pixel, independent of scale): an approximation of OpenCV's resampling with the same second
+    moment (OpenCV's c x c area cell convolved with its bilinear tent). Outside the image the
+    mean is taken over the part inside (OpenCV replicates the border)."""
+    P = 20
+    patch = np.empty((P + 1, P + 1), np.float32)
+    DXa = np.empty((P, P), np.float32)
+    DYa = np.empty((P, P), np.float32)
+    for k in range(xs.shape[0]):
+        s = np.float32(sizes[k]) * np.float32(1.2) / np.float32(9.0)
+        ws = int((P + 1) * s)
+        if ws < 1:
+            ws = 1
+        c = ws / float(P + 1)
+        _patch_integral(S, xs[k], ys[k], angles[k], c, upright, patch)
+        _gradients(patch, DW, DXa, DYa)
+        _accumulate(DXa, DYa, extended, out, k)
+
+
+@njit(fastmath=True, **_NB)
+def _gradients(patch, DW, DXa, DYa):
+    """2x2 Haar gradients of the 21x21 patch, Gaussian weighted (OpenCV's DX/DY)."""
+    for i in range(20):
+        for j in range(20):
+            dw = DW[i, j]
+            DXa[i, j] = (patch[i, j + 1] - patch[i, j] + patch[i + 1, j + 1] - patch[i + 1, j]) * dw
+            DYa[i, j] = (patch[i + 1, j] - patch[i, j] + patch[i + 1, j + 1] - patch[i, j + 1]) * dw
+
+
+@njit(fastmath=True, **_NB)
+def _patch_level(L, b, x0, y0, sin_d, cos_d, c, weight, patch, add):
+    """patch (+)= weight * bilinear samples of box-filtered level ``L[b-1]`` at OpenCV's rotated
+    patch-pixel centres (coordinates clamped to the image = border replication)."""
+    H = L.shape[1]
+    W = L.shape[2]
+    sh = 0.5 if b % 2 == 0 else 0.0      # even boxes are centred half a pixel up-left
+    img = L[b - 1]
+    xmax = W - 1.0
+    ymax = H - 1.0
+    for dy in range(21):
+        v = (dy - 10) * c
+        bx = x0 + v * sin_d + sh
+        by = y0 + v * cos_d + sh
+        for dx in range(21):
+            u = (dx - 10) * c
+            x = min(max(bx + u * cos_d, 0.0), xmax)
+            y = min(max(by - u * sin_d, 0.0), ymax)
+            ix = min(int(x), W - 2)
+            iy = min(int(y), H - 2)
+            fx = x - ix
+            fy = y - iy
+            p00 = np.float32(img[iy, ix])
+            p01 = np.float32(img[iy, ix + 1])
+            p10 = np.float32(img[iy + 1, ix])
+            p11 = np.float32(img[iy + 1, ix + 1])
+            top = p00 + (p01 - p00) * np.float32(fx)
+            bot = p10 + (p11 - p10) * np.float32(fx)
+            val = np.float32(weight) * (top + (bot - top) * np.float32(fy))
+            if add:
+                patch[dy, dx] += val
+            else:
+                patch[dy, dx] = val
+
+
+@njit(fastmath=True, **_NB)
+def describe_levels_kernel(L, S, xs, ys, sizes, angles, upright, extended, DW, out):
+    """SURF descriptor, fast approximation of OpenCV's (see ``describe_kernel``), constant cost
+    per keypoint. OpenCV's patch pixel is (up to uint8 rounding) the image convolved with its
+    bilinear tent and then averaged over a c x c cell (c = window/patch ratio ~ s), rotated.
+    Here: bilinear samples, at the same 21x21 rotated centres, of box-filtered images
+    ``L[b-1]`` = box_b * image (b = 1 .. len(L)), which is box_b * tent; the two levels around
+    c are blended so that the kernel's second moment equals OpenCV's (b**2 -> c**2; upright,
+    which OpenCV samples by nearest pixel: c**2 - 2). Keypoints with c beyond the largest
+    level use :func:`_patch_integral`. Needs H, W >= 2."""
+    nb = L.shape[0]
+    P = 20
+    patch = np.empty((P + 1, P + 1), np.float32)
+    DXa = np.empty((P, P), np.float32)
+    DYa = np.empty((P, P), np.float32)
+    for k in range(xs.shape[0]):
+        s = np.float32(sizes[k]) * np.float32(1.2) / np.float32(9.0)
+        ws = int((P + 1) * s)
+        if ws < 1:
+            ws = 1
+        c = ws / float(P + 1)
+        t = c * c - 2.0 if upright else c * c
+        if t < 1.0:
+            t = 1.0
+        if t > nb * nb:
+            _patch_integral(S, xs[k], ys[k], angles[k], c, upright, patch)
+        else:
+            if upright:
+                sin_d = 1.0
+                cos_d = 0.0
+            else:
+                d = angles[k] * (math.pi / 180.0)
+                sin_d = -math.sin(d)
+                cos_d = math.cos(d)
+            blo = min(int(math.sqrt(t)), nb)
+            if blo >= nb or blo * blo == t:
+                _patch_level(L, blo, xs[k], ys[k], sin_d, cos_d, c, 1.0, patch, False)
+            else:
+                bhi = blo + 1
+                wlo = (bhi * bhi - t) / (bhi * bhi - blo * blo)
+                _patch_level(L, blo, xs[k], ys[k], sin_d, cos_d, c, wlo, patch, False)
+                _patch_level(L, bhi, xs[k], ys[k], sin_d, cos_d, c, 1.0 - wlo, patch, True)
+        _gradients(patch, DW, DXa, DYa)
+        _accumulate(DXa, DYa, extended, out, k)
+
+
+@njit(fastmath=True, **_NB)
+def _accumulate(DXa, DYa, extended, out, k):
+    """4x4 sub-regions of 5x5 gradients -> (sum dx, sum dy, sum |dx|, sum |dy|) per region
+    (extended: sums split by the sign of the other component), unit length."""
+    dsize = out.shape[1]
+    sq = 0.0
+    o = 0
+    for i in range(4):
+        for j in range(4):
+            v0 = 0.0
+            v1 = 0.0
+            v2 = 0.0
+            v3 = 0.0
+            v4 = 0.0
+            v5 = 0.0
+            v6 = 0.0
+            v7 = 0.0
+            for y in range(i * 5, i * 5 + 5):
+                for x in range(j * 5, j * 5 + 5):
+                    tx = DXa[y, x]
+                    ty = DYa[y, x]
+                    if extended:
+                        if ty >= 0:
+                            v0 += tx
+                            v1 += abs(tx)
+                        else:
+                            v2 += tx
+                            v3 += abs(tx)
+                        if tx >= 0:
+                            v4 += ty
+                            v5 += abs(ty)
+                        else:
+                            v6 += ty
+                            v7 += abs(ty)
+                    else:
+                        v0 += tx
+                        v1 += ty
+                        v2 += abs(tx)
+                        v3 += abs(ty)
+            out[k, o] = v0
+            out[k, o + 1] = v1
+            out[k, o + 2] = v2
+            out[k, o + 3] = v3
+            sq += v0 * v0 + v1 * v1 + v2 * v2 + v3 * v3
+            o += 4
+            if extended:
+                out[k, o] = v4
+                out[k, o + 1] = v5
+                out[k, o + 2] = v6
+                out[k, o + 3] = v7
+                sq += v4 * v4 + v5 * v5 + v6 * v6 + v7 * v7
+                o += 4
+    sc = 1.0 / (math.sqrt(sq) + 1.1920929e-07)
+    for q in range(dsize):
+        out[k, q] *= sc

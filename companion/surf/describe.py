@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 
 from . import _kernels as K
-from .detect import check_image
+from .detect import check_image, integral
 from .keypoints import Keypoints
 
 __all__ = ["describe"]
@@ -17,14 +17,35 @@ _PATCH = 20
 _DESC_SIGMA = 3.3
 _g = cv2.getGaussianKernel(_PATCH, _DESC_SIGMA, ktype=cv2.CV_32F)[:, 0]
 _DW = np.outer(_g, _g).astype(np.float32)
+_MAX_LEVEL = 8      # box levels 1..8 px; larger patch cells use the integral image
 
 
-def describe(image, keypoints: Keypoints, upright: bool = False, extended: bool = False) -> np.ndarray:
+def box_levels(img: np.ndarray, sizes: np.ndarray, upright: bool) -> np.ndarray:
+    """(B, H, W) box-filtered copies of ``img`` (box side 1 .. B, cv2.blur) for the fast
+    descriptor; B covers the keypoints' patch cells c ~ 1.2*size/9 up to ``_MAX_LEVEL``."""
+    c = np.float32(sizes.max()) * np.float32(1.2) / np.float32(9.0) if len(sizes) else 1.0
+    t = c * c - (2.0 if upright else 0.0)
+    nb = int(min(_MAX_LEVEL, max(1, np.ceil(np.sqrt(max(t, 1.0))))))
+    L = np.empty((nb,) + img.shape, img.dtype)
+    L[0] = img
+    for b in range(2, nb + 1):
+        cv2.blur(img, (b, b), dst=L[b - 1], borderType=cv2.BORDER_REPLICATE)
+    return L
+
+
+def describe(image, keypoints: Keypoints, upright: bool = False, extended: bool = False, *,
+             exact: bool = False, sum_image: np.ndarray | None = None) -> np.ndarray:
     """(N, 64) or (N, 128) float32 unit-length SURF descriptors, row i for keypoint i.
 
     Uses ``keypoints.angle`` (computed by :func:`companion.surf.detect`) unless ``upright``; then
     the axis-aligned window OpenCV's U-SURF uses. ``image`` as for detect (uint8, or float32 on
-    the 0-255 scale; uint8 samples are rounded as OpenCV does, float ones are not).
+    the 0-255 scale).
+
+    ``exact=False`` (default, fast): each patch pixel is an area mean read from the integral
+    image (constant cost per keypoint; an approximation of OpenCV's resampling, see
+    docs/surf.md). ``exact=True``: OpenCV's procedure (rotated bilinear window of 21s x 21s
+    pixels, INTER_AREA to 21x21, uint8 rounding for uint8 input); cost grows with s**2.
+    ``sum_image``: the integral image of ``image`` if already computed (HessianPyramid.sum).
     """
     img = check_image(image)
     if not isinstance(keypoints, Keypoints):
@@ -39,7 +60,14 @@ def describe(image, keypoints: Keypoints, upright: bool = False, extended: bool 
                          "companion.surf.detect (which orients them) or pass upright=True")
     if (keypoints.size <= 0).any() or not np.isfinite(keypoints.size).all():
         raise ValueError("describe: keypoint sizes must be finite and > 0")
-    K.describe_kernel(img, keypoints.x.astype(np.float64), keypoints.y.astype(np.float64),
-                      keypoints.size.astype(np.float64), keypoints.angle.astype(np.float64),
-                      bool(upright), bool(extended), img.dtype == np.uint8, _DW, out)
+    args = (keypoints.x.astype(np.float64), keypoints.y.astype(np.float64),
+            keypoints.size.astype(np.float64), keypoints.angle.astype(np.float64),
+            bool(upright), bool(extended))
+    S = integral(img) if sum_image is None else sum_image
+    if exact:
+        K.describe_kernel(img, *args, img.dtype == np.uint8, _DW, out)
+    elif min(img.shape) < 2:
+        K.describe_fast_kernel(S, *args, _DW, out)
+    else:
+        K.describe_levels_kernel(box_levels(img, keypoints.size, upright), S, *args, _DW, out)
     return out

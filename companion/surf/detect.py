@@ -110,13 +110,15 @@ class HessianPyramid:
         H, W = self.shape
         self.dets: list[np.ndarray] = []
         self.sizes: list[np.ndarray] = []
+        H1, W1 = self.sum.shape
         for o in range(self.octaves):
             step = 1 << o
             sizes = np.array([(9 + 6 * l) << o for l in range(self.layers + 2)], np.int64)
-            d = np.zeros((self.layers + 2, H // step, W // step), np.float32)
+            d = np.empty((self.layers + 2, H // step, W // step), np.float32)
+            P = self.sum[None] if step == 1 else K.phase_split(self.sum, step)
             for l, size in enumerate(sizes):
                 g = K.hessian_geometry(int(size))
-                K.hessian_layer(self.sum, int(size), step, *g[:7], g[7], g[8], d[l])
+                K.hessian_layer(P, H1, W1, int(size), step, *g[:7], g[7], g[8], d[l])
             self.dets.append(d)
             self.sizes.append(sizes)
         self._floor = np.inf          # candidates cached for responses > _floor
@@ -157,54 +159,69 @@ class HessianPyramid:
         self._floor = thr
         self._mask_cache = None
 
-    def _mask_keep(self, mask: np.ndarray, n: int) -> np.ndarray:
-        """OpenCV's mask test (mean of the mask over the filter box >= 0.5) and a valid centre
-        pixel, for the first n cached candidates."""
-        if self._mask_cache is not None and self._mask_cache[0] is mask and len(self._mask_cache[1]) >= n:
+    def _keep(self, mask: np.ndarray | None, clear, n: int) -> np.ndarray | None:
+        """Which of the first n cached candidates pass OpenCV's mask test (mean of the mask over
+        the filter box >= 0.5) with a valid centre pixel, and, with ``clear = (dist, r)``, whose
+        distance to the nearest invalid pixel ``dist[y, x]`` exceeds r * s (s = 1.2 size/9).
+        None = all pass."""
+        if mask is None and clear is None:
+            return None
+        key = (id(mask), None if clear is None else (id(clear[0]), float(clear[1])))
+        if self._mask_cache is not None and self._mask_cache[0] == key and self._mask_cache[2] is mask:
             return self._mask_cache[1][:n]
-        ms = cv2.integral(np.minimum(mask, 1), sdepth=cv2.CV_32S)
-        keep = np.empty(len(self._cf), np.bool_)
-        lap = np.empty(len(self._cf), np.int8)
-        K.mask_and_sign(self.sum, ms, self._ci, True, keep, lap)
         H, W = self.shape
         xi = np.clip(np.rint(self._cf[:, 0]).astype(np.int64), 0, W - 1)
         yi = np.clip(np.rint(self._cf[:, 1]).astype(np.int64), 0, H - 1)
-        keep &= mask[yi, xi] != 0
-        self._mask_cache = (mask, keep)
+        keep = np.ones(len(self._cf), np.bool_)
+        if mask is not None:
+            ms = cv2.integral(np.minimum(mask, 1), sdepth=cv2.CV_32S)
+            lap = np.empty(len(self._cf), np.int8)
+            K.mask_and_sign(self.sum, ms, self._ci, True, keep, lap)
+            keep &= mask[yi, xi] != 0
+        if clear is not None:
+            dist, r = clear
+            if dist.shape != self.shape:
+                raise ValueError(f"clear: distance map shape {dist.shape} differs from the image {self.shape}")
+            keep &= dist[yi, xi] > np.float32(r) * self._cf[:, 2] * np.float32(1.2 / 9.0)
+        self._mask_cache = (key, keep, mask)
         return keep[:n]
 
     def _n_above(self, thr: float) -> int:
         return int(np.searchsorted(self._neg_resp, -np.float32(thr), side="left"))
 
-    def count(self, threshold: float, mask: np.ndarray | None = None) -> int:
-        """Number of keypoints ``keypoints(threshold, mask)`` would return, before the orientation
-        step (which drops only keypoints with no orientation sample inside the image: rare)."""
+    def _select(self, threshold, mask, clear) -> np.ndarray:
         thr = _check_threshold(threshold)
         mask = _check_mask(mask, self.shape)
         self._ensure(thr)
         n = self._n_above(thr)
-        if mask is None:
-            return n
-        return int(self._mask_keep(mask, n).sum())
+        keep = self._keep(mask, clear, n)
+        return np.arange(n) if keep is None else np.flatnonzero(keep)
 
-    def responses_above(self, floor: float) -> np.ndarray:
-        """Responses (descending) of all interpolated local maxima above ``floor`` (one-pass mode)."""
-        thr = _check_threshold(floor)
+    def count(self, threshold: float, mask: np.ndarray | None = None, *, clear=None) -> int:
+        """Number of keypoints ``keypoints(threshold, mask)`` would return, before the orientation
+        step (which drops only keypoints with no orientation sample inside the image: rare).
+        Cheap after the first call at or below this threshold (a binary search)."""
+        thr = _check_threshold(threshold)
+        mask = _check_mask(mask, self.shape)
         self._ensure(thr)
-        return self._cf[: self._n_above(thr), 3]
+        n = self._n_above(thr)
+        keep = self._keep(mask, clear, n)
+        return n if keep is None else int(keep.sum())
+
+    def responses_above(self, floor: float, mask: np.ndarray | None = None, *, clear=None) -> np.ndarray:
+        """Responses (descending) of the local maxima above ``floor`` that pass the mask tests
+        (one-pass mode)."""
+        idx = self._select(floor, mask, clear)   # may refill the cache: index afterwards
+        return self._cf[idx, 3]
 
     def keypoints(self, threshold: float, mask: np.ndarray | None = None, *,
-                  upright: bool = False) -> Keypoints:
+                  upright: bool = False, clear=None) -> Keypoints:
         """Keypoints with response > ``threshold`` (OpenCV order: strongest first), oriented
         (OpenCV's angle; 270 deg when ``upright``). Keypoints whose orientation cannot be sampled
-        are dropped, as OpenCV does."""
-        thr = _check_threshold(threshold)
-        mask = _check_mask(mask, self.shape)
-        self._ensure(thr)
-        n = self._n_above(thr)
-        idx = np.arange(n)
-        if mask is not None:
-            idx = idx[self._mask_keep(mask, n)]
+        are dropped, as OpenCV does. ``mask``: uint8, 0 = excluded (OpenCV's test + valid centre);
+        ``clear = (dist, r)``: also drop keypoints within r*s of an invalid pixel (``dist`` =
+        cv2.distanceTransform of the valid mask)."""
+        idx = self._select(threshold, mask, clear)
         cf = self._cf[idx]
         x, y, size, resp = (np.ascontiguousarray(cf[:, c]) for c in range(4))
         angle = np.full(len(idx), 270.0 if upright else -1.0, np.float32)
