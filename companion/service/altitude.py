@@ -1,0 +1,123 @@
+"""Altitude above ground for the VO's scale, from one selectable MAVLink source.
+
+Pure logic: the service passes each message's fields and its time in; ``at(t)`` answers with the
+newest plausible value or says why there is none.
+
+Sources and units (MAVLink common.xml):
+
+* ``DISTANCE_SENSOR``: ``current_distance`` in **cm**, only ``orientation`` 25
+  (MAV_SENSOR_ROTATION_PITCH_270, facing down); readings outside the sensor's own
+  ``[min_distance, max_distance]`` are out of range. Approximation: the range is taken as the
+  vertical height (no tilt correction: at 10 deg tilt the slant range is 1.5 % long).
+* ``GLOBAL_POSITION_INT``: ``relative_alt`` in **mm** above home (not above ground: over relief
+  this is wrong by the terrain height).
+* ``ALTITUDE``: ``altitude_terrain`` (m) when finite, else ``altitude_relative`` (m).
+* ``LOCAL_POSITION_NED``: ``-z`` (m) above the EKF origin. With vision as the position source
+  this is the autopilot's own estimate, partly made of ours: prefer a rangefinder.
+
+Plausibility: finite, inside ``[min_m, max_m]``, not older than ``timeout_s``, and not changing
+faster than ``max_rate_mps`` (a glitch is rejected; two consistent readings in a row after a real
+step are accepted).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+__all__ = ["AltitudeSource", "AltitudeUnavailable", "SOURCES", "MESSAGE_FOR_SOURCE"]
+
+SOURCES = ("DISTANCE_SENSOR", "GLOBAL_POSITION_INT", "ALTITUDE", "LOCAL_POSITION_NED")
+MESSAGE_FOR_SOURCE = {s: s for s in SOURCES}
+DOWNWARD = 25  # MAV_SENSOR_ROTATION_PITCH_270
+
+
+class AltitudeUnavailable(LookupError):
+    """No plausible altitude; the message says why (missing, stale, implausible)."""
+
+
+@dataclass
+class _Reading:
+    t: float
+    value: float
+
+
+class AltitudeSource:
+    def __init__(self, source: str = "DISTANCE_SENSOR", min_m: float = 0.3, max_m: float = 500.0,
+                 timeout_s: float = 0.5, max_rate_mps: float = 30.0):
+        if source not in SOURCES:
+            raise ValueError(f"altitude source {source!r} unknown; choose one of {', '.join(SOURCES)}")
+        self.source = source
+        self.min_m, self.max_m = float(min_m), float(max_m)
+        self.timeout_s, self.max_rate_mps = float(timeout_s), float(max_rate_mps)
+        self.last: _Reading | None = None
+        self._pending: _Reading | None = None
+        self.rejected = 0
+        self.last_reason = f"no {source} message received yet"
+
+    @property
+    def message(self) -> str:
+        return MESSAGE_FOR_SOURCE[self.source]
+
+    def reset(self) -> None:
+        self.last = None
+        self._pending = None
+
+    def update(self, msg, t: float) -> bool:
+        """Feed one message (any type; others are ignored). t: its time in the service's time
+        base (s). Returns True when a plausible reading was taken."""
+        typ = msg.get_type()
+        if typ != self.message:
+            return False
+        v = None
+        if typ == "DISTANCE_SENSOR":
+            if msg.orientation != DOWNWARD:
+                return False
+            d = float(msg.current_distance)
+            lo, hi = float(msg.min_distance), float(msg.max_distance)
+            if hi > 0 and not (lo <= d <= hi):
+                return self._reject(f"rangefinder {d:.0f} cm outside its range {lo:.0f}..{hi:.0f} cm")
+            v = d / 100.0
+        elif typ == "GLOBAL_POSITION_INT":
+            v = msg.relative_alt / 1000.0
+        elif typ == "ALTITUDE":
+            v = msg.altitude_terrain if math.isfinite(msg.altitude_terrain) else msg.altitude_relative
+        elif typ == "LOCAL_POSITION_NED":
+            v = -msg.z
+        return self.push(t, float(v))
+
+    def push(self, t: float, value: float) -> bool:
+        if not math.isfinite(value) or not math.isfinite(t):
+            return self._reject(f"{self.source} altitude is not finite ({value})")
+        if not self.min_m <= value <= self.max_m:
+            return self._reject(f"{self.source} altitude {value:.2f} m outside the plausible "
+                                f"{self.min_m:g}..{self.max_m:g} m")
+        r = _Reading(t, value)
+        if self.last is not None and t > self.last.t:
+            rate = abs(value - self.last.value) / max(t - self.last.t, 1e-3)
+            if rate > self.max_rate_mps and (t - self.last.t) < self.timeout_s:
+                p = self._pending
+                if p is not None and abs(value - p.value) <= self.max_rate_mps * max(t - p.t, 1e-3):
+                    self._pending = None
+                    self.last = r
+                    return True
+                self._pending = r
+                return self._reject(f"{self.source} altitude jumped {self.last.value:.2f} -> "
+                                    f"{value:.2f} m ({rate:.0f} m/s > {self.max_rate_mps:g} m/s)")
+        self._pending = None
+        self.last = r
+        return True
+
+    def _reject(self, why: str) -> bool:
+        self.rejected += 1
+        self.last_reason = why
+        return False
+
+    def at(self, t: float) -> float:
+        """Altitude (m) for a frame at time t; raises AltitudeUnavailable with the reason."""
+        if self.last is None:
+            raise AltitudeUnavailable(self.last_reason)
+        age = t - self.last.t
+        if age > self.timeout_s:
+            raise AltitudeUnavailable(f"{self.source} altitude is {age:.2f} s old "
+                                      f"(> {self.timeout_s:g} s); last problem: {self.last_reason}")
+        return self.last.value

@@ -1,0 +1,785 @@
+"""The on-board service: frames + MAVLink in, VISION_POSITION_ESTIMATE out (asyncio).
+
+One event loop runs the MAVLink link and a few small periodic tasks (heartbeat, TIMESYNC,
+stream requests, origin, output-rate keeper, stats/watchdog). The VO runs in one worker thread
+(``run_in_executor``; the numba kernels release the GIL) so MAVLink keeps flowing while a frame
+is processed. Frames come through a one-frame mailbox (latest-frame policy, drops counted).
+
+Time: everything from the autopilot is kept in its boot time (``t_ap``, seconds): attitude
+(ATTITUDE.time_boot_ms), altitude, IMU. A frame stamped on the companion's monotonic clock is
+mapped into autopilot time with the TIMESYNC filter (companion.service.timesync); a frame stamped
+in autopilot time (the SITL's Zenoh frames, framewire clock 1) is used directly. The VO is given
+the frame's local monotonic time. ``usec`` of the output is the capture time in the time base
+of ``[output] time_base`` (see docs/service.md).
+
+Safety rules (see docs/service.md): no position when the VO has none ('silent', or the last good
+position with a huge covariance: 'inflate'); a non-finite covariance is replaced by a
+conservative one, never sent as NaN; a jump larger than ``[output] jump_m`` without a VO reset
+increments reset_counter; other systems' messages are ignored; NaN attitudes are dropped.
+"""
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import logging
+import math
+import time
+from collections import deque
+
+import numpy as np
+
+from companion.attitude import AttitudeBuffer, AttitudeUnavailable
+from companion.config import Config
+from companion.imu_filter import MahonyFilter, imu_from_scaled
+from companion.types import Attitude, Estimate, Status
+
+from .altitude import AltitudeSource, AltitudeUnavailable
+from .frames import CLOCK_AUTOPILOT, FrameSource, open_source
+from .link import MavlinkLink, load_signing_key, mavlink2
+from .sdnotify import Notifier
+from .timesync import ClockFilter, RebootDetector
+
+__all__ = ["Service", "ServiceError", "sanitize_covariance", "COV_DIAG"]
+
+log = logging.getLogger("companion.service")
+M = mavlink2
+
+COV_DIAG = (0, 6, 11, 15, 18, 20)       # diagonal of the 6x6 upper triangle, row-major
+MAV_COMP_ID_AUTOPILOT1 = 1
+_TB_MSGS = ("ATTITUDE", "SYSTEM_TIME", "SCALED_IMU", "GLOBAL_POSITION_INT", "DISTANCE_SENSOR",
+            "LOCAL_POSITION_NED")
+
+
+class ServiceError(RuntimeError):
+    """A fatal problem at start (bad link URL, port in use, signing key, frame source)."""
+
+
+def sanitize_covariance(cov, altitude: float, sigma_att_deg: float, min_sigma_m: float,
+                        fallback_sigma_m: float) -> tuple[list[float], bool]:
+    """The 21-element pose covariance to send: finite, positive diagonal, position variance
+    at least ``min_sigma_m**2``. Returns (covariance, replaced) where replaced is True when the
+    VO's position part was missing/not finite/not positive and the conservative fallback
+    ``fallback_sigma_m**2 + (altitude * sigma_att)**2`` was used instead."""
+    c = np.full(21, np.nan) if cov is None else np.asarray(cov, dtype=float).reshape(-1)
+    if c.shape != (21,):
+        c = np.full(21, np.nan)
+    c = c.copy()
+    att = math.radians(sigma_att_deg)
+    alt = altitude if math.isfinite(altitude) and altitude > 0 else 0.0
+    pos = c[[0, 6, 11]]
+    replaced = not (np.all(np.isfinite(pos)) and np.all(pos > 0))
+    if replaced:
+        v = fallback_sigma_m ** 2 + (alt * att) ** 2
+        c[0] = c[6] = c[11] = v
+        off = [1, 2, 7]
+        c[off] = 0.0
+    for i in (0, 6, 11):
+        c[i] = max(c[i], min_sigma_m ** 2)
+    for i, default in ((15, att ** 2), (18, att ** 2), (20, math.radians(5.0) ** 2)):
+        if not (math.isfinite(c[i]) and c[i] > 0):
+            c[i] = max(default, 1e-8)
+    c[~np.isfinite(c)] = 0.0
+    return [float(x) for x in c], bool(replaced)
+
+
+def _finite3(v) -> bool:
+    try:
+        a = np.asarray(v, dtype=float).reshape(3)
+    except Exception:
+        return False
+    return bool(np.all(np.isfinite(a)))
+
+
+class Service:
+    """The on-board service. ``await Service(cfg, ...).run(stop)`` until ``stop`` (an
+    asyncio.Event) is set.
+
+    estimator: an object with ``process(frame, t, attitude, altitude) -> Estimate`` (default:
+    ``companion.odometry.VisualOdometry(cfg)``, created when a frame source is configured).
+    frames: a frame source spec (overrides ``[frames] source``) or a FrameSource.
+    lockstep: one output per processed frame, no extrapolated fill, telemetry for every frame.
+    """
+
+    def __init__(self, cfg: Config, *, estimator=None, frames: str | FrameSource | None = None,
+                 lockstep: bool = False, exit_at_end: bool = False):
+        self.cfg = cfg
+        self.mc, self.oc = cfg.mavlink, cfg.output
+        self.lockstep = lockstep
+        self.exit_at_end = exit_at_end
+        self.estimator = estimator
+        self.frames_spec = frames if frames is not None else cfg.frames.source
+        self.source: FrameSource | None = None
+        self.link: MavlinkLink | None = None
+        self.clock = ClockFilter(window=self.mc.timesync_window)
+        self.reboot = RebootDetector()
+        self.att = AttitudeBuffer.from_config(cfg)
+        self.imu = MahonyFilter(kp=self.mc.imu_kp, ki=self.mc.imu_ki)
+        self.alt = AltitudeSource(self.mc.altitude_source, self.mc.altitude_min_m, self.mc.altitude_max_m,
+                                  self.mc.altitude_timeout_s, self.mc.altitude_max_rate_mps)
+        tb = self.oc.time_base
+        self.time_base = tb if tb != "auto" else ("autopilot" if self.mc.autopilot == "ardupilot" else "companion")
+        # autopilot
+        self.target: tuple[int, int] | None = (self.mc.target_system, MAV_COMP_ID_AUTOPILOT1) \
+            if self.mc.target_system else None
+        self.target_found = False
+        self.last_hb = -1e9
+        self.link_up = False
+        self.origin_ok = False
+        self._ts_pending: dict[int, float] = {}
+        self._ts_fast_until = 0.0
+        self._streams_due = True
+        self._last_yaw = float("nan")
+        self._rates: dict[str, deque] = {}
+        # output
+        self.reset_offset = 0
+        self.lost = True
+        self.ever_tracked = False
+        self.last_good: dict | None = None
+        self.last_send_local = -1e9
+        self.last_result_local = -1e9
+        self._status_pending: tuple[int, str] | None = None
+        self._status_last = -1e9
+        self.last_status_reason = ""
+        self.latencies: deque = deque(maxlen=2000)
+        self.vo_times: deque = deque(maxlen=200)
+        self.stats = dict(estimates=0, vpe_sent=0, vpe_inflated=0, vpe_fill=0, vpe_declined=0,
+                          cov_replaced=0, jump_resets=0, other_systems=0, att_rejected=0,
+                          reboots=0, stream_requests=0, origin_sent=0, statustext=0,
+                          frames_processed=0, link_lost=0, vo_errors=0)
+        self.flightlog = None
+        self.telemetry = None
+        self.notifier = Notifier()
+        self._executor = None
+        self._frame_event: asyncio.Event | None = None
+        self._stopping = False
+        self.fatal: str | None = None
+
+    # ------------------------------------------------------------------ setup
+    async def start(self) -> None:
+        """Open everything; raises ServiceError with the reason on a fatal problem."""
+        key = None
+        if self.mc.signing_key:
+            try:
+                key = load_signing_key(self.mc.signing_key)
+            except ValueError as e:
+                raise ServiceError(str(e)) from None
+        try:
+            self.link = MavlinkLink(self.mc.url, system_id=self.mc.system_id or 1,
+                                    component_id=self.mc.component_id, signing_key=key,
+                                    on_message=self._on_message, on_event=self._on_link_event,
+                                    reconnect_min_s=self.mc.reconnect_min_s,
+                                    reconnect_max_s=self.mc.reconnect_max_s)
+            await self.link.start()
+        except (ValueError, OSError) as e:
+            raise ServiceError(f"MAVLink {self.mc.url}: {e}") from None
+        if self.mc.target_system and not self.mc.system_id:
+            self.link.system_id = self.mc.target_system
+        if self.cfg.log.dir:
+            from companion.geometry import Camera
+            from .flightlog import FlightLog
+            try:
+                self.flightlog = FlightLog(self.cfg.log.dir, self.cfg.log.max_bytes, self.cfg.log.fsync_s,
+                                           self.cfg.log.keep_files, self.cfg.log.frames_every,
+                                           Camera.from_config(self.cfg.camera))
+            except OSError as e:
+                raise ServiceError(str(e)) from None
+            self.flightlog.write("start", config=self.cfg.to_dict(), url=self.mc.url,
+                                 frames=str(self.frames_spec), time_base=self.time_base)
+        if self.cfg.telemetry.enabled or self.lockstep:
+            from .telemetry import Telemetry
+            t = self.cfg.telemetry
+            try:
+                self.telemetry = Telemetry(t.key.format(vehicle=t.vehicle), t.listen, t.connect,
+                                           1e6 if self.lockstep else t.rate_hz)
+            except Exception as e:
+                raise ServiceError(f"telemetry: cannot open Zenoh ({e})") from None
+        if self.frames_spec:
+            if isinstance(self.frames_spec, FrameSource):
+                self.source = self.frames_spec
+            else:
+                try:
+                    self.source = open_source(self.frames_spec, self.cfg)
+                except Exception as e:
+                    raise ServiceError(str(e)) from None
+            if self.estimator is None:
+                try:
+                    from companion.odometry import VisualOdometry
+                except ImportError as e:
+                    raise ServiceError(f"the VO core (companion.odometry.VisualOdometry) is not "
+                                       f"available: {e}") from None
+                self.estimator = VisualOdometry(self.cfg)
+            self._frame_event = asyncio.Event()
+            self.source.slot.bind(asyncio.get_running_loop(), self._frame_event)
+            try:
+                self.source.start()
+            except Exception as e:
+                raise ServiceError(str(e)) from None
+            self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="vo")
+        log.info("started: mavlink %s (%s, local %s), frames %s, time base %s%s",
+                 self.mc.url, self.mc.autopilot, self.link.local_address,
+                 self.source.describe() if self.source else "none", self.time_base,
+                 ", signing on" if key else "")
+
+    async def run(self, stop: asyncio.Event) -> None:
+        await self.start()
+        tasks = [asyncio.create_task(c, name=n) for n, c in (
+            ("heartbeat", self._heartbeat_loop()), ("timesync", self._timesync_loop()),
+            ("streams", self._stream_loop()), ("origin", self._origin_loop()),
+            ("stats", self._stats_loop()), ("fill", self._fill_loop()))]
+        if self.source is not None:
+            tasks.append(asyncio.create_task(self._frame_loop(stop), name="frames"))
+        self.notifier.ready("running")
+        try:
+            waiter = asyncio.create_task(stop.wait())
+            pending = set(tasks) | {waiter}
+            while waiter in pending:
+                done, pending = await asyncio.wait(pending, return_when=asyncio.FIRST_COMPLETED)
+                bad = [t for t in done if t is not waiter and not t.cancelled() and t.exception()]
+                if bad:
+                    t = bad[0]
+                    self.fatal = f"task {t.get_name()} failed: {t.exception()!r}"
+                    log.error(self.fatal, exc_info=t.exception())
+                    break
+            waiter.cancel()
+        finally:
+            self.notifier.stopping()
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            await self.close()
+
+    async def close(self) -> None:
+        self._stopping = True
+        if self.source is not None:
+            await asyncio.get_running_loop().run_in_executor(None, self.source.stop, 0.5)
+        if self._executor is not None:
+            self._executor.shutdown(wait=False, cancel_futures=True)
+        if self.link is not None:
+            await self.link.close()
+        if self.telemetry is not None:
+            self.telemetry.close()
+        if self.flightlog is not None:
+            self.flightlog.write("stop", stats=self.stats)
+            self.flightlog.close()
+        self.notifier.close()
+
+    # ------------------------------------------------------------------ helpers
+    def _event(self, text: str, level=logging.INFO, **kw) -> None:
+        log.log(level, text)
+        if self.flightlog is not None:
+            self.flightlog.write("link", event=text, **kw)
+
+    def _send(self, msg) -> bool:
+        return self.link is not None and self.link.send(msg)
+
+    def _tgt(self) -> tuple[int, int]:
+        return self.target if self.target else (1, 1)
+
+    def statustext(self, severity: int, text: str, force: bool = False) -> None:
+        """Queue a STATUSTEXT (rate limited to one per statustext_interval_s; the newest
+        pending text wins)."""
+        self._status_pending = (severity, text[:50])
+        self._flush_status(force)
+
+    def _flush_status(self, force: bool = False) -> None:
+        if self._status_pending is None:
+            return
+        now = time.monotonic()
+        if not force and now - self._status_last < self.oc.statustext_interval_s:
+            return
+        sev, text = self._status_pending
+        if self._send(M.MAVLink_statustext_message(sev, text.encode())):
+            self._status_pending = None
+            self._status_last = now
+            self.stats["statustext"] += 1
+            self._event(f"STATUSTEXT: {text}")
+
+    # ------------------------------------------------------------------ receive
+    def _on_link_event(self, ev: str) -> None:
+        self._event(f"link {self.mc.url}: {ev}")
+        if ev == "connected":
+            self._streams_due = True
+            self._ts_fast_until = time.monotonic() + 2.0
+
+    def _is_target(self, msg) -> bool:
+        src, comp = msg.get_srcSystem(), msg.get_srcComponent()
+        if self.target is None:
+            return False
+        return src == self.target[0] and comp == self.target[1]
+
+    def _on_message(self, msg, t_arr: float) -> None:
+        typ = msg.get_type()
+        src, comp = msg.get_srcSystem(), msg.get_srcComponent()
+        if typ == "HEARTBEAT" and not self.target_found:
+            if msg.type in (M.MAV_TYPE_GCS, M.MAV_TYPE_ONBOARD_CONTROLLER) or \
+                    msg.autopilot == M.MAV_AUTOPILOT_INVALID:
+                return
+            if self.target is None or self.target[0] == src:
+                self.target = (src, comp)
+                self.target_found = True
+                if not self.mc.system_id:
+                    self.link.system_id = src
+                ap = {M.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot", M.MAV_AUTOPILOT_PX4: "px4"}.get(msg.autopilot)
+                self._event(f"autopilot found: system {src} component {comp} "
+                            f"({ap or 'autopilot type %d' % msg.autopilot})", sysid=src)
+                if ap and ap != self.mc.autopilot:
+                    log.warning("the autopilot reports itself as %s but [mavlink] autopilot = %r: "
+                                "timestamps and docs follow the config", ap, self.mc.autopilot)
+                self._streams_due = True
+                self._ts_fast_until = time.monotonic() + 2.0
+        if not self._is_target(msg):
+            if src != (self.link.system_id if self.link else -1) or comp != self.mc.component_id:
+                self.stats["other_systems"] += 1
+            return
+        self._rates.setdefault(typ, deque(maxlen=256)).append(t_arr)
+        if typ == "HEARTBEAT":
+            if not self.link_up:
+                self.link_up = True
+                if self.last_hb > 0:
+                    self._event("autopilot heartbeat back: re-requesting streams")
+                self._streams_due = True
+            self.last_hb = t_arr
+            return
+        if typ == "TIMESYNC":
+            self._on_timesync(msg, t_arr)
+            return
+        tb = None
+        if typ in _TB_MSGS:
+            tb = msg.time_boot_ms / 1000.0
+        elif typ == "ALTITUDE":
+            tb = msg.time_usec / 1e6
+        if tb is not None:
+            if self.reboot.update(tb):
+                self._on_reboot()
+            if typ in _TB_MSGS:
+                self.clock.add_arrival(tb, t_arr)
+        src_att = self.cfg.attitude.source
+        if typ == "ATTITUDE":
+            vals = (msg.roll, msg.pitch, msg.yaw)
+            if not all(math.isfinite(v) for v in vals):
+                self.stats["att_rejected"] += 1
+                return
+            self._last_yaw = msg.yaw
+            if src_att == "ATTITUDE":
+                self._push_att(tb, *vals)
+        elif typ == "AHRS2" and src_att == "AHRS2":
+            try:
+                t_ap = self.clock.to_remote(t_arr)     # AHRS2 has no timestamp: arrival time
+            except LookupError:
+                return
+            self._push_att(t_ap, msg.roll, msg.pitch, msg.yaw)
+        elif typ == "SCALED_IMU" and src_att == "IMU":
+            gyro, acc = imu_from_scaled(msg.xacc, msg.yacc, msg.zacc, msg.xgyro, msg.ygyro, msg.zgyro)
+            if self.imu.update(tb, gyro, acc) and self.imu.initialised and math.isfinite(self._last_yaw):
+                a = self.imu.attitude(yaw=self._last_yaw)
+                self._push_att(tb, a.roll, a.pitch, a.yaw)
+        if typ == self.alt.message and tb is not None:
+            self.alt.update(msg, tb)
+        if typ == "GLOBAL_POSITION_INT" and msg.lat != 0 and not self.origin_ok:
+            self.origin_ok = True
+            if self.mc.origin:
+                self._event("autopilot reports a global position: origin accepted")
+        elif typ == "STATUSTEXT":
+            log.info("autopilot: %s", msg.text)
+        elif typ == "COMMAND_ACK" and msg.command == M.MAV_CMD_SET_MESSAGE_INTERVAL and msg.result != 0:
+            log.warning("autopilot refused SET_MESSAGE_INTERVAL (result %d)", msg.result)
+
+    def _push_att(self, t, roll, pitch, yaw) -> None:
+        if t is None:
+            return
+        try:
+            self.att.push(t, roll, pitch, yaw)
+        except ValueError:
+            self.stats["att_rejected"] += 1
+
+    def _on_timesync(self, msg, t_arr: float) -> None:
+        if msg.tc1 == 0:       # a request from the autopilot (PX4 maps our timestamps with it)
+            self._send(M.MAVLink_timesync_message(time.monotonic_ns(), msg.ts1))
+            return
+        sent = self._ts_pending.pop(msg.ts1, None)
+        if sent is None:
+            return
+        self.clock.add_timesync(sent, msg.tc1 / 1e9, t_arr)
+
+    def _on_reboot(self) -> None:
+        self.stats["reboots"] += 1
+        self._event("autopilot rebooted (boot time went back): resetting clock, attitude, "
+                    "streams, origin", level=logging.WARNING)
+        self.clock.reset()
+        self.att.clear()
+        self.alt.reset()
+        self.imu.reset()
+        self._ts_pending.clear()
+        self.origin_ok = False
+        self._streams_due = True
+        self._ts_fast_until = time.monotonic() + 2.0
+        self.reset_offset += 1
+        self.last_good = None
+
+    # ------------------------------------------------------------------ periodic tasks
+    async def _heartbeat_loop(self) -> None:
+        period = 1.0 / self.mc.heartbeat_hz
+        wd = self.notifier.watchdog_s
+        while True:
+            state = M.MAV_STATE_ACTIVE if not self.lost else M.MAV_STATE_STANDBY
+            self._send(M.MAVLink_heartbeat_message(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID,
+                                                   0, 0, state, 3))
+            now = time.monotonic()
+            if self.link_up and now - self.last_hb > self.mc.timeout_s:
+                self.link_up = False
+                self.stats["link_lost"] += 1
+                self._event(f"autopilot heartbeat lost for {now - self.last_hb:.1f} s",
+                            level=logging.WARNING)
+            self._flush_status()
+            if wd:
+                self.notifier.watchdog()
+            await asyncio.sleep(min(period, wd / 2) if wd else period)
+
+    async def _timesync_loop(self) -> None:
+        if self.mc.timesync_hz <= 0:
+            return
+        while True:
+            now = time.monotonic()
+            fast = now < self._ts_fast_until
+            if self.target_found:
+                ns = time.monotonic_ns()
+                self._ts_pending[ns] = ns / 1e9
+                if len(self._ts_pending) > 64:
+                    for k in sorted(self._ts_pending)[:-32]:
+                        del self._ts_pending[k]
+                self._send(M.MAVLink_timesync_message(0, ns))
+            await asyncio.sleep(1.0 / (self.mc.timesync_hz * (10 if fast else 1)))
+
+    def _wanted_streams(self) -> dict[int, float]:
+        mc = self.mc
+        want = {M.MAVLINK_MSG_ID_ATTITUDE: mc.attitude_hz, M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0}
+        alt_ids = {"DISTANCE_SENSOR": M.MAVLINK_MSG_ID_DISTANCE_SENSOR,
+                   "GLOBAL_POSITION_INT": M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                   "ALTITUDE": M.MAVLINK_MSG_ID_ALTITUDE,
+                   "LOCAL_POSITION_NED": M.MAVLINK_MSG_ID_LOCAL_POSITION_NED}
+        aid = alt_ids[mc.altitude_source]
+        want[aid] = mc.distance_sensor_hz if mc.altitude_source == "DISTANCE_SENSOR" else mc.altitude_hz
+        if self.cfg.attitude.source == "AHRS2":
+            want[M.MAVLINK_MSG_ID_AHRS2] = mc.attitude_hz
+        if self.cfg.attitude.source == "IMU":
+            want[M.MAVLINK_MSG_ID_SCALED_IMU] = mc.imu_hz
+        if mc.origin and M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT not in want:
+            want[M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT] = 2.0
+        return {k: v for k, v in want.items() if v > 0}
+
+    def request_streams(self, only: list[int] | None = None) -> int:
+        ts, tc = self._tgt()
+        n = 0
+        for mid, hz in self._wanted_streams().items():
+            if only is not None and mid not in only:
+                continue
+            self._send(M.MAVLink_command_long_message(ts, tc, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                                      float(mid), 1e6 / hz, 0, 0, 0, 0, 0))
+            n += 1
+        self.stats["stream_requests"] += n
+        return n
+
+    def measured_rate(self, typ: str, window: float = 2.0) -> float:
+        q = self._rates.get(typ)
+        if not q:
+            return 0.0
+        now = time.monotonic()
+        return sum(1 for t in q if now - t <= window) / window
+
+    async def _stream_loop(self) -> None:
+        last_check = time.monotonic()
+        names = {mid: M.mavlink_map[mid].msgname for mid in M.mavlink_map}
+        while True:
+            await asyncio.sleep(0.1)
+            if not self.target_found:
+                continue
+            now = time.monotonic()
+            if self._streams_due:
+                self._streams_due = False
+                n = self.request_streams()
+                self._event(f"requested {n} streams with SET_MESSAGE_INTERVAL")
+                last_check = now
+            elif now - last_check >= self.mc.stream_check_s and self.link_up:
+                last_check = now
+                slow = [mid for mid, hz in self._wanted_streams().items()
+                        if self.measured_rate(names[mid], 2.0) < 0.5 * min(hz, 50.0)]
+                if slow:
+                    self.request_streams(slow)
+                    log.info("re-requested slow/missing streams: %s",
+                             ", ".join(names[m] for m in slow))
+
+    async def _origin_loop(self) -> None:
+        if not self.mc.origin:
+            return
+        lat, lon, alt = self.mc.origin
+        while True:
+            if self.target_found and not self.origin_ok:
+                self._send(M.MAVLink_set_gps_global_origin_message(
+                    self._tgt()[0], int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+                    int(time.time() * 1e6)))
+                self.stats["origin_sent"] += 1
+            await asyncio.sleep(self.mc.origin_interval_s)
+
+    async def _stats_loop(self) -> None:
+        frame_stall_reported = False
+        last_frames = -1
+        last_change = time.monotonic()
+        while True:
+            await asyncio.sleep(1.0)
+            now = time.monotonic()
+            src = self.source
+            if src is not None:
+                n = src.stats["frames"] + src.stats["bad_size"]
+                if n != last_frames:
+                    last_frames, last_change = n, now
+                    if frame_stall_reported:
+                        frame_stall_reported = False
+                        self._event("frames are back")
+                elif now - last_change > self.cfg.frames.timeout_s and not frame_stall_reported \
+                        and not (src.finished and not src.last_error):
+                    frame_stall_reported = True
+                    self._event(f"no frame from {src.describe()} for {now - last_change:.1f} s "
+                                f"{src.last_error}", level=logging.WARNING)
+                    self.statustext(M.MAV_SEVERITY_WARNING, "companion: camera stalled")
+            if self.flightlog is not None and int(now) % 5 == 0:
+                self.flightlog.write("stats", stats=self.stats, link=self.link.stats,
+                                     frames=dict(src.stats, dropped=src.slot.dropped) if src else None)
+            self.notifier.status(f"{'tracking' if not self.lost else 'not tracking'}; "
+                                 f"{self.stats['vpe_sent']} estimates sent")
+
+    async def _fill_loop(self) -> None:
+        """Keep [output] rate_hz while VO results are late (frames skipped or dropped): send the
+        last good estimate extrapolated with its velocity, for at most hold_s."""
+        period = 1.0 / self.oc.rate_hz
+        if self.oc.fill == "none" or self.lockstep:
+            return
+        while True:
+            await asyncio.sleep(period / 8)
+            now = time.monotonic()
+            g = self.last_good
+            if g is None or self.lost or now - self.last_send_local < 1.05 * period:
+                continue
+            dt = now - g["t_local"]
+            if dt > self.oc.hold_s or dt <= 0:
+                continue
+            vel = g["vel"] if g["vel"] is not None else np.zeros(3)
+            pos = g["pos"] + vel * dt
+            cov = list(g["cov"])
+            grow = (0.5 * float(np.linalg.norm(vel)) * dt + 0.1 * dt) ** 2
+            for i in (0, 6, 11):
+                cov[i] += grow
+            usec = self._usec(g["t_local"] + dt, None)
+            if usec is None:
+                continue
+            self._send_vpe(usec, pos, g["att"], g["yaw"], cov, g["reset"], vel, g["velcov"], g["quality"])
+            self.stats["vpe_fill"] += 1
+
+    # ------------------------------------------------------------------ frames -> VO
+    def _frame_times(self, frame) -> tuple[float, float | None]:
+        """(t_local, t_ap) of a frame's capture time."""
+        if frame.clock == CLOCK_AUTOPILOT:
+            t_ap = frame.t
+            try:
+                t_local = self.clock.to_local(t_ap)
+            except LookupError:
+                t_local = frame.t_read
+            return t_local, t_ap
+        try:
+            return frame.t, self.clock.to_remote(frame.t)
+        except LookupError:
+            return frame.t, None
+
+    async def _frame_loop(self, stop: asyncio.Event) -> None:
+        loop = asyncio.get_running_loop()
+        ev = self._frame_event
+        while True:
+            try:
+                await asyncio.wait_for(ev.wait(), timeout=0.5)
+            except asyncio.TimeoutError:
+                if self.source.finished and self.source.slot._frame is None:
+                    if self.exit_at_end:
+                        self._event("frame source ended; stopping (--exit-at-end)")
+                        stop.set()
+                        return
+                continue
+            ev.clear()
+            frame = self.source.slot.take()
+            if frame is None:
+                continue
+            t_local, t_ap = self._frame_times(frame)
+            att, why = None, ""
+            if t_ap is not None:
+                try:
+                    att = self.att.at(t_ap)
+                except AttitudeUnavailable as e:
+                    why = str(e)
+            else:
+                why = "no clock mapping to the autopilot yet (no TIMESYNC answer, no ATTITUDE)"
+            try:
+                altitude = self.alt.at(t_ap) if t_ap is not None else float("nan")
+            except AltitudeUnavailable as e:
+                altitude = float("nan")
+                why = why or str(e)
+            t0 = time.perf_counter()
+            try:
+                est = await loop.run_in_executor(self._executor, self._process, frame, t_local, att, altitude)
+            except RuntimeError:        # executor shut down while stopping
+                return
+            vo_ms = (time.perf_counter() - t0) * 1e3
+            self.vo_times.append((time.monotonic(), vo_ms))
+            self._on_estimate(frame, est, t_local, t_ap, att, altitude, vo_ms, why)
+
+    def _process(self, frame, t_local, att, altitude) -> Estimate:
+        try:
+            est = self.estimator.process(frame.image, t_local, att, altitude)
+        except Exception as e:      # the VO contract says it never raises; be safe anyway
+            self.stats["vo_errors"] += 1
+            log.exception("VO raised")
+            est = Estimate(t_local, np.full(3, np.nan), float("nan"), np.full(21, np.nan),
+                           Status.BAD_FRAME, message=f"VO raised {e!r}")
+        if self.flightlog is not None:
+            self.flightlog.frame(t_local, frame.image, att, altitude if math.isfinite(altitude) else None)
+        return est
+
+    def _usec(self, t_local: float, t_ap: float | None) -> int | None:
+        if self.time_base == "companion":
+            return int(round(t_local * 1e6))
+        if t_ap is None:
+            try:
+                t_ap = self.clock.to_remote(t_local)
+            except LookupError:
+                return None
+        return int(round(t_ap * 1e6)) if t_ap >= 0 else None
+
+    def _send_vpe(self, usec, pos, att: Attitude | None, yaw, cov, reset, vel, velcov, quality) -> None:
+        roll = att.roll if att is not None else 0.0
+        pitch = att.pitch if att is not None else 0.0
+        x, y, z = (float(v) for v in pos)
+        self._send(M.MAVLink_vision_position_estimate_message(usec, x, y, z, roll, pitch, float(yaw),
+                                                              cov, reset))
+        if self.oc.speed and vel is not None:
+            self._send(M.MAVLink_vision_speed_estimate_message(usec, *map(float, vel), velcov, reset))
+        if self.oc.odometry:
+            q = _quat(roll, pitch, float(yaw))
+            v = vel if vel is not None else np.full(3, np.nan)
+            vc = [float("nan")] * 21
+            if vel is not None:
+                vc = [0.0] * 21
+                vc[0], vc[6], vc[11] = velcov[0], velcov[4], velcov[8]
+                vc[15] = vc[18] = vc[20] = float("nan")
+            self._send(M.MAVLink_odometry_message(
+                usec, M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_NED, x, y, z, q,
+                *map(float, v), float("nan"), float("nan"), float("nan"), cov, vc, reset,
+                M.MAV_ESTIMATOR_TYPE_VISION, int(quality)))
+        self.last_send_local = time.monotonic()
+
+    def _on_estimate(self, frame, est: Estimate, t_local, t_ap, att, altitude, vo_ms, why) -> None:
+        self.stats["estimates"] += 1
+        self.stats["frames_processed"] += 1
+        self.last_result_local = time.monotonic()
+        st = est.status
+        has_pos = st.has_position and _finite3(est.position) and math.isfinite(est.yaw)
+        sent = None
+        var3 = None
+        reset = (int(est.reset_counter) + self.reset_offset) & 0xFF
+        usec = self._usec(t_local, t_ap)
+        if has_pos and usec is None:
+            has_pos = False
+            why = "no clock mapping to the autopilot for the timestamp"
+        if has_pos:
+            pos = np.asarray(est.position, dtype=float).reshape(3)
+            vel = None
+            if est.velocity is not None and _finite3(est.velocity):
+                vel = np.asarray(est.velocity, dtype=float).reshape(3)
+            cov, replaced = sanitize_covariance(est.covariance, altitude, self.cfg.attitude.sigma_deg,
+                                                self.oc.min_sigma_m, self.oc.fallback_sigma_m)
+            if replaced:
+                self.stats["cov_replaced"] += 1
+                if self.stats["cov_replaced"] in (1, 10, 100, 1000):
+                    log.warning("VO covariance missing or not finite: sent a conservative one "
+                                "(%d times)", self.stats["cov_replaced"])
+            g = self.last_good
+            if g is not None and g["vo_reset"] == est.reset_counter:
+                dt = max(0.0, t_local - g["t_local"])
+                pred = g["pos"] + (g["vel"] if g["vel"] is not None else 0.0) * dt
+                jump = float(np.linalg.norm(pos - pred))
+                if jump > self.oc.jump_m:
+                    self.reset_offset += 1
+                    self.stats["jump_resets"] += 1
+                    reset = (int(est.reset_counter) + self.reset_offset) & 0xFF
+                    self._event(f"estimate jumped {jump:.1f} m without a VO reset: reset_counter -> {reset}",
+                                level=logging.WARNING)
+            sv = [cov[0], cov[6], cov[11]]
+            velcov = [float("nan")] * 9
+            if vel is not None:
+                # Approximation: the VO gives no velocity covariance; take the variance of a
+                # position difference over 1 s (2 sigma_pos^2 per s^2).
+                vv = 2.0 * max(sv[0], sv[1], sv[2])
+                velcov = [vv, 0, 0, 0, vv, 0, 0, 0, vv]
+            quality = int(max(0, min(100, 100 * est.inlier_ratio))) if math.isfinite(est.inlier_ratio) else 0
+            self._send_vpe(usec, pos, att, est.yaw, cov, reset, vel, velcov, quality)
+            sent = "vpe"
+            var3 = sv
+            self.stats["vpe_sent"] += 1
+            self.last_good = dict(pos=pos, vel=vel, cov=cov, t_local=t_local, att=att, yaw=est.yaw,
+                                  reset=reset, vo_reset=est.reset_counter, velcov=velcov,
+                                  quality=quality)
+            if self.lost:
+                self.lost = False
+                self.statustext(M.MAV_SEVERITY_INFO,
+                                "companion: VO tracking" if not self.ever_tracked else "companion: VO regained")
+                self.ever_tracked = True
+        else:
+            reason = est.message or why or st.value
+            self.last_status_reason = reason
+            if not self.lost:
+                self.lost = True
+                self._event(f"VO lost: {st.value}: {reason}", level=logging.WARNING)
+                self.statustext(M.MAV_SEVERITY_WARNING, f"companion: VO lost ({st.value})")
+            g = self.last_good
+            if self.oc.when_lost == "inflate" and g is not None and usec is not None:
+                cov = list(g["cov"])
+                big = self.oc.lost_sigma_m ** 2
+                for i in (0, 6, 11):
+                    cov[i] = big
+                for i in (1, 2, 3, 4, 5, 7, 8, 9, 10, 12, 13, 14):
+                    cov[i] = 0.0
+                self._send_vpe(usec, g["pos"], att or g["att"], g["yaw"], cov, g["reset"], None,
+                               [float("nan")] * 9, 0)
+                sent = "inflated"
+                var3 = [big] * 3
+                self.stats["vpe_inflated"] += 1
+            else:
+                self.stats["vpe_declined"] += 1
+        lat_ms = (time.monotonic() - t_local) * 1e3 if sent else None
+        if lat_ms is not None and frame.clock != CLOCK_AUTOPILOT:
+            self.latencies.append(lat_ms)
+        pos_out = [float(v) for v in np.asarray(est.position, dtype=float).reshape(-1)[:3]] if has_pos else [None] * 3
+        rec = dict(t=t_local, t_ap=t_ap, seq=frame.seq, status=st.value, x=pos_out[0], y=pos_out[1],
+                   z=pos_out[2], roll=att.roll if att else None, pitch=att.pitch if att else None,
+                   yaw=float(est.yaw) if has_pos else None, var=var3, features=est.features,
+                   threshold=est.threshold, inliers=est.inliers, keyframe=bool(est.keyframe),
+                   reset=reset, sent=sent, altitude=altitude, vo_ms=vo_ms, latency_ms=lat_ms,
+                   message=est.message or (why if not has_pos else ""))
+        if self.flightlog is not None:
+            self.flightlog.write("est", **rec)
+        if self.telemetry is not None:
+            recent = [t for t, _ in self.vo_times if self.last_result_local - t <= 3.0]
+            fps = (len(recent) - 1) / max(1e-3, recent[-1] - recent[0]) if len(recent) > 1 else 0.0
+            doc = dict(t=t_local, t_ap=t_ap, seq=frame.seq, wire_seq=frame.meta.get("wire_seq"),
+                       t_frame=frame.t, status=st.value,
+                       pos=pos_out if has_pos else None, yaw=rec["yaw"],
+                       sigma=[math.sqrt(v) for v in var3] if var3 else None,
+                       features=est.features, threshold=est.threshold, inliers=est.inliers,
+                       keyframe=bool(est.keyframe), reset=reset, sent=sent, fps=fps,
+                       dropped=self.source.slot.dropped if self.source else 0, vo_ms=vo_ms,
+                       latency_ms=lat_ms, link=self.link_up)
+            self.telemetry.publish(time.monotonic(), doc)
+
+
+def _quat(roll: float, pitch: float, yaw: float) -> list[float]:
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy]

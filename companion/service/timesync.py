@@ -1,0 +1,202 @@
+"""Clock mapping between the autopilot's boot time and the companion's monotonic clock.
+
+Pure logic (no sockets, no clock reads): the caller passes every time in.
+
+Conventions
+-----------
+* ``local``  -- the companion's ``time.monotonic()`` in seconds (CLOCK_MONOTONIC).
+* ``remote`` -- the autopilot's time since boot in seconds (``time_boot_ms / 1000`` or the
+  TIMESYNC ``tc1`` nanoseconds / 1e9).
+* ``offset`` -- ``local = remote + offset``.
+
+Two kinds of samples feed :class:`ClockFilter`:
+
+1. **TIMESYNC round trips** (https://mavlink.io/en/services/timesync.html). We send
+   ``TIMESYNC(tc1=0, ts1=local_ns)``; the autopilot answers ``tc1=its_ns, ts1=our ts1``. With the
+   send time ``s`` and receive time ``r`` (local) and the autopilot's ``tc1`` (remote), the offset
+   is ``(s + r)/2 - tc1`` if the two legs take equal time; its error is at most half the round
+   trip time (RTT). The filter keeps the samples of a recent window, takes the quarter with the
+   shortest RTT (least queueing) and fits offset + drift (skew, clamped to +-200 ppm) through
+   them; with few samples it takes their median.
+2. **Arrival times** of messages that carry ``time_boot_ms`` (ATTITUDE, ...): ``arrival - remote``
+   is the offset plus the transport latency (>= 0), so the minimum over a window (the lower
+   envelope) approaches the offset from above. Used only while no TIMESYNC sample is available
+   (an autopilot that does not answer TIMESYNC). Approximation: it is biased by the smallest
+   latency seen (on a serial link ~ the message's transmission time, a few hundred us at
+   921600 baud) plus the time_boot_ms quantisation (up to 1 ms).
+
+:class:`RebootDetector` spots an autopilot reboot from its boot time going back.
+"""
+from __future__ import annotations
+
+import math
+import statistics
+from collections import deque
+from dataclasses import dataclass
+
+__all__ = ["ClockFilter", "RebootDetector", "TimesyncSample"]
+
+_MAX_SKEW = 200e-6
+
+
+@dataclass(frozen=True)
+class TimesyncSample:
+    """One round trip: local send/receive times and the remote stamp, seconds."""
+    t_sent: float
+    t_remote: float
+    t_recv: float
+
+    @property
+    def rtt(self) -> float:
+        return self.t_recv - self.t_sent
+
+    @property
+    def offset(self) -> float:
+        return 0.5 * (self.t_sent + self.t_recv) - self.t_remote
+
+
+class ClockFilter:
+    """Filtered estimate of ``offset = local - remote`` (seconds).
+
+    window: samples kept of each kind. max_rtt_s: round trips slower than this are discarded.
+    span_s: samples older than this (local time) are forgotten, so a drifting clock is followed.
+    """
+
+    def __init__(self, window: int = 64, max_rtt_s: float = 0.1, span_s: float = 30.0):
+        if window < 4:
+            raise ValueError(f"ClockFilter window = {window}; need at least 4 samples")
+        self.window = int(window)
+        self.max_rtt_s = float(max_rtt_s)
+        self.span_s = float(span_s)
+        self._ts: deque[TimesyncSample] = deque(maxlen=self.window)
+        self._arr: deque[tuple[float, float]] = deque(maxlen=self.window)  # (local, local-remote)
+        self._fit: tuple[float, float, float] | None = None   # (t_ref local, offset at ref, skew)
+        self.rejected = 0
+
+    # ------------------------------------------------------------------ input
+    def add_timesync(self, t_sent: float, t_remote: float, t_recv: float) -> bool:
+        """Add a round trip; returns False (and counts it) when it is implausible or too slow."""
+        s = TimesyncSample(float(t_sent), float(t_remote), float(t_recv))
+        if not (math.isfinite(s.rtt) and math.isfinite(s.t_remote)) or s.rtt < 0 \
+                or s.rtt > self.max_rtt_s or s.t_remote < 0:
+            self.rejected += 1
+            return False
+        self._ts.append(s)
+        self._fit = None
+        return True
+
+    def add_arrival(self, t_remote: float, t_arrival: float) -> None:
+        """Add the arrival (local) of a message stamped ``t_remote`` by the autopilot."""
+        if math.isfinite(t_remote) and math.isfinite(t_arrival) and t_remote >= 0:
+            self._arr.append((float(t_arrival), float(t_arrival) - float(t_remote)))
+            if not self._ts:
+                self._fit = None
+
+    def reset(self) -> None:
+        """Forget everything (the autopilot rebooted)."""
+        self._ts.clear()
+        self._arr.clear()
+        self._fit = None
+
+    # ------------------------------------------------------------------ output
+    @property
+    def source(self) -> str | None:
+        """'timesync', 'arrival' or None (no mapping yet)."""
+        if self._ts:
+            return "timesync"
+        if self._arr:
+            return "arrival"
+        return None
+
+    @property
+    def timesync_samples(self) -> int:
+        return len(self._ts)
+
+    def best_rtt(self) -> float:
+        """Shortest round trip in the window (s), NaN without TIMESYNC samples."""
+        return min((s.rtt for s in self._ts), default=float("nan"))
+
+    def offset(self, at_local: float | None = None) -> float:
+        """``local - remote`` in seconds at local time ``at_local`` (default: the newest sample).
+        Raises LookupError when there is no sample at all."""
+        fit = self._solve()
+        if fit is None:
+            raise LookupError("no clock sample yet (no TIMESYNC answer and no timestamped message)")
+        t_ref, off, skew = fit
+        if at_local is None:
+            return off
+        return off + skew * (at_local - t_ref)
+
+    def to_local(self, t_remote: float) -> float:
+        """Autopilot boot time (s) -> local monotonic time (s)."""
+        fit = self._solve()
+        if fit is None:
+            raise LookupError("no clock sample yet")
+        t_ref, off, skew = fit
+        # local = remote + off + skew*(local - t_ref)  => solve for local
+        return (t_remote + off - skew * t_ref) / (1.0 - skew)
+
+    def to_remote(self, t_local: float) -> float:
+        """Local monotonic time (s) -> autopilot boot time (s)."""
+        return t_local - self.offset(t_local)
+
+    # ------------------------------------------------------------------ internals
+    def _prune(self) -> None:
+        newest = max([s.t_recv for s in self._ts] + [a[0] for a in self._arr], default=None)
+        if newest is None:
+            return
+        while self._ts and newest - self._ts[0].t_recv > self.span_s:
+            self._ts.popleft()
+        while self._arr and newest - self._arr[0][0] > self.span_s:
+            self._arr.popleft()
+
+    def _solve(self):
+        if self._fit is not None:
+            return self._fit
+        self._prune()
+        if self._ts:
+            samples = sorted(self._ts, key=lambda s: s.rtt)
+            keep = samples[: max(3, len(samples) // 4)]
+            t = [0.5 * (s.t_sent + s.t_recv) for s in keep]
+            o = [s.offset for s in keep]
+            t_ref = max(t)
+            skew = 0.0
+            if len(keep) >= 8 and (max(t) - min(t)) > 5.0:
+                tm, om = statistics.fmean(t), statistics.fmean(o)
+                den = sum((ti - tm) ** 2 for ti in t)
+                skew = sum((ti - tm) * (oi - om) for ti, oi in zip(t, o)) / den
+                skew = max(-_MAX_SKEW, min(_MAX_SKEW, skew))
+                off = om + skew * (t_ref - tm)
+            else:
+                off = statistics.median(o)
+            self._fit = (t_ref, off, skew)
+        elif self._arr:
+            t_ref = max(a[0] for a in self._arr)
+            self._fit = (t_ref, min(a[1] for a in self._arr), 0.0)
+        return self._fit
+
+
+class RebootDetector:
+    """Detects an autopilot reboot from its boot time going back.
+
+    ``update(t_remote)`` returns True once per reboot: when a boot time is more than
+    ``back_s`` earlier than the largest one seen (small reorderings on UDP are tolerated).
+    """
+
+    def __init__(self, back_s: float = 1.0):
+        self.back_s = float(back_s)
+        self.latest: float | None = None
+        self.reboots = 0
+
+    def update(self, t_remote: float) -> bool:
+        if not math.isfinite(t_remote):
+            return False
+        if self.latest is not None and t_remote < self.latest - self.back_s:
+            self.latest = t_remote
+            self.reboots += 1
+            return True
+        self.latest = t_remote if self.latest is None else max(self.latest, t_remote)
+        return False
+
+    def reset(self) -> None:
+        self.latest = None

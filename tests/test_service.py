@@ -1,0 +1,387 @@
+"""The on-board service against a real MAVLink peer on 127.0.0.1 (tests/test_service_peer.py).
+
+The VO here is a stand-in estimator defined in this file (tests only): its position is a known
+function of the capture time, so what reaches the wire can be checked exactly (time base, units,
+frames, covariance, reset_counter). The real VO's closed loop is tested by the SITL (issue 5).
+"""
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+
+import numpy as np
+import pytest
+
+from companion.config import Config
+from companion.service import Service
+from companion.service.service import sanitize_covariance
+from companion.types import Estimate, Status
+from tests.test_service_peer import M, Peer
+
+T0 = time.monotonic()
+NAN3 = np.full(3, np.nan)
+
+
+def cov_diag(sx, sy, sz, sa=0.02):
+    c = np.zeros(21)
+    c[0], c[6], c[11] = sx * sx, sy * sy, sz * sz
+    c[15] = c[18] = c[20] = sa * sa
+    return c
+
+
+class StandIn:
+    """Stand-in for companion.odometry.VisualOdometry (tests only). x = t - T0 (so the capture
+    time can be read back from the position), y = 2, z = -altitude, yaw 0.5.
+    ``script(t) -> dict`` may override status / position / covariance / reset_counter."""
+
+    def __init__(self, script=None):
+        self.script = script or (lambda t: {})
+        self.calls = []
+
+    def process(self, frame, t, attitude, altitude):
+        self.calls.append((t, attitude, altitude, frame.shape))
+        if attitude is None:
+            return Estimate(t, NAN3, math.nan, np.full(21, np.nan), Status.NO_ATTITUDE)
+        assert all(math.isfinite(v) for v in (attitude.roll, attitude.pitch, attitude.yaw))
+        if not (math.isfinite(altitude) and altitude > 0):
+            return Estimate(t, NAN3, math.nan, np.full(21, np.nan), Status.BAD_ALTITUDE)
+        d = dict(status=Status.OK, position=np.array([t - T0, 2.0, -altitude]),
+                 covariance=cov_diag(0.3, 0.3, 0.4), reset_counter=0, velocity=np.array([1.0, 0, 0]))
+        d.update(self.script(t))
+        return Estimate(t, d["position"], 0.5, d["covariance"], d["status"], features=800,
+                        threshold=400.0, inliers=300, inlier_ratio=0.8,
+                        reset_counter=d["reset_counter"], velocity=d["velocity"])
+
+
+def make_cfg(peer, **sections):
+    base = dict(mavlink={"url": f"udpout:127.0.0.1:{peer.port}", "timesync_hz": 10.0},
+                camera={"width": 64, "height": 48}, output={"fill": "none"})
+    for k, v in sections.items():
+        base.setdefault(k, {}).update(v)
+    return Config().replace(**base)
+
+
+def run_service(cfg, estimator, during, frames="synthetic:64x48@30", **kw):
+    async def main():
+        svc = Service(cfg, estimator=estimator, frames=frames, **kw)
+        stop = asyncio.Event()
+        task = asyncio.create_task(svc.run(stop))
+        try:
+            await during(svc)
+        finally:
+            stop.set()
+            await asyncio.wait_for(task, 5.0)
+        return svc
+    return asyncio.run(main())
+
+
+def sleeper(seconds):
+    async def during(svc):
+        await asyncio.sleep(seconds)
+    return during
+
+
+def test_streams_timesync_and_estimates_on_the_wire():
+    peer = Peer(boot_age=123.456)
+    est = StandIn()
+    try:
+        svc = run_service(make_cfg(peer), est, sleeper(3.5))
+        # stream requests: ATTITUDE >= 50 Hz and DISTANCE_SENSOR, to the autopilot found
+        reqs = {int(m.param1): m.param2 for m in peer.msgs("COMMAND_LONG")
+                if m.command == M.MAV_CMD_SET_MESSAGE_INTERVAL}
+        assert reqs[M.MAVLINK_MSG_ID_ATTITUDE] <= 20000
+        assert M.MAVLINK_MSG_ID_DISTANCE_SENSOR in reqs
+        assert all(m.target_system == 1 and m.target_component == 1 for m in peer.msgs("COMMAND_LONG"))
+        # heartbeat as an onboard controller, component 197, the autopilot's system id
+        hb = peer.msgs("HEARTBEAT")
+        assert hb and hb[0].type == M.MAV_TYPE_ONBOARD_CONTROLLER
+        assert {(m.get_srcSystem(), m.get_srcComponent()) for m in hb} == {(1, 197)}
+        # TIMESYNC: offset within 1 ms of the truth (peer boot0)
+        assert svc.clock.source == "timesync"
+        assert abs(svc.clock.offset() - peer.boot0) < 1e-3, (svc.clock.offset() - peer.boot0)
+        # estimates: fields, units, frames, time base (autopilot boot time for ArduPilot)
+        vpe = peer.timed("VISION_POSITION_ESTIMATE")
+        assert len(vpe) > 40
+        for t_recv, m in vpe:
+            t_capture = T0 + m.x                           # the stand-in's x encodes its t
+            assert abs(m.usec / 1e6 - (t_capture - peer.boot0)) < 1e-3
+            assert 0 <= t_recv - t_capture < 0.2            # on the wire soon after capture
+            assert m.y == pytest.approx(2.0) and m.z == pytest.approx(-20.0, abs=1e-4)  # cm -> m, NED
+            r, p, _ = peer.attitude(m.usec / 1e6)
+            assert m.roll == pytest.approx(r, abs=2e-3) and m.pitch == pytest.approx(p, abs=2e-3)
+            assert m.yaw == pytest.approx(0.5)
+            assert m.covariance[0] == pytest.approx(0.09, rel=1e-5)
+            assert m.covariance[11] == pytest.approx(0.16, rel=1e-5)
+            assert m.reset_counter == 0
+        usecs = [m.usec for _, m in vpe]
+        assert usecs == sorted(usecs)
+        span = (vpe[-1][0] - vpe[len(vpe) // 2][0])
+        assert (len(vpe) - len(vpe) // 2 - 1) / span > 25.0     # ~30 Hz output
+        # the stand-in got the altitude in metres and the attitude at the frame time
+        assert all(a is None or alt == pytest.approx(20.0) for _, a, alt, _ in est.calls)
+        assert est.calls[-1][3] == (48, 64)
+    finally:
+        peer.close()
+
+
+def test_px4_time_base_is_companion_clock_and_timesync_answered():
+    peer = Peer()
+    try:
+        async def during(svc):
+            await asyncio.sleep(1.0)
+            peer.send(M.MAVLink_timesync_message(0, 777))
+            await asyncio.sleep(1.0)
+        svc = run_service(make_cfg(peer, mavlink={"autopilot": "px4"}), StandIn(), during)
+        assert svc.time_base == "companion"
+        answers = [m for m in peer.msgs("TIMESYNC") if m.ts1 == 777]
+        assert len(answers) == 1 and abs(answers[0].tc1 / 1e9 - time.monotonic()) < 5.0
+        vpe = peer.timed("VISION_POSITION_ESTIMATE")
+        assert vpe
+        for t_recv, m in vpe:                           # usec = companion monotonic capture time
+            assert abs(m.usec / 1e6 - (T0 + m.x)) < 1e-5
+    finally:
+        peer.close()
+
+
+def test_lost_is_silent_then_regained_with_statustext_and_reset_on_jump():
+    t_lost = [None]
+
+    def script(t):
+        if t_lost[0] is None:
+            t_lost[0] = t + 1.0
+        if t_lost[0] <= t < t_lost[0] + 0.7:
+            return dict(status=Status.LOST, position=NAN3)
+        if t >= t_lost[0] + 0.7:                        # comes back 50 m away, no VO reset
+            return dict(position=np.array([t - T0 + 50.0, 2.0, -20.0]))
+        return {}
+    peer = Peer()
+    try:
+        svc = run_service(make_cfg(peer, output={"statustext_interval_s": 0.0}), StandIn(script), sleeper(3.0))
+        vpe = peer.timed("VISION_POSITION_ESTIMATE")
+        # nothing sent while lost
+        lost_lo = t_lost[0] - peer.boot0
+        assert not [m for _, m in vpe if lost_lo + 0.01 < m.usec / 1e6 < lost_lo + 0.69]
+        before = [m for _, m in vpe if m.usec / 1e6 < lost_lo]
+        after = [m for _, m in vpe if m.usec / 1e6 > lost_lo + 0.7]
+        assert before and after
+        # the jump came with a reset_counter increment, never a silent jump
+        assert {m.reset_counter for m in before} == {0}
+        assert {m.reset_counter for m in after} == {1}
+        texts = [m.text for m in peer.msgs("STATUSTEXT")]
+        assert any("lost" in t for t in texts) and any("regained" in t for t in texts)
+        assert svc.stats["jump_resets"] == 1
+    finally:
+        peer.close()
+
+
+def test_inflate_option_sends_last_position_with_huge_covariance():
+    def script(t):
+        return dict(status=Status.LOST, position=NAN3) if (t - T0) % 2.0 > 1.0 else {}
+    peer = Peer()
+    try:
+        run_service(make_cfg(peer, output={"when_lost": "inflate", "lost_sigma_m": 50.0}),
+                    StandIn(script), sleeper(2.5))
+        vpe = peer.msgs("VISION_POSITION_ESTIMATE")
+        inflated = [m for m in vpe if m.covariance[0] > 100]
+        normal = [m for m in vpe if m.covariance[0] < 1]
+        assert inflated and normal
+        assert all(m.covariance[0] == pytest.approx(2500.0) for m in inflated)
+        # the inflated ones repeat a previously sent good position (not a new one)
+        good_x = {round(m.x, 5) for m in normal}
+        assert all(round(m.x, 5) in good_x for m in inflated)
+    finally:
+        peer.close()
+
+
+def test_bad_input_garbage_other_systems_nan_attitude_nan_covariance():
+    rng = np.random.default_rng(3)
+    other = M.MAVLink(None, srcSystem=2, srcComponent=1)
+
+    def script(t):
+        return dict(covariance=np.full(21, np.nan)) if int((t - T0) * 10) % 2 else {}
+
+    async def during(svc):
+        for i in range(40):
+            peer.send_raw(bytes(rng.integers(0, 256, 60, dtype=np.uint8)))          # garbage
+            peer.send_raw(b"\xfd\x10" + bytes(rng.integers(0, 256, 20, dtype=np.uint8)))
+            peer.send(M.MAVLink_attitude_message(int(peer.tb() * 1000), 1.0, 1.0, 1.0, 0, 0, 0), other)
+            peer.send(M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0, 0, 4, 3), other)
+            peer.send(M.MAVLink_attitude_message(int(peer.tb() * 1000) + 1, math.nan, 0.0, 0.0, 0, 0, 0))
+            await asyncio.sleep(0.05)
+    peer = Peer()
+    est = StandIn(script)
+    try:
+        svc = run_service(make_cfg(peer), est, during)
+        assert svc.link.stats["rx_bad"] > 10
+        assert svc.stats["other_systems"] >= 40
+        assert svc.stats["att_rejected"] >= 35   # (the first may come before the autopilot is found)
+        assert svc.target == (1, 1)
+        vpe = peer.msgs("VISION_POSITION_ESTIMATE")
+        assert len(vpe) > 30                                   # kept running
+        for m in vpe:
+            assert all(math.isfinite(c) for c in m.covariance)  # never NaN on the wire
+            assert abs(m.roll) < 0.1 and abs(m.pitch) < 0.1    # never system 2's attitude
+        assert svc.stats["cov_replaced"] > 0
+        replaced = [m for m in vpe if m.covariance[0] > 1.0]
+        # fallback: 2 m floor + (20 m * 1.5 deg)^2
+        want = 2.0 ** 2 + (20.0 * math.radians(1.5)) ** 2
+        assert replaced and all(m.covariance[0] == pytest.approx(want, rel=1e-4) for m in replaced)
+    finally:
+        peer.close()
+
+
+def test_signing_on_refuses_unsigned_and_signs_everything(tmp_path):
+    key = bytes(range(32))
+    kf = tmp_path / "key.bin"
+    kf.write_bytes(key)
+    peer = Peer(key=key)                              # signed autopilot: works
+    try:
+        svc = run_service(make_cfg(peer, mavlink={"signing_key": str(kf)}), StandIn(), sleeper(2.0))
+        assert len(peer.msgs("VISION_POSITION_ESTIMATE")) > 20
+        assert peer.mav.signing.goodsig_count > 20 and peer.mav.signing.badsig_count == 0
+        assert svc.link.stats["rx_rejected_signing"] == 0
+    finally:
+        peer.close()
+    peer = Peer(key=None)                             # unsigned autopilot: refused
+    try:
+        svc = run_service(make_cfg(peer, mavlink={"signing_key": str(kf)}), StandIn(), sleeper(1.5))
+        assert svc.link.stats["rx_rejected_signing"] > 20
+        assert not svc.target_found and len(svc.att) == 0
+        assert not peer.msgs("VISION_POSITION_ESTIMATE")
+    finally:
+        peer.close()
+    peer = Peer(key=None)                             # signing off: unsigned works
+    try:
+        svc = run_service(make_cfg(peer), StandIn(), sleeper(1.5))
+        assert svc.target_found and peer.msgs("VISION_POSITION_ESTIMATE")
+    finally:
+        peer.close()
+
+
+def test_autopilot_reboot_rerequests_streams_and_bumps_reset_counter():
+    peer = Peer(boot_age=300.0)
+    holder = {}
+
+    async def during(svc):
+        await asyncio.sleep(1.5)
+        n_req = len([m for m in peer.msgs("COMMAND_LONG")])
+        holder["n_req"] = n_req
+        await asyncio.get_running_loop().run_in_executor(None, peer.reboot, 5.0, 0.5)
+        holder["boot0"] = peer.boot0
+        await asyncio.sleep(2.5)
+    try:
+        svc = run_service(make_cfg(peer), StandIn(), during)
+        assert svc.stats["reboots"] == 1
+        assert len(peer.msgs("COMMAND_LONG")) > holder["n_req"]           # re-requested
+        vpe = peer.msgs("VISION_POSITION_ESTIMATE")
+        after = [m for m in vpe if m.usec / 1e6 < 100]                      # new boot time base
+        assert after and {m.reset_counter for m in after} == {1}
+        assert abs(svc.clock.offset() - holder["boot0"]) < 1e-3
+    finally:
+        peer.close()
+
+
+def test_tcp_link_reconnects_after_the_peer_drops():
+    peer = Peer(mode="tcp")
+
+    async def during(svc):
+        await asyncio.sleep(1.5)
+        await asyncio.get_running_loop().run_in_executor(None, peer.reboot, 150.0, 0.3)
+        await asyncio.sleep(2.5)
+    try:
+        cfg = make_cfg(peer, mavlink={"url": f"tcp:127.0.0.1:{peer.port}", "reconnect_min_s": 0.1})
+        svc = run_service(cfg, StandIn(), during)
+        assert svc.link.stats["reconnects"] >= 1
+        late = peer.timed("VISION_POSITION_ESTIMATE")
+        assert late and late[-1][0] > time.monotonic() - 1.0                # flowing again
+    finally:
+        peer.close()
+
+
+def test_origin_resent_until_global_position_reported():
+    peer = Peer(send_gpi=True)
+
+    async def during(svc):
+        await asyncio.sleep(1.6)
+        peer.gpi_lat = 473977420
+        await asyncio.sleep(1.2)
+    try:
+        cfg = make_cfg(peer, mavlink={"origin": [47.397742, 8.545594, 488.0], "origin_interval_s": 0.3})
+        svc = run_service(cfg, StandIn(), during, frames=None)
+        o = peer.timed("SET_GPS_GLOBAL_ORIGIN")
+        assert len(o) >= 3
+        assert o[0][1].latitude == 473977420 and o[0][1].longitude == 85455940
+        assert o[0][1].altitude == 488000 and o[0][1].target_system == 1
+        assert svc.origin_ok
+        assert o[-1][0] < time.monotonic() - 0.6             # stopped once lat != 0
+    finally:
+        peer.close()
+
+
+def test_camera_stall_and_wrong_size_are_reported_no_position_sent():
+    from companion.service.frames import FrameSource
+
+    class Scripted(FrameSource):
+        kind = "scripted"
+
+        def _run(self, stop):
+            for i in range(200):
+                if stop.is_set():
+                    return
+                t = time.monotonic()
+                if i < 20:
+                    img = np.zeros((48, 64), np.uint8)
+                elif i < 40:
+                    img = np.zeros((40, 64), np.uint8)   # wrong size
+                else:
+                    stop.wait(10)                        # camera stops
+                    return
+                self._emit(img, t, "local", t)
+                stop.wait(1 / 30)
+    peer = Peer()
+    est = StandIn()
+    try:
+        cfg = make_cfg(peer, frames={"timeout_s": 0.5}, output={"statustext_interval_s": 0.0})
+        src = Scripted("scripted", 64, 48)
+        svc = run_service(cfg, est, sleeper(3.5), frames=src)
+        assert src.stats["bad_size"] == 20
+        assert all(shape == (48, 64) for *_, shape in est.calls)      # the VO never saw them
+        texts = [m.text for m in peer.msgs("STATUSTEXT")]
+        assert any("camera stalled" in t for t in texts)
+        assert svc.link.stats["tx_msgs"] > 0 and peer.msgs("HEARTBEAT")  # still alive
+        n_vpe = len(peer.msgs("VISION_POSITION_ESTIMATE"))
+        assert n_vpe <= 20
+    finally:
+        peer.close()
+
+
+def test_extrapolated_fill_keeps_the_rate_when_frames_are_slow():
+    peer = Peer()
+    try:
+        cfg = make_cfg(peer, output={"fill": "extrapolate", "hold_s": 0.3, "rate_hz": 30.0})
+        svc = run_service(cfg, StandIn(), sleeper(3.0), frames="synthetic:64x48@10")
+        vpe = peer.timed("VISION_POSITION_ESTIMATE")
+        late = [t for t, _ in vpe if t > vpe[0][0] + 1.0]
+        rate = (len(late) - 1) / (late[-1] - late[0])
+        assert rate > 25.0
+        assert svc.stats["vpe_fill"] > svc.stats["vpe_sent"]
+        # extrapolated estimates move with the velocity (1 m/s north) and their covariance grows
+        xs = [(m.usec / 1e6, m.x) for _, m in vpe]
+        for (ta, xa), (tb, xb) in zip(xs, xs[1:]):
+            assert tb >= ta
+            if tb - ta > 0:
+                assert (xb - xa) == pytest.approx(tb - ta, abs=2e-3)
+    finally:
+        peer.close()
+
+
+def test_sanitize_covariance():
+    c, rep = sanitize_covariance(cov_diag(0.01, 0.3, 0.3), 30.0, 1.5, 0.05, 2.0)
+    assert not rep and c[0] == pytest.approx(0.05 ** 2) and c[6] == pytest.approx(0.09)
+    c, rep = sanitize_covariance(None, 30.0, 1.5, 0.05, 2.0)
+    assert rep and c[0] == pytest.approx(4 + (30 * math.radians(1.5)) ** 2) and all(map(math.isfinite, c))
+    bad = cov_diag(0.3, 0.3, 0.3)
+    bad[6] = -1.0
+    c, rep = sanitize_covariance(bad, 10.0, 1.5, 0.05, 2.0)
+    assert rep and c[6] > 0
