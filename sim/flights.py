@@ -410,3 +410,199 @@ def make_trajectory(route: str, seed: int = 0, fps: float = 30.0) -> Trajectory:
 def default_camera() -> Camera:
     """640x480, fx = fy = 500 px, nadir mount (the issue's figures use this)."""
     return Camera(640, 480, 500.0, 500.0, 319.5, 239.5)
+
+
+# --------------------------------------------------------------------------------------------
+# Placement over the terrain
+# --------------------------------------------------------------------------------------------
+def _shift(tr: Trajectory, d_ne) -> Trajectory:
+    P = tr.position.copy()
+    P[:, 0] += d_ne[0]
+    P[:, 1] += d_ne[1]
+    return Trajectory(tr.t, P, tr.velocity, tr.acceleration, tr.attitude, tr.rates, tr.route)
+
+
+def fit_to_map(tr: Trajectory, terrain) -> Trajectory:
+    """Move the route so its bounding box is centred on a finite map (OrthoTerrain); raise
+    ValueError naming the sizes if the route does not fit on it."""
+    shape = getattr(terrain, "shape", None)
+    if shape is None:
+        return tr
+    H, W = shape
+    n0, e0, mpp = terrain.n0, terrain.e0, terrain.mpp
+    lo, hi = tr.position[:, :2].min(axis=0), tr.position[:, :2].max(axis=0)
+    centre_map = np.array([n0 + H * mpp / 2, e0 + W * mpp / 2])
+    tr = _shift(tr, centre_map - (lo + hi) / 2)
+    alt = float(-tr.position[:, 2].min())
+    need = hi - lo + alt                          # about half a footprint on each side
+    have = np.array([H * mpp, W * mpp])
+    if np.any(need > have):
+        raise ValueError(f"route {tr.route!r} needs about {need[0]:.0f} x {need[1]:.0f} m (north x east, "
+                         f"with the camera footprint) but the map covers {have[0]:.0f} x {have[1]:.0f} m; "
+                         "use a bigger map, a shorter --seconds or another route")
+    return tr
+
+
+def place_over_low_texture(tr: Trajectory, terrain, seed: int, target: float = 0.35,
+                           spread_m: float = 600.0) -> Trajectory:
+    """Shift the route (a grid of candidate offsets) so that about ``target`` of its path lies
+    over low-texture ground (parks, ponds, plain roofs and asphalt): texture = intensity
+    standard deviation of a 12 x 12 m patch sampled at 1 m under each path point (every 10 m);
+    "low" = below the 15th percentile of all candidates' patches."""
+    rng = np.random.default_rng([seed, 99])
+    step = max(1, int(10.0 / max(tr.path_length() / len(tr), 1e-6)))
+    pts = tr.position[::step, :2]
+    gx, gy = np.meshgrid(np.linspace(-6, 6, 9), np.linspace(-6, 6, 9))
+    base = rng.uniform(-spread_m, spread_m, 2)
+    offs = [base + np.array([a, b]) for a in np.linspace(-spread_m, spread_m, 7)
+            for b in np.linspace(-spread_m, spread_m, 7)]
+    stds = []
+    for o in offs:
+        n = (pts[:, 0:1] + o[0] + gx.ravel()[None]).ravel()
+        e = (pts[:, 1:2] + o[1] + gy.ravel()[None]).ravel()
+        v = np.asarray(terrain.sample(n, e, np.full(n.shape, 1.0)), float).reshape(len(pts), -1)
+        stds.append(v.std(axis=1))
+    thr = np.percentile(np.concatenate(stds), 15)
+    frac = np.array([(s < thr).mean() for s in stds])
+    best = int(np.argmin(np.abs(frac - target)))
+    return _shift(tr, offs[best])
+
+
+# --------------------------------------------------------------------------------------------
+# Flight folder generation
+# --------------------------------------------------------------------------------------------
+PRESETS = ("hard", "clean")
+
+
+def _telemetry_rows(tr_dense: Trajectory, duration: float, preset: str, seed: int, terrain):
+    """Sorted telemetry rows (t, roll, pitch, yaw, altitude) with None for missing cells, and a
+    description. See the module docstring for the presets."""
+    rng = np.random.default_rng([seed, 4242])
+    t_lo, t_hi = -0.2, duration + 0.2
+    rows = []
+
+    def agl(s: Trajectory) -> np.ndarray:
+        return -s.position[:, 2] - np.asarray(terrain.height(s.position[:, 0], s.position[:, 1]), float)
+
+    def wrap(a):
+        return (a + np.pi) % (2 * np.pi) - np.pi
+
+    if preset == "clean":
+        ta = np.arange(t_lo, t_hi, 1 / 50.0)
+        s = tr_dense.sample(ta)
+        h = agl(s)
+        for k in range(len(ta)):
+            rows.append((ta[k], s.attitude[k, 0], s.attitude[k, 1], wrap(s.attitude[k, 2]), h[k]))
+        info = {"attitude": "50 Hz, exact", "altitude": "50 Hz, exact AGL (vertical, above the relief)"}
+        return rows, info
+    lat, sig_att = 0.010, math.radians(0.25)
+    ta = np.arange(t_lo, t_hi, 1 / 50.0) + rng.uniform(0, 0.02)
+    s = tr_dense.sample(ta - lat)                     # stamped t, measured at t - 10 ms
+    att = s.attitude + rng.normal(0, sig_att, s.attitude.shape)
+    for k in range(len(ta)):
+        rows.append((ta[k], att[k, 0], att[k, 1], wrap(att[k, 2]), None))
+    th = np.arange(t_lo, t_hi, 1 / 20.0) + rng.uniform(0, 0.05)
+    h = agl(tr_dense.sample(th))
+    meas = h + rng.normal(0, 1, len(h)) * (0.03 + 0.005 * h)
+    glitch = rng.random(len(h)) < 1 / 150.0           # about one every 7.5 s
+    glitch[:10] = False                               # not during initialisation
+    factor = np.where(rng.random(len(h)) < 0.5, rng.uniform(0.25, 0.6, len(h)), rng.uniform(1.6, 3.0, len(h)))
+    meas = np.where(glitch, h * factor, meas)
+    for k in range(len(th)):
+        rows.append((th[k], None, None, None, max(float(meas[k]), 0.05)))
+    rows.sort(key=lambda r: r[0])
+    info = {"attitude": "50 Hz, stamped 10 ms late, 0.25 deg 1-sigma noise per axis",
+            "altitude": "rangefinder 20 Hz, AGL (vertical), 1-sigma 3 cm + 0.5 %, "
+                        f"{int(glitch.sum())} one-sample glitches (x0.25-0.6 or x1.6-3)",
+            "glitch_times": [round(float(x), 3) for x in th[glitch]]}
+    return rows, info
+
+
+def generate_flight(route: str, out_dir, seed: int = 0, preset: str = "hard", fps: float = 30.0,
+                    duration: float | None = None, camera: Camera | None = None, terrain=None,
+                    progress: bool = True, overwrite: bool = False) -> Path:
+    """Render a scripted flight into a flight folder; returns its path.
+
+    route: a key of ROUTES. seed: everything random (placement, turbulence, telemetry noise,
+    renderer noise and exposure) follows from it. preset: "hard" or "clean" (module docstring).
+    fps: frame rate. duration: only the first ``duration`` seconds (None = whole route).
+    camera: default :func:`default_camera` (640x480, f = 500 px). terrain: a sim.terrain terrain
+    (default ProceduralTerrain(seed)). progress: tqdm bar on stderr.
+    """
+    from sim.render import Renderer, RenderOptions
+    from sim.terrain import ProceduralTerrain
+    from companion.types import Attitude
+
+    if preset not in PRESETS:
+        raise ValueError(f"preset = {preset!r}; choose one of: {', '.join(PRESETS)}")
+    if not fps > 0:
+        raise ValueError(f"fps = {fps!r} must be > 0")
+    if duration is not None and not duration > 0:
+        raise ValueError(f"duration = {duration!r} s must be > 0")
+    camera = camera or default_camera()
+    terrain = terrain if terrain is not None else ProceduralTerrain(seed=seed)
+    dense = dense_trajectory(route, seed)
+    if route == "lowtex" and getattr(terrain, "shape", None) is None:
+        dense = place_over_low_texture(dense, terrain, seed)
+    dense = fit_to_map(dense, terrain)
+    if duration is not None:
+        dense = dense.truncate(duration)
+    # keep the whole flight above the ground (relief)
+    n_frames = int(math.floor(dense.duration * fps + 1e-9)) + 1
+    frames = dense.sample(np.arange(n_frames) / fps)
+
+    if preset == "hard":
+        opts = RenderOptions.hard(seed)
+        if ROUTES[route].lighting:
+            # lighting changes: larger and more frequent exposure steps and drift (a global
+            # brightness change per frame: cloud shadows moving across the view are not modelled)
+            opts = opts.replace(ae_step=0.45, ae_step_period_s=2.5, ae_drift=0.25, ae_drift_period_s=15.0)
+        image_format, quality = "jpg", int(opts.jpeg_quality or 85)
+        opts = opts.replace(jpeg_quality=None, fps=float(fps))   # the writer does the (one) JPEG
+    else:
+        opts = RenderOptions.clean().replace(fps=float(fps))
+        if ROUTES[route].lighting:
+            opts = opts.replace(auto_exposure=True, ae_step=0.45, ae_step_period_s=2.5, ae_drift=0.25,
+                                ae_drift_period_s=15.0)
+        image_format, quality = "png", 95
+    renderer = Renderer(terrain, opts)
+    rows, tel_info = _telemetry_rows(dense, dense.duration, preset, seed, terrain)
+    meta = {
+        "generator": "sim.flights.generate_flight",
+        "route": route, "description": ROUTES[route].description, "seed": int(seed),
+        "preset": preset, "fps": float(fps), "frames": int(n_frames),
+        "duration_s": round(float(dense.duration), 3),
+        "path_length_m": round(float(frames.path_length()), 2),
+        "terrain": type(terrain).__name__ + (f"(seed={seed})" if hasattr(terrain, "seed") else
+                                             f"({getattr(terrain, 'source', '')})"),
+        "mpp": float(terrain.mpp),
+        "telemetry": tel_info,
+        "render": {k: v for k, v in opts.__dict__.items()},
+        "image_format": image_format, "jpeg_quality": quality if image_format == "jpg" else None,
+        "groundtruth": "frame times, true optical-centre position (NED) and body attitude",
+    }
+    out = Path(out_dir)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=n_frames, unit="frame", desc=f"render {route}", dynamic_ncols=True)
+    try:
+        with FlightWriter(out, camera, image_format=image_format, jpeg_quality=quality, meta=meta,
+                          overwrite=overwrite) as w:
+            for row in rows:
+                r, p, y, h = row[1:]
+                w.add_telemetry(row[0], r, p, y, h)
+            q = quat_xyzw_from_euler(frames.attitude[:, 0], frames.attitude[:, 1], frames.attitude[:, 2])
+            for i in range(n_frames):
+                w.add_groundtruth(frames.t[i], frames.position[i], q[i])
+            for i in range(n_frames):
+                att = Attitude(*(float(a) for a in frames.attitude[i]))
+                img = renderer.render(camera, frames.position[i], att, velocity_ned=frames.velocity[i],
+                                      rates=frames.rates[i], frame_index=i)
+                w.add_frame(frames.t[i], img)
+                if bar is not None:
+                    bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    return out
