@@ -544,10 +544,9 @@ def generate_flight(route: str, out_dir, seed: int = 0, preset: str = "hard", fp
     dense = dense_trajectory(route, seed)
     if route == "lowtex" and getattr(terrain, "shape", None) is None:
         dense = place_over_low_texture(dense, terrain, seed)
-    dense = fit_to_map(dense, terrain)
     if duration is not None:
         dense = dense.truncate(duration)
-    # keep the whole flight above the ground (relief)
+    dense = fit_to_map(dense, terrain)
     n_frames = int(math.floor(dense.duration * fps + 1e-9)) + 1
     frames = dense.sample(np.arange(n_frames) / fps)
 
