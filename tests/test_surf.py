@@ -1,0 +1,148 @@
+"""companion.surf API behaviour: Keypoints, pyramid re-thresholding, masks, options, degenerate
+and invalid input. Real images from ../shared when present, else a synthetic texture."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from companion.surf import HessianPyramid, Keypoints, describe, detect, responses
+
+SHARED = Path(__file__).parents[1].parent / "shared"
+
+
+def real_image() -> np.ndarray:
+    p = SHARED / "surf-reference" / "images" / "aukerman_park.png"
+    if p.is_file():
+        return cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+    rng = np.random.default_rng(1)       # fallback: blurred noise texture with blobs
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (480, 640)).astype(np.float32), (0, 0), 3)
+    return cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def img():
+    return real_image()
+
+
+def test_keypoints_container(img):
+    kp = detect(img, 1000)
+    assert len(kp) > 50
+    assert kp.pts.shape == (len(kp), 2) and kp.pts.dtype == np.float32
+    assert np.all((kp.angle >= 0) & (kp.angle < 360))
+    assert np.all(np.diff(kp.response) <= 0)          # strongest first, as OpenCV
+    assert set(np.unique(kp.laplacian)) <= {-1, 1}
+    assert np.all(kp.size >= 9) and np.all(kp.octave >= 0) and np.all(kp.octave < 4)
+    sub = kp.subset(np.array([2, 0]))
+    assert len(sub) == 2 and sub.x[1] == kp.x[0]
+    cvk = kp.subset(np.arange(3)).to_cv()
+    assert isinstance(cvk[0], cv2.KeyPoint) and cvk[1].pt == (float(kp.x[1]), float(kp.y[1]))
+    assert cvk[0].class_id == kp.laplacian[0] and cvk[0].size == kp.size[0]
+    e = Keypoints.empty()
+    assert len(e) == 0 and e.pts.shape == (0, 2) and describe(img, e).shape == (0, 64)
+    with pytest.raises(ValueError, match="entries"):
+        Keypoints(kp.x, kp.y[:-1], kp.size, kp.angle, kp.response, kp.octave, kp.laplacian)
+
+
+def test_pyramid_rethreshold_without_recompute(img):
+    pyr = responses(img)
+    assert isinstance(pyr, HessianPyramid)
+    dets_before = [d.copy() for d in pyr.dets]
+    k_low = pyr.keypoints(300)
+    passes = pyr.nms_passes
+    for thr in (400, 1000, 3000):            # higher thresholds: no new NMS, same as detect()
+        k = pyr.keypoints(thr)
+        assert pyr.nms_passes == passes
+        assert pyr.count(thr) == len(k)
+        ref = detect(img, thr)
+        assert np.array_equal(k.x, ref.x) and np.array_equal(k.angle, ref.angle)
+    assert all(np.array_equal(a, b) for a, b in zip(dets_before, pyr.dets))
+    assert pyr.count(300) == len(k_low) >= pyr.count(1000)
+    pyr.keypoints(100)                       # lower than ever asked: one more NMS, same Hessian
+    assert pyr.nms_passes == passes + 1
+
+
+def test_mask(img):
+    mask = np.zeros_like(img)
+    mask[100:380, 150:500] = 255
+    kp = detect(img, 500, mask=mask)
+    full = detect(img, 500)
+    assert 0 < len(kp) < len(full)
+    xi, yi = np.rint(kp.x).astype(int), np.rint(kp.y).astype(int)
+    assert np.all(mask[yi, xi] > 0)
+    with pytest.raises(ValueError, match="shape"):
+        detect(img, 500, mask=mask[:-1])
+    with pytest.raises(TypeError, match="uint8"):
+        detect(img, 500, mask=mask.astype(bool))
+
+
+def test_options(img):
+    kp = detect(img, 1500)
+    d64 = describe(img, kp)
+    d128 = describe(img, kp, extended=True)
+    assert d64.shape == (len(kp), 64) and d128.shape == (len(kp), 128)
+    assert d64.dtype == np.float32 and np.allclose(np.linalg.norm(d128, axis=1), 1, atol=1e-4)
+    up = detect(img, 1500, upright=True)
+    assert np.all(up.angle == 270.0) and np.array_equal(up.x, kp.x)
+    du = describe(img, up, upright=True)
+    assert np.allclose(np.linalg.norm(du, axis=1), 1, atol=1e-4)
+    # fast and exact descriptors agree closely
+    de = describe(img, kp, exact=True)
+    assert np.median(np.linalg.norm(de - d64, axis=1)) < 0.05
+    # float32 input on the 0-255 scale gives the same keypoints
+    kf = detect(img.astype(np.float32), 1500)
+    assert len(kf) == len(kp) and np.allclose(kf.x, kp.x, atol=1e-3)
+    df = describe(img.astype(np.float32), kf)
+    assert np.median(np.linalg.norm(df - d64, axis=1)) < 0.02
+
+
+def test_degenerate_images(img):
+    assert len(detect(np.full((480, 640), 128, np.uint8), 0.0)) == 0     # uniform: nothing
+    for shape in ((1, 1), (5, 7), (20, 20), (2, 400)):                     # too small: empty
+        assert len(detect(np.random.default_rng(0).integers(0, 255, shape, dtype=np.uint8), 10)) == 0
+    # huge: more pixels than an int32 integral holds -> float64 path, still works
+    big = np.tile(img, (7, 5))
+    assert big.size * 255 > 2 ** 31
+    kp = detect(big, 3000, octaves=2)
+    small = detect(img, 3000, octaves=2)
+    inner = (small.x > 40) & (small.x < 600) & (small.y > 40) & (small.y < 440)
+    # the tile at (row 3, col 2) finds the same interior keypoints as the single image
+    sel = (kp.x >= 2 * 640 + 40) & (kp.x < 2 * 640 + 600) & (kp.y >= 3 * 480 + 40) & (kp.y < 3 * 480 + 440)
+    assert abs(int(sel.sum()) - int(inner.sum())) <= 0.02 * inner.sum() + 2
+    nan = np.zeros((64, 64), np.float32)
+    nan[3, 4] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        detect(nan, 10)
+    nan[3, 4] = np.inf
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        describe(nan, Keypoints.empty())
+
+
+def test_bad_input_types(img):
+    for bad in (img.astype(np.float64), img.astype(np.int16), img.astype(np.uint16)):
+        with pytest.raises(TypeError, match="dtype"):
+            detect(bad, 100)
+    with pytest.raises(ValueError, match="2-D"):
+        detect(np.dstack([img] * 3), 100)
+    with pytest.raises(TypeError, match="numpy"):
+        detect(img.tolist(), 100)
+    with pytest.raises(TypeError, match="Keypoints"):
+        describe(img, np.zeros((3, 2)))
+
+
+def test_bad_settings(img):
+    for thr in (-1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="threshold"):
+            detect(img, thr)
+    with pytest.raises(TypeError, match="threshold"):
+        detect(img, "high")
+    for octaves, layers in ((0, 3), (4, 0), (9, 3), (2.5, 3), (True, 3)):
+        with pytest.raises(ValueError, match="octaves|layers"):
+            detect(img, 100, octaves=octaves, layers=layers)
+    kp = detect(img, 3000)
+    noangle = Keypoints(kp.x, kp.y, kp.size, np.full(len(kp), -1, np.float32), kp.response,
+                        kp.octave, kp.laplacian)
+    with pytest.raises(ValueError, match="orientation"):
+        describe(img, noangle)
