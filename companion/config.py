@@ -274,10 +274,15 @@ class MavlinkConfig:
         elif self.origin and not (-90 <= self.origin[0] <= 90 and -180 <= self.origin[1] <= 180):
             errs.append(f"origin = {list(self.origin)!r}: latitude must be in [-90, 90] and "
                         f"longitude in [-180, 180]")
-        scheme = self.url.split(":", 1)[0]
+        scheme, _, rest = self.url.partition(":")
+        where, _, port = rest.rpartition(":")
         if scheme not in ("udpin", "udpout", "udp", "tcp", "serial"):
             errs.append(f"url = {self.url!r}: scheme must be udpin, udpout, tcp or serial "
                         f"(e.g. 'udpin:127.0.0.1:14550', 'serial:/dev/serial0:921600')")
+        elif not where or not port.isdigit():
+            errs.append(f"url = {self.url!r}: expected {scheme}:" +
+                        ("DEVICE:BAUD, e.g. 'serial:/dev/serial0:921600'" if scheme == "serial"
+                         else "HOST:PORT, e.g. 'udpin:127.0.0.1:14550'"))
         return errs
 
 

@@ -202,6 +202,10 @@ def test_bad_input_garbage_other_systems_nan_attitude_nan_covariance():
         return dict(covariance=np.full(21, np.nan)) if int((t - T0) * 10) % 2 else {}
 
     async def during(svc):
+        for _ in range(60):                      # "the first autopilot heard" is system 1 here
+            if svc.target_found:
+                break
+            await asyncio.sleep(0.05)
         for i in range(40):
             peer.send_raw(bytes(rng.integers(0, 256, 60, dtype=np.uint8)))          # garbage
             peer.send_raw(b"\xfd\x10" + bytes(rng.integers(0, 256, 20, dtype=np.uint8)))
@@ -227,6 +231,25 @@ def test_bad_input_garbage_other_systems_nan_attitude_nan_covariance():
         # fallback: 2 m floor + (20 m * 1.5 deg)^2
         want = 2.0 ** 2 + (20.0 * math.radians(1.5)) ** 2
         assert replaced and all(m.covariance[0] == pytest.approx(want, rel=1e-4) for m in replaced)
+    finally:
+        peer.close()
+
+
+def test_configured_target_system_ignores_an_autopilot_that_speaks_first():
+    other = M.MAVLink(None, srcSystem=2, srcComponent=1)
+
+    async def during(svc):
+        for _ in range(30):
+            peer.send(M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0, 0, 4, 3), other)
+            peer.send(M.MAVLink_attitude_message(int(peer.tb() * 1000), 1.0, 1.0, 1.0, 0, 0, 0), other)
+            await asyncio.sleep(0.05)
+    peer = Peer()
+    try:
+        svc = run_service(make_cfg(peer, mavlink={"target_system": 1}), StandIn(), during)
+        assert svc.target == (1, 1)
+        vpe = peer.msgs("VISION_POSITION_ESTIMATE")
+        assert vpe and all(abs(m.roll) < 0.1 for m in vpe)
+        assert all(m.target_system == 1 for m in peer.msgs("COMMAND_LONG"))
     finally:
         peer.close()
 

@@ -292,7 +292,10 @@ class FolderSource(FrameSource):
         self.flight = None
         if (root / "frames.csv").is_file():
             from companion.flight import load_flight
-            self.flight = load_flight(root)
+            try:
+                self.flight = load_flight(root)
+            except ValueError as e:       # FlightFormatError: file, line, what is wrong
+                raise FrameSourceError(f"flight folder {spec!r}: {e}") from None
             self.n = len(self.flight)
         else:
             self.files = sorted(p for p in root.iterdir() if p.suffix.lower() in IMAGE_EXT)

@@ -77,7 +77,8 @@ def parse_url(url: str) -> LinkURL:
         raise LinkError(f"MAVLink URL {url!r}: unknown scheme {scheme!r}; use udpin, udpout, tcp "
                         f"or serial")
     host, sep, port = rest.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+    lowest = 0 if scheme == "udpin" else 1          # udpin port 0 = any free port
+    if not sep or not host or not port.isdigit() or not lowest <= int(port) < 65536:
         raise LinkError(f"MAVLink URL {url!r}: expected {scheme}:HOST:PORT with a port in "
                         f"1..65535, e.g. {scheme}:127.0.0.1:14550")
     if scheme == "udpout" and host in ("0.0.0.0", "::"):

@@ -15,9 +15,12 @@ Two kinds of samples feed :class:`ClockFilter`:
    ``TIMESYNC(tc1=0, ts1=local_ns)``; the autopilot answers ``tc1=its_ns, ts1=our ts1``. With the
    send time ``s`` and receive time ``r`` (local) and the autopilot's ``tc1`` (remote), the offset
    is ``(s + r)/2 - tc1`` if the two legs take equal time; its error is at most half the round
-   trip time (RTT). The filter keeps the samples of a recent window, takes the quarter with the
-   shortest RTT (least queueing) and fits offset + drift (skew, clamped to +-200 ppm) through
-   them; with few samples it takes their median.
+   trip time (RTT). Since ``tc1`` was stamped between ``s`` and ``r``, every sample bounds the
+   offset to ``[s - tc1, r - tc1]``; the filter intersects these intervals over a recent window
+   (NTP-style), so the result is as good as the fastest outgoing and the fastest returning leg
+   seen, not the average one. Drift (skew, within +-200 ppm) is the one that makes the intervals
+   agree best (widest intersection) over spans > 5 s, and is removed first. If the intervals do not intersect
+   (a clock step), the median of the shortest-RTT quarter is used.
 2. **Arrival times** of messages that carry ``time_boot_ms`` (ATTITUDE, ...): ``arrival - remote``
    is the offset plus the transport latency (>= 0), so the minimum over a window (the lower
    envelope) approaches the offset from above. Used only while no TIMESYNC sample is available
@@ -155,20 +158,35 @@ class ClockFilter:
             return self._fit
         self._prune()
         if self._ts:
-            samples = sorted(self._ts, key=lambda s: s.rtt)
-            keep = samples[: max(3, len(samples) // 4)]
-            t = [0.5 * (s.t_sent + s.t_recv) for s in keep]
-            o = [s.offset for s in keep]
-            t_ref = max(t)
+            samples = list(self._ts)
+            mids = [0.5 * (s.t_sent + s.t_recv) for s in samples]
+            t_ref = max(mids)
+            best = sorted(range(len(samples)), key=lambda i: samples[i].rtt)
+            keep = best[: max(3, len(best) // 4)]
             skew = 0.0
-            if len(keep) >= 8 and (max(t) - min(t)) > 5.0:
-                tm, om = statistics.fmean(t), statistics.fmean(o)
-                den = sum((ti - tm) ** 2 for ti in t)
-                skew = sum((ti - tm) * (oi - om) for ti, oi in zip(t, o)) / den
-                skew = max(-_MAX_SKEW, min(_MAX_SKEW, skew))
-                off = om + skew * (t_ref - tm)
-            else:
-                off = statistics.median(o)
+            if max(mids) - min(mids) > 5.0 and len(samples) >= 8:
+                # The skew that makes the intervals agree best: width(k) = min(hi) - max(lo) is
+                # concave in k, so a ternary search finds its maximum.
+                def width(k):
+                    lo_ = max(s.t_sent - s.t_remote - k * (m - t_ref) for s, m in zip(samples, mids))
+                    hi_ = min(s.t_recv - s.t_remote - k * (m - t_ref) for s, m in zip(samples, mids))
+                    return hi_ - lo_
+                a_, b_ = -_MAX_SKEW, _MAX_SKEW
+                for _ in range(40):
+                    m1, m2 = a_ + (b_ - a_) / 3, b_ - (b_ - a_) / 3
+                    if width(m1) < width(m2):
+                        a_ = m1
+                    else:
+                        b_ = m2
+                skew = 0.5 * (a_ + b_)
+            # Interval intersection: the autopilot stamped tc1 between our send and receive, so
+            # each sample bounds the (de-skewed) offset to [t_sent - tc1, t_recv - tc1].
+            lo = max(s.t_sent - s.t_remote - skew * (m - t_ref) for s, m in zip(samples, mids))
+            hi = min(s.t_recv - s.t_remote - skew * (m - t_ref) for s, m in zip(samples, mids))
+            if lo <= hi:
+                off = 0.5 * (lo + hi)
+            else:   # inconsistent samples (clock step, wrong skew): robust median
+                off = statistics.median(samples[i].offset - skew * (mids[i] - t_ref) for i in keep)
             self._fit = (t_ref, off, skew)
         elif self._arr:
             t_ref = max(a[0] for a in self._arr)

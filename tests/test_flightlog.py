@@ -1,0 +1,92 @@
+"""Flight log: append-only JSON lines, fsync at least every fsync_s, rotation, read back, TUM."""
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from companion.service.flightlog import FlightLog, export_tum, log_files, read_log
+
+
+def test_records_reach_the_disk_within_fsync_s_and_read_back(tmp_path):
+    log = FlightLog(tmp_path, fsync_s=0.2)
+    try:
+        for i in range(50):
+            log.write("est", t=float(i), x=i * 0.5, y=1.0, z=-20.0, roll=0.0, pitch=0.0, yaw=0.1,
+                      status="ok", sent="vpe", residual=math.nan)
+        time.sleep(0.5)
+        # without close: another reader sees every record on disk, and the file was fsync'ed
+        recs = list(read_log(tmp_path))
+        assert len(recs) == 50 and recs[10]["x"] == 5.0 and recs[0]["residual"] is None
+        assert log.fsyncs >= 1
+    finally:
+        log.close()
+
+
+def test_fsync_happens_at_least_every_fsync_s_while_writing(tmp_path):
+    log = FlightLog(tmp_path, fsync_s=0.25)
+    t_end = time.monotonic() + 1.3
+    while time.monotonic() < t_end:
+        log.write("est", t=time.monotonic())
+        time.sleep(0.01)
+    n = log.fsyncs
+    log.close()
+    assert n >= 4       # 1.3 s / 0.25 s
+
+
+def test_rotation_keeps_files_and_truncated_line_is_skipped(tmp_path):
+    log = FlightLog(tmp_path, max_bytes=2048, keep_files=3, fsync_s=0.1)
+    for i in range(300):
+        log.write("est", t=float(i), x=float(i), y=0.0, z=-10.0, roll=0.0, pitch=0.0, yaw=0.0)
+    log.close()
+    files = log_files(tmp_path)
+    assert len(files) == 3                       # older ones deleted
+    ts = [r["t"] for r in read_log(tmp_path)]
+    assert ts == sorted(ts) and ts[-1] == 299.0 and len(ts) < 300
+    with open(files[-1], "a") as f:              # a power cut in the middle of a line
+        f.write('{"k":"est","t":300.0,"x":')
+    assert [r["t"] for r in read_log(tmp_path)][-1] == 299.0
+
+
+def test_export_tum_and_cli(tmp_path):
+    log = FlightLog(tmp_path / "log")
+    log.write("start", config={})
+    for i in range(10):
+        log.write("est", t=100.0 + i / 30, x=float(i), y=2.0, z=-30.0, roll=0.0, pitch=0.0,
+                  yaw=math.pi / 2, sent="vpe" if i % 2 else None)
+    log.write("est", t=101.0, x=None, y=None, z=None, status="lost")
+    log.close()
+    n = export_tum(tmp_path / "log", tmp_path / "a.tum")
+    assert n == 10
+    rows = np.loadtxt(tmp_path / "a.tum")
+    assert rows.shape == (10, 8) and rows[3, 1] == 3.0 and rows[3, 3] == -30.0
+    assert rows[0, 6] == pytest.approx(math.sqrt(0.5)) and rows[0, 7] == pytest.approx(math.sqrt(0.5))
+    out = subprocess.run([sys.executable, "-m", "companion.service.flightlog", str(tmp_path / "log"),
+                          "--tum", str(tmp_path / "b.tum"), "--sent-only", "--summary"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "wrote 5 poses" in out.stdout and "est" in out.stdout
+    bad = subprocess.run([sys.executable, "-m", "companion.service.flightlog", str(tmp_path / "none")],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "no flight log" in bad.stderr
+
+
+def test_frames_beside_the_log_form_a_flight_folder(tmp_path):
+    from companion.flight import load_flight
+    from companion.geometry import Camera
+    from companion.types import Attitude
+    cam = Camera(64, 48, 50.0, 50.0, 31.5, 23.5)
+    log = FlightLog(tmp_path, frames_every=2, camera=cam)
+    for i in range(6):
+        log.frame(10.0 + i / 30, np.full((48, 64), i * 10, np.uint8), Attitude(0.01, 0.02, 0.3), 25.0)
+    log.close()
+    folder = next(tmp_path.glob("frames-*"))
+    fl = load_flight(folder)
+    assert len(fl) == 3
+    t, img = next(fl.iter_frames())
+    assert t == pytest.approx(10.0) and img.shape == (48, 64)
+    ts, alt = fl.telemetry.altitude_samples()
+    assert len(ts) == 3 and alt[0] == pytest.approx(25.0)

@@ -1,0 +1,108 @@
+"""`companion run` as a real subprocess: SIGTERM within 2 s, clear fatal errors, config errors,
+works with no config file, talks MAVLink to a real peer."""
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from tests.test_service_peer import M, Peer
+
+EXE = [sys.executable, "-m", "companion.cli", "run"]
+
+
+def start(args, **kw):
+    return subprocess.Popen(EXE + args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"), **kw)
+
+
+def wait_for(pred, timeout):
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_run_without_config_talks_to_the_autopilot_and_stops_on_sigterm_within_2s(tmp_path):
+    peer = Peer()
+    proc = start(["--mavlink", f"udpout:127.0.0.1:{peer.port}", "--log-json",
+                  "--log-dir", str(tmp_path / "log")])
+    try:
+        assert wait_for(lambda: any(m.command == M.MAV_CMD_SET_MESSAGE_INTERVAL
+                                    for m in peer.msgs("COMMAND_LONG")), 20.0), proc.stderr
+        hb = peer.msgs("HEARTBEAT")
+        assert hb and hb[0].type == M.MAV_TYPE_ONBOARD_CONTROLLER and hb[0].get_srcComponent() == 197
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=5.0)
+        dt = time.monotonic() - t0
+        err = proc.stderr.read()
+        assert rc == 0, err
+        assert dt < 2.0, dt
+        assert '"msg": "SIGTERM: stopping"' in err          # JSON lines on stderr
+        assert list((tmp_path / "log").glob("flight-*.jsonl"))
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        peer.close()
+
+
+def test_sigterm_while_frames_flow_stops_within_2s():
+    peer = Peer()
+    # a frame source + the default estimator: needs the VO core; without it the error is clear
+    proc = start(["--mavlink", f"udpout:127.0.0.1:{peer.port}", "--frames", "synthetic:640x480@30"])
+    try:
+        time.sleep(4.0)
+        if proc.poll() is not None:
+            err = proc.stderr.read()
+            assert proc.returncode == 1 and "VO core" in err, err
+            pytest.skip("the VO core (companion.odometry.VisualOdometry) is not in the tree yet")
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=5.0)
+        assert time.monotonic() - t0 < 2.0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        peer.close()
+
+
+@pytest.mark.parametrize("args,code,words", [
+    (["--mavlink", "udpin:127.0.0.1"], 2, "[mavlink] url"),
+    (["--set", "output.when_lost=maybe"], 2, "when_lost = 'maybe' is not allowed"),
+    (["--set", "nosuch.key=1"], 2, "unknown section"),
+    (["--set", "output"], 2, "SECTION.KEY=VALUE"),
+    (["--frames", "/nonexistent/video.mp4"], 1, "no such file"),
+    (["--mavlink", "udpin:127.0.0.1:14551", "--set", "mavlink.signing_key='/nonexistent/key'"], 1,
+     "signing key file"),
+])
+def test_fatal_and_config_errors_exit_nonzero_with_the_reason(args, code, words):
+    p = subprocess.run(EXE + args, capture_output=True, text=True, timeout=30)
+    assert p.returncode == code, p.stderr
+    assert words in p.stderr
+
+
+def test_config_file_mistakes_are_named(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text('[mavlink]\nurl = "udpin:127.0.0.1:14550"\nattitude_hz = "fast"\n'
+                 '[output]\nrate_hz = 0.1\nbogus = 1\n')
+    p = subprocess.run(EXE + ["--config", str(f)], capture_output=True, text=True, timeout=30)
+    assert p.returncode == 2
+    assert "attitude_hz" in p.stderr and "bogus" in p.stderr and str(f) in p.stderr
+
+
+def test_port_in_use_is_a_clear_fatal_error():
+    import socket
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    try:
+        p = subprocess.run(EXE + ["--mavlink", f"udpin:127.0.0.1:{port}"], capture_output=True,
+                           text=True, timeout=30)
+        assert p.returncode == 1 and "in use" in p.stderr.lower()
+    finally:
+        s.close()
