@@ -474,7 +474,8 @@ def place_over_low_texture(tr: Trajectory, terrain, seed: int, target: float = 0
 PRESETS = ("hard", "clean")
 
 
-def _telemetry_rows(tr_dense: Trajectory, duration: float, preset: str, seed: int, terrain):
+def _telemetry_rows(tr_dense: Trajectory, duration: float, preset: str, seed: int, terrain,
+                    relief: bool = True):
     """Sorted telemetry rows (t, roll, pitch, yaw, altitude) with None for missing cells, and a
     description. See the module docstring for the presets."""
     rng = np.random.default_rng([seed, 4242])
@@ -482,6 +483,8 @@ def _telemetry_rows(tr_dense: Trajectory, duration: float, preset: str, seed: in
     rows = []
 
     def agl(s: Trajectory) -> np.ndarray:
+        if not (relief and getattr(terrain, "has_relief", False)):
+            return -s.position[:, 2]                  # the renderer's ground is the plane z = 0
         return -s.position[:, 2] - np.asarray(terrain.height(s.position[:, 0], s.position[:, 1]), float)
 
     def wrap(a):
@@ -493,7 +496,7 @@ def _telemetry_rows(tr_dense: Trajectory, duration: float, preset: str, seed: in
         h = agl(s)
         for k in range(len(ta)):
             rows.append((ta[k], s.attitude[k, 0], s.attitude[k, 1], wrap(s.attitude[k, 2]), h[k]))
-        info = {"attitude": "50 Hz, exact", "altitude": "50 Hz, exact AGL (vertical, above the relief)"}
+        info = {"attitude": "50 Hz, exact", "altitude": "50 Hz, exact height above the ground"}
         return rows, info
     lat, sig_att = 0.010, math.radians(0.25)
     ta = np.arange(t_lo, t_hi, 1 / 50.0) + rng.uniform(0, 0.02)
@@ -544,9 +547,13 @@ def generate_flight(route: str, out_dir, seed: int = 0, preset: str = "hard", fp
     dense = dense_trajectory(route, seed)
     if route == "lowtex" and getattr(terrain, "shape", None) is None:
         dense = place_over_low_texture(dense, terrain, seed)
+    full = dense                                   # telemetry runs a little past the last frame
     if duration is not None:
         dense = dense.truncate(duration)
-    dense = fit_to_map(dense, terrain)
+    shifted = fit_to_map(dense, terrain)
+    if shifted is not dense:
+        full = _shift(full, shifted.position[0, :2] - dense.position[0, :2])
+        dense = shifted
     n_frames = int(math.floor(dense.duration * fps + 1e-9)) + 1
     frames = dense.sample(np.arange(n_frames) / fps)
 
@@ -565,7 +572,7 @@ def generate_flight(route: str, out_dir, seed: int = 0, preset: str = "hard", fp
                                 ae_drift_period_s=15.0)
         image_format, quality = "png", 95
     renderer = Renderer(terrain, opts)
-    rows, tel_info = _telemetry_rows(dense, dense.duration, preset, seed, terrain)
+    rows, tel_info = _telemetry_rows(full, dense.duration, preset, seed, terrain, relief=opts.relief)
     meta = {
         "generator": "sim.flights.generate_flight",
         "route": route, "description": ROUTES[route].description, "seed": int(seed),

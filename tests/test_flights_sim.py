@@ -100,3 +100,72 @@ def test_deterministic_from_seed():
 def test_unknown_route():
     with pytest.raises(ValueError, match="choose one of"):
         make_trajectory("loop-the-loop")
+
+
+# ------------------------------------------------------------------------------------------------
+# Flight folders written by generate_flight (tiny camera, few frames: the telemetry is the point)
+from companion.geometry import Camera  # noqa: E402
+
+TINY = Camera(48, 36, 40.0, 40.0, 23.5, 17.5)
+
+
+@pytest.fixture(scope="module")
+def hard_fig3(tmp_path_factory):
+    from sim.flights import generate_flight
+    from companion.flight import load_flight
+    out = generate_flight("fig3", tmp_path_factory.mktemp("fig3") / "f", seed=3, preset="hard", fps=4,
+                          duration=30.0, camera=TINY, progress=False)
+    return load_flight(out)
+
+
+def test_hard_telemetry_model(hard_fig3):
+    from sim.flights import dense_trajectory
+    from sim.terrain import ProceduralTerrain
+    f = hard_fig3
+    ta, rpy = f.telemetry.attitude_samples()
+    th, h = f.telemetry.altitude_samples()
+    assert np.median(np.diff(ta)) == pytest.approx(0.02, abs=1e-6)          # 50 Hz
+    assert np.median(np.diff(th)) == pytest.approx(0.05, abs=1e-6)          # 20 Hz
+    tr = dense_trajectory("fig3", 3)
+    # attitude: 0.25 deg noise around the truth 10 ms earlier; regress the lag
+    err = np.angle(np.exp(1j * (rpy - tr.sample(ta).attitude)))
+    rate = (tr.sample(ta + 0.001).attitude - tr.sample(ta - 0.001).attitude) / 0.002
+    lag = -float((err[:, :2] * rate[:, :2]).sum() / (rate[:, :2] ** 2).sum())
+    assert lag == pytest.approx(0.010, abs=0.003)
+    resid = np.angle(np.exp(1j * (rpy - tr.sample(ta - 0.010).attitude)))
+    assert np.degrees(resid.std(axis=0)) == pytest.approx([0.25] * 3, rel=0.15)
+    # rangefinder: above-ground height with 3 cm + 0.5 % noise and one-sample glitches
+    s = tr.sample(th)
+    agl = -s.position[:, 2] - ProceduralTerrain(seed=3).height(s.position[:, 0], s.position[:, 1])
+    rel = (h - agl) / (0.03 + 0.005 * agl)
+    glitch = np.abs(rel) > 8
+    assert glitch.sum() == len(f.meta["telemetry"]["glitch_times"])
+    assert 1 <= glitch.sum() <= 15
+    np.testing.assert_allclose(th[glitch], f.meta["telemetry"]["glitch_times"], atol=1e-3)
+    assert rel[~glitch].std() == pytest.approx(1.0, rel=0.15)
+    # ground truth at the frame times, frames as JPEG of the camera's size
+    assert len(f) == 121 and f.groundtruth.shape == (121, 8)
+    np.testing.assert_allclose(f.groundtruth[:, 0], f.frame_times, atol=1e-6)
+    np.testing.assert_allclose(f.groundtruth[:, 1:4], tr.sample(f.frame_times).position, atol=1e-5)
+    assert f.frame_files[0].suffix == ".jpg"
+    t0, img = next(f.iter_frames())
+    assert img.shape == (36, 48) and img.std() > 3
+
+
+def test_clean_is_exact_and_deterministic(tmp_path):
+    from sim.flights import generate_flight, dense_trajectory
+    from companion.flight import load_flight
+    a = load_flight(generate_flight("square", tmp_path / "a", seed=1, preset="clean", fps=5,
+                                    duration=4.0, camera=TINY, progress=False))
+    b = load_flight(generate_flight("square", tmp_path / "b", seed=1, preset="clean", fps=5,
+                                    duration=4.0, camera=TINY, progress=False))
+    assert (tmp_path / "a" / "telemetry.csv").read_bytes() == (tmp_path / "b" / "telemetry.csv").read_bytes()
+    for (_, x), (_, y) in zip(a.iter_frames(), b.iter_frames()):
+        np.testing.assert_array_equal(x, y)
+    ta, rpy = a.telemetry.attitude_samples()
+    th, h = a.telemetry.altitude_samples()
+    tr = dense_trajectory("square", 1)
+    truth = tr.sample(ta).attitude
+    np.testing.assert_allclose(np.angle(np.exp(1j * (rpy - truth))), 0, atol=1e-7)
+    np.testing.assert_allclose(h, -tr.sample(th).position[:, 2], atol=1e-3)   # clean: flat ground
+    assert a.frame_files[0].suffix == ".png"
