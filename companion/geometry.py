@@ -476,6 +476,12 @@ def _mask_from_map(m: np.ndarray, w: int, h: int) -> np.ndarray:
     return cv2.inRange(m, (0.0, 0.0), (w - 1.0, h - 1.0))
 
 
+def _same_post(a, b) -> bool:
+    if a is None or b is None:
+        return a is None and b is None
+    return bool(np.array_equal(a, b))
+
+
 @dataclass
 class RectifiedFrame:
     """A frame drawn with the virtual nadir camera.
@@ -609,11 +615,13 @@ class Rectifier:
         return (abs(key[0] - self._key[0]) <= self.cache_tol and abs(key[1] - self._key[1]) <= self.cache_tol
                 and abs(dy) <= self.cache_tol)
 
-    def _build(self, key: tuple) -> dict:
+    def _build(self, key: tuple, post: np.ndarray | None = None) -> dict:
         c, v = self.camera, self.virtual
         yaw = key[2] if self.derotate_yaw else None
         H = rectifying_homography(c, key[0], key[1], yaw, v, self.method)
-        entry: dict = {"H": H}
+        if post is not None:
+            H = post @ H
+        entry: dict = {"H": H, "post": post}
         mask = self._polygon_mask(H)
         if not c.distorted and mask is not None:
             entry["mode"] = "warp"
@@ -662,9 +670,14 @@ class Rectifier:
         mask = _mask_from_map(m, c.width, c.height)
         return m[..., 0].copy(), m[..., 1].copy(), mask
 
-    def rectify(self, image: np.ndarray, attitude) -> RectifiedFrame:
+    def rectify(self, image: np.ndarray, attitude, post: np.ndarray | None = None) -> RectifiedFrame:
         """Draw ``image`` (uint8 (h, w), the raw frame of ``camera``) with the virtual nadir camera,
-        for the vehicle ``attitude`` (:class:`companion.types.Attitude`, radians) at capture time."""
+        for the vehicle ``attitude`` (:class:`companion.types.Attitude`, radians) at capture time.
+
+        post: optional (3, 3) homography applied after the rectification in the same single warp
+        (virtual pixels -> output pixels of the same canvas), e.g. a predicted keyframe view;
+        ``H`` of the result then includes it. The cache is reused only for an identical ``post``.
+        """
         import cv2
         c = self.camera
         if not isinstance(image, np.ndarray):
@@ -676,9 +689,13 @@ class Rectifier:
                              f"(8-bit gray, the camera's {c.width}x{c.height}); convert colour frames "
                              f"to gray and check [camera] width/height")
         key = self._key_of(attitude)
-        hit = self._hit(key)
+        if post is not None:
+            post = np.asarray(post, float)
+            if post.shape != (3, 3) or not np.all(np.isfinite(post)):
+                raise ValueError(f"post must be a finite (3, 3) homography, got shape {post.shape}")
+        hit = self._hit(key) and _same_post(self._entry["post"], post)
         if not hit:
-            self._entry = self._build(key)
+            self._entry = self._build(key, post)
             self._key = key
         e = self._entry
         v = self.virtual

@@ -15,8 +15,9 @@ same optical centre and compared with the exact nadir view:
 
 Cases: exact attitude; the paper's formulation (eqs. 3-5); attitude noise 0.2 deg (1 sigma, roll
 and pitch); the attitude sampled 10 ms away from the frame time (the swing's real angular rates,
-up to ~47 deg/s); a 50 Hz ATTITUDE stream interpolated to the frame time by AttitudeBuffer;
-+-30 deg; lens distortion.
+up to ~47 deg/s); a 50 Hz ATTITUDE stream interpolated to the frame time by AttitudeBuffer (with
+the first sample after the frame: slerp; or only the samples before it: extrapolated with the
+last rate); +-30 deg; lens distortion.
 
     python -m sim.eval_rectify                      # full run, ~1-2 min
     python -m sim.eval_rectify --frames 60 --register-every 10 --no-plot   # quick
@@ -92,6 +93,7 @@ class Case:
     offset_s: float = 0.010
     stream_hz: float = 50.0
     distorted: bool = False
+    scale: float = 1.0               # virtual canvas focal scale (0.5 keeps a +-30 deg view on it)
 
 
 CASES = [
@@ -100,18 +102,19 @@ CASES = [
     Case("noise0.2", attitude="noise"),              # attitude noise 0.2 deg (1 sigma)
     Case("offset10ms", attitude="offset"),           # attitude sampled 10 ms after the frame
     Case("stream50", attitude="stream"),             # 50 Hz ATTITUDE + AttitudeBuffer slerp
-    Case("exact30", amp_deg=30.0),                   # +-30 deg
-    Case("paper30", method="paper", amp_deg=30.0),
+    Case("stream50x", attitude="stream_past"),       # same, only samples before the frame: extrapolated
+    Case("exact30", amp_deg=30.0, scale=0.5),        # +-30 deg (virtual f = 250 px)
+    Case("paper30", method="paper", amp_deg=30.0, scale=0.5),
     Case("lens", distorted=True),                    # lens distortion folded into the remap
-    Case("lens30", distorted=True, amp_deg=30.0),
+    Case("lens30", distorted=True, amp_deg=30.0, scale=0.5),
 ]
 
 
-def cameras(distorted: bool) -> tuple[Camera, Camera]:
-    """(real camera, virtual nadir camera): 640x480, fx = fy = 500 px."""
+def cameras(distorted: bool, scale: float = 1.0) -> tuple[Camera, Camera]:
+    """(real camera, virtual nadir camera): 640x480, fx = fy = 500 px; virtual f = 500 * scale."""
     dist = LENS if distorted else (0.0,) * 5
     cam = Camera(640, 480, 500.0, 500.0, 319.5, 239.5, dist=dist)
-    return cam, virtual_camera(cam, 1.0)
+    return cam, virtual_camera(cam, scale)
 
 
 def estimated_attitudes(case: Case, swing: Swing, times: np.ndarray, seed: int) -> list[Attitude]:
@@ -128,14 +131,15 @@ def estimated_attitudes(case: Case, swing: Swing, times: np.ndarray, seed: int) 
         return out
     if case.attitude == "offset":
         return [swing.attitude(t + case.offset_s) for t in times]
-    if case.attitude == "stream":
+    if case.attitude in ("stream", "stream_past"):
         buf = AttitudeBuffer(capacity=512, tolerance_s=0.1)
+        ahead = 1.0 / case.stream_hz if case.attitude == "stream" else 0.0
         dt = 1.0 / case.stream_hz
         ts = np.arange(times[0] - 0.5 + 0.0037, times[-1] + 0.5, dt)    # unsynchronised phase
         out = []
         k = 0
         for t in times:
-            while k < len(ts) and ts[k] <= t + dt:                          # samples up to one ahead
+            while k < len(ts) and ts[k] <= t + ahead:     # "stream": wait for the next sample
                 a = swing.attitude(ts[k])
                 buf.push(ts[k], a.roll, a.pitch, a.yaw)
                 k += 1
@@ -159,6 +163,13 @@ def grid_errors(cam: Camera, virt: Camera, pos: np.ndarray, true: Attitude, est:
     raw, z = cam.project(P, pos, true.roll, true.pitch, true.yaw)                 # real (distorted) px
     truth, zv = virt.project(P, pos, 0.0, 0.0, true.yaw)                          # exact nadir view
     ok = (z > 0) & (zv > 0) & _inside(raw, cam) & _inside(truth, virt)
+    if cam.distorted:
+        # points far outside the field of view can "fold back" into the image through the lens
+        # polynomial; a real lens does not see them: keep points the model inverts to themselves
+        ideal, _ = cam.project(P[ok], pos, true.roll, true.pitch, true.yaw, distort=False)
+        back = undistort_pixels(cam, raw[ok])
+        same = np.linalg.norm(back - ideal, axis=1) < 1e-6
+        ok[np.flatnonzero(ok)[~same]] = False
     H = rectifying_homography(cam, est.roll, est.pitch, None, virt, method)
     q = apply_homography(H, undistort_pixels(cam, raw[ok]))
     return np.linalg.norm(q - truth[ok], axis=1)
@@ -176,32 +187,47 @@ def _inside(uv, cam, margin=0.0):
 def register_centre(rectified: np.ndarray, mask: np.ndarray, nadir: np.ndarray, virt: Camera
                     ) -> tuple[float, bool]:
     """Register the rectified frame to the exact nadir view; return (|camera-centre error| px,
-    converged). The warp W (nadir -> rectified pixels) is found by phase correlation (translation
-    start, robust to the paper form's large offsets) refined by ECC (homography) on the valid
-    mask; the error is |W(c) - c| at the nadir view's principal point c."""
+    converged).
+
+    The warp W (nadir -> rectified pixels) starts from ORB matches + MAGSAC homography (robust to
+    the paper form's 100+ px offsets and to periodic texture; phase correlation if too few
+    matches) and is refined by ECC (homography) on the valid mask. The error is |W(c) - c| at the
+    nadir view's principal point c (the point straight below the camera). converged = ECC
+    converged and agrees with the start within 3 px at c."""
     import cv2
     m = mask > 0
     if m.mean() < 0.05:
         return float("nan"), False
-    a = nadir.astype(np.float32)
-    b = rectified.astype(np.float32)
-    fill = float(b[m].mean())
-    b_f = np.where(m, b, fill).astype(np.float32)
-    win = cv2.createHanningWindow((a.shape[1], a.shape[0]), cv2.CV_32F)
-    (dx, dy), _ = cv2.phaseCorrelate(a - a.mean(), b_f - fill, win)
-    W = np.array([[1, 0, dx], [0, 1, dy], [0, 0, 1]], np.float32)
-    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 200, 1e-6)
-    converged = True
+    c = np.array([[virt.cx, virt.cy]])
+    W0 = None
+    orb = cv2.ORB_create(3000)
+    ka, da = orb.detectAndCompute(nadir, None)
+    kb, db = orb.detectAndCompute(rectified, cv2.erode(mask, np.ones((9, 9), np.uint8)))
+    if da is not None and db is not None and len(ka) >= 8 and len(kb) >= 8:
+        mt = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(da, db)
+        if len(mt) >= 12:
+            pa = np.float32([ka[x.queryIdx].pt for x in mt])
+            pb = np.float32([kb[x.trainIdx].pt for x in mt])
+            Hab, inl = cv2.findHomography(pa, pb, cv2.USAC_MAGSAC, 1.5)
+            if Hab is not None and int(inl.sum()) >= 12:
+                W0 = Hab
+    if W0 is None:
+        a = nadir.astype(np.float32)
+        b = rectified.astype(np.float32)
+        fill = float(b[m].mean())
+        win = cv2.createHanningWindow((a.shape[1], a.shape[0]), cv2.CV_32F)
+        (dx, dy), _ = cv2.phaseCorrelate(a - a.mean(), np.where(m, b, fill).astype(np.float32) - fill, win)
+        W0 = np.array([[1, 0, dx], [0, 1, dy], [0, 0, 1]], float)
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-6)
     try:
-        # template = rectified (masked), input = nadir: nadir(W x) ~ rectified(x) -> W: rect -> nadir
-        Winv = np.linalg.inv(W).astype(np.float32)
-        _, Winv = cv2.findTransformECC(b, a, Winv, cv2.MOTION_HOMOGRAPHY, crit,
+        # template = rectified (masked), input = nadir: nadir(Winv x) ~ rectified(x)
+        Winv = np.linalg.inv(W0).astype(np.float32)
+        _, Winv = cv2.findTransformECC(rectified, nadir, Winv, cv2.MOTION_HOMOGRAPHY, crit,
                                        cv2.erode(mask, np.ones((5, 5), np.uint8)), 5)
         W = np.linalg.inv(Winv.astype(np.float64))
+        converged = bool(np.linalg.norm(apply_homography(W, c) - apply_homography(W0, c)) < 3.0)
     except cv2.error:
-        converged = False
-        W = W.astype(np.float64)
-    c = np.array([[virt.cx, virt.cy]])
+        W, converged = W0, False
     return float(np.linalg.norm(apply_homography(W, c) - c)), converged
 
 
@@ -215,7 +241,7 @@ def make_renderer(seed: int):
 # --------------------------------------------------------------------------------------------
 def run_case(case: Case, frames: int, fps: float, register_every: int, renderer, seed: int = 0) -> dict:
     swing = Swing(amp_deg=case.amp_deg)
-    cam, virt = cameras(case.distorted)
+    cam, virt = cameras(case.distorted, case.scale)
     times = np.arange(frames) / fps + 0.25
     est = estimated_attitudes(case, swing, times, seed)
     rect = Rectifier(cam, virt, method=case.method)

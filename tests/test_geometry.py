@@ -248,3 +248,24 @@ def test_polygon_mask_agrees_with_per_pixel_validity():
         lost = ((exact > 0) & (out.mask == 0)).sum()
         perimeter = 2 * (rect.virtual.width + rect.virtual.height)
         assert lost < 3 * perimeter                                 # only a thin border band
+
+
+def test_post_homography_composes_in_the_same_warp():
+    att = Attitude(D(8.0), D(-5.0), 0.0)
+    g = np.random.default_rng(5)
+    img = cv2.GaussianBlur(g.integers(0, 256, (480, 640), dtype=np.uint8), (0, 0), 2.0)
+    V = np.array([[0.98, -0.17, 40.0], [0.17, 0.98, -25.0], [0.0, 0.0, 1.0]])     # rotate + shift
+    for cam in (CAM, DIST):
+        rect = Rectifier(cam, virtual_camera(cam, 0.8))
+        plain = rect.rectify(img, att)
+        both = rect.rectify(img, att, post=V)
+        assert not both.cache_hit and rect.rectify(img, att, post=V).cache_hit
+        np.testing.assert_allclose(both.H, V @ plain.H)
+        ref = cv2.warpPerspective(plain.image, V, (plain.image.shape[1], plain.image.shape[0]))
+        refm = cv2.warpPerspective(plain.mask, V, (plain.image.shape[1], plain.image.shape[0]),
+                                   flags=cv2.INTER_NEAREST)
+        m = (both.mask > 0) & (cv2.erode(refm, np.ones((5, 5), np.uint8)) > 0)
+        assert m.mean() > 0.3
+        assert np.abs(both.image.astype(int) - ref.astype(int))[m].mean() < 2.0
+    with pytest.raises(ValueError, match="post"):
+        rect.rectify(img, att, post=np.eye(2))
