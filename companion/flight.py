@@ -497,8 +497,9 @@ class FlightWriter:
         ]
         (self.root / "camera.yaml").write_text("\n".join(lines) + "\n")
 
-    def add_frame(self, t: float, image: np.ndarray) -> Path:
-        """Store one gray uint8 image (H, W) taken at t seconds; returns its path."""
+    def add_frame(self, t: float, image: np.ndarray, index: int | None = None) -> Path:
+        """Store one gray uint8 image (H, W) taken at t seconds; returns its path. ``index``
+        names the file (default: the count of frames added so far)."""
         import cv2
         img = np.asarray(image)
         if img.dtype != np.uint8 or img.ndim != 2:
@@ -507,7 +508,7 @@ class FlightWriter:
         if img.shape != (self.camera.height, self.camera.width):
             raise ValueError(f"FlightWriter.add_frame: image is {img.shape[1]}x{img.shape[0]}, the "
                              f"camera is {self.camera.width}x{self.camera.height}")
-        name = f"frames/frame_{self.n_frames:06d}.{self.image_format}"
+        name = f"frames/frame_{self.n_frames if index is None else int(index):06d}.{self.image_format}"
         params = [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality] if self.image_format == "jpg" else \
             [cv2.IMWRITE_PNG_COMPRESSION, 1]
         if not cv2.imwrite(str(self.root / name), img, params):

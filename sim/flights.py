@@ -523,14 +523,18 @@ def _telemetry_rows(tr_dense: Trajectory, duration: float, preset: str, seed: in
 
 def generate_flight(route: str, out_dir, seed: int = 0, preset: str = "hard", fps: float = 30.0,
                     duration: float | None = None, camera: Camera | None = None, terrain=None,
-                    progress: bool = True, overwrite: bool = False) -> Path:
+                    progress: bool = True, overwrite: bool = False,
+                    frame_range: tuple[int, int] | None = None) -> Path:
     """Render a scripted flight into a flight folder; returns its path.
 
     route: a key of ROUTES. seed: everything random (placement, turbulence, telemetry noise,
     renderer noise and exposure) follows from it. preset: "hard" or "clean" (module docstring).
     fps: frame rate. duration: only the first ``duration`` seconds (None = whole route).
     camera: default :func:`default_camera` (640x480, f = 500 px). terrain: a sim.terrain terrain
-    (default ProceduralTerrain(seed)). progress: tqdm bar on stderr.
+    (default ProceduralTerrain(seed)). progress: tqdm bar on stderr. frame_range: (start, stop)
+    renders only those frames (telemetry and ground truth are complete): render a long flight
+    in parts in parallel and join them with :func:`merge_flight_parts` (every frame is a pure
+    function of the seed and its index, so the result is the same as one pass).
     """
     from sim.render import Renderer, RenderOptions
     from sim.terrain import ProceduralTerrain
@@ -591,7 +595,9 @@ def generate_flight(route: str, out_dir, seed: int = 0, preset: str = "hard", fp
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=n_frames, unit="frame", desc=f"render {route}", dynamic_ncols=True)
+        i0, i1 = frame_range if frame_range is not None else (0, n_frames)
+        bar = tqdm(total=max(0, min(i1, n_frames) - i0), unit="frame", desc=f"render {route}",
+                   dynamic_ncols=True)
     try:
         with FlightWriter(out, camera, image_format=image_format, jpeg_quality=quality, meta=meta,
                           overwrite=overwrite) as w:
@@ -601,14 +607,39 @@ def generate_flight(route: str, out_dir, seed: int = 0, preset: str = "hard", fp
             q = quat_xyzw_from_euler(frames.attitude[:, 0], frames.attitude[:, 1], frames.attitude[:, 2])
             for i in range(n_frames):
                 w.add_groundtruth(frames.t[i], frames.position[i], q[i])
-            for i in range(n_frames):
+            i0, i1 = frame_range if frame_range is not None else (0, n_frames)
+            for i in range(max(0, i0), min(i1, n_frames)):
                 att = Attitude(*(float(a) for a in frames.attitude[i]))
                 img = renderer.render(camera, frames.position[i], att, velocity_ned=frames.velocity[i],
                                       rates=frames.rates[i], frame_index=i)
-                w.add_frame(frames.t[i], img)
+                w.add_frame(frames.t[i], img, index=i)
                 if bar is not None:
                     bar.update(1)
     finally:
         if bar is not None:
             bar.close()
     return out
+
+
+def merge_flight_parts(main_dir, part_dir) -> int:
+    """Append the frames of ``part_dir`` (rendered with ``frame_range=(start, ...)``) to the flight
+    in ``main_dir``, which must hold exactly frames 0 .. start-1 of the same route, seed and
+    preset. Moves the image files; returns the number of frames in the merged flight."""
+    import shutil
+    main, part = Path(main_dir), Path(part_dir)
+    rows_main = (main / "frames.csv").read_text().splitlines()
+    rows_part = (part / "frames.csv").read_text().splitlines()[1:]
+    if not rows_part:
+        return len(rows_main) - 1
+    first = rows_part[0].split(",")[1]
+    start = int(Path(first).stem.split("_")[1])
+    if len(rows_main) - 1 != start:
+        raise ValueError(f"{main} has {len(rows_main) - 1} frames but {part} starts at frame {start}")
+    if (main / "telemetry.csv").read_bytes() != (part / "telemetry.csv").read_bytes():
+        raise ValueError(f"{main} and {part} are not parts of the same flight (telemetry differs)")
+    for r in rows_part:
+        f = r.split(",")[1]
+        shutil.move(str(part / f), str(main / f))
+    with open(main / "frames.csv", "a") as fh:
+        fh.write("\n".join(rows_part) + "\n")
+    return len(rows_main) - 1 + len(rows_part)
