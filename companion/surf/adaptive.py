@@ -171,6 +171,7 @@ class SurfDetector:
         elif mode == "in-frame":
             h = ctl.h
             passes = 0
+            refills = 0
             for _ in range(cfg.max_iterations):
                 n = self._count(pyr, h, mask, dist)
                 passes += 1
@@ -179,6 +180,12 @@ class SurfDetector:
                 new = ctl.update(n)
                 if new == h:          # at the floor: nothing more to gain
                     break
+                if new < pyr.floor:
+                    # going down below the cached maxima: one NMS several steps ahead (3, 6,
+                    # 12 .. steps) serves the next counts (a count at or above the cached floor
+                    # is a binary search)
+                    pyr.prefetch(max(new * cfg.k ** (3 * 2 ** refills), cfg.h_min))
+                    refills += 1
                 h = new
             ctl.h = h
         elif mode == "one-pass":

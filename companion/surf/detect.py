@@ -159,6 +159,16 @@ class HessianPyramid:
         self._floor = thr
         self._mask_cache = None
 
+    @property
+    def floor(self) -> float:
+        """Lowest threshold the cached maxima cover (inf before the first query)."""
+        return self._floor
+
+    def prefetch(self, floor: float) -> None:
+        """Run the NMS down to ``floor`` now (if lower than before), so that later counts and
+        keypoints at thresholds >= floor need no further NMS."""
+        self._ensure(_check_threshold(floor))
+
     def _keep(self, mask: np.ndarray | None, clear, n: int) -> np.ndarray | None:
         """Which of the first n cached candidates pass OpenCV's mask test (mean of the mask over
         the filter box >= 0.5) with a valid centre pixel, and, with ``clear = (dist, r)``, whose
