@@ -169,3 +169,20 @@ def test_clean_is_exact_and_deterministic(tmp_path):
     np.testing.assert_allclose(np.angle(np.exp(1j * (rpy - truth))), 0, atol=1e-7)
     np.testing.assert_allclose(h, -tr.sample(th).position[:, 2], atol=1e-3)   # clean: flat ground
     assert a.frame_files[0].suffix == ".png"
+
+
+def test_parts_merge_to_the_same_flight(tmp_path):
+    from sim.flights import generate_flight, merge_flight_parts
+    from companion.flight import load_flight
+    kw = dict(seed=2, preset="hard", fps=5, duration=2.0, camera=TINY, progress=False)
+    a = generate_flight("square", tmp_path / "a", frame_range=(0, 4), **kw)
+    b = generate_flight("square", tmp_path / "b", frame_range=(4, 100), **kw)
+    whole = load_flight(generate_flight("square", tmp_path / "w", **kw))
+    assert merge_flight_parts(a, b) == len(whole) == 11
+    merged = load_flight(a)
+    np.testing.assert_array_equal(merged.frame_times, whole.frame_times)
+    for (_, x), (_, y) in zip(merged.iter_frames(), whole.iter_frames()):
+        np.testing.assert_array_equal(x, y)
+    c = generate_flight("square", tmp_path / "c", frame_range=(3, 100), **kw)
+    with pytest.raises(ValueError, match="starts at frame 3"):
+        merge_flight_parts(a, c)
