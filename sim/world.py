@@ -240,3 +240,342 @@ class SimCore:
 def _wrap(a):
     return (a + np.pi) % (2 * np.pi) - np.pi
 
+
+
+# ================================================================================================
+# The async shell: renderer + Zenoh frame bus + MAVLink stand-in around SimCore
+# ================================================================================================
+
+class WorldError(RuntimeError):
+    """A fatal problem of the SITL run (no companion, port in use, ...); the message says what
+    to do."""
+
+
+@dataclass
+class RunOptions:
+    mavlink_port: int = 14560
+    zenoh_listen: tuple = ("tcp/127.0.0.1:7447",)
+    zenoh_connect: tuple = ()
+    vehicle: str = "uav1"
+    lockstep: bool = True
+    connect_timeout_s: float = 60.0    # wait for the companion's HEARTBEAT + frame subscriber
+    answer_timeout_s: float = 5.0      # lockstep: wall time to wait for one frame's answer
+    max_missed: int = 10               # lockstep: consecutive unanswered frames -> give up
+    wait_companion: bool = True        # False: fly anyway (the EKF then has no vision)
+    jpeg_quality: int | None = None    # frame bus encoding (None = raw gray8)
+    max_latency_ms: float = 200.0      # an estimate's usec must be within this of its capture
+    render: bool = True
+
+
+def _percentile(v, q):
+    return round(float(np.percentile(v, q)), 2) if len(v) else None
+
+
+def make_renderer(map_path: str | None = None, mpp: float = 0.05, seed: int = 0, preset: str = "hard"):
+    """(renderer, terrain) over the procedural terrain or a user's orthophoto."""
+    from sim.render import Renderer, RenderOptions
+    from sim.terrain import OrthoTerrain, ProceduralTerrain
+    terrain = OrthoTerrain(map_path, mpp) if map_path else ProceduralTerrain(seed=seed, mpp=mpp)
+    opts = RenderOptions.hard(seed) if preset == "hard" else RenderOptions.clean()
+    return Renderer(terrain, opts), terrain
+
+
+async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, terrain=None,
+                    camera=None, stop: asyncio.Event | None = None, progress=None,
+                    log=print) -> dict:
+    """Fly ``settings.mission`` until it ends, ``stop`` is set or a fatal error; return metrics.
+
+    ``progress(core, info)`` is called about once per simulated second. Raises WorldError for
+    fatal problems (the partial metrics are in ``err.metrics`` and the core in ``err.core``).
+    """
+    from companion.types import Attitude
+    from sim.autopilot import AutopilotLink
+    from sim.framebus import FramePublisher
+
+    if camera is None:
+        from companion.config import Config
+        from companion.geometry import Camera
+        camera = Camera.from_config(Config().camera)
+    stop = stop or asyncio.Event()
+    h_home = 0.0
+    ground = None
+    if terrain is not None:
+        h_home = float(np.asarray(terrain.height(np.array([0.0]), np.array([0.0]))).reshape(-1)[0])
+
+        def ground(n, e):
+            return float(np.asarray(terrain.height(np.array([n]), np.array([e]))).reshape(-1)[0]) - h_home
+    core = SimCore(settings, ground=ground)
+    wall0 = time.monotonic()
+    realtime = not opts.lockstep
+
+    def clock() -> float:
+        return core.t
+
+    link = AutopilotLink(opts.mavlink_port, clock, flavour=settings.autopilot)
+    try:
+        await link.start()
+    except RuntimeError as e:
+        raise WorldError(str(e)) from None
+    try:
+        bus = FramePublisher(opts.vehicle, opts.zenoh_listen, opts.zenoh_connect, opts.jpeg_quality)
+    except Exception as e:
+        link.close()
+        raise WorldError(f"frame bus: cannot open Zenoh on {list(opts.zenoh_listen)} ({e}); is the "
+                         "port in use? choose another with --zenoh-port") from None
+    loop = asyncio.get_running_loop()
+    answers: asyncio.Queue = asyncio.Queue()
+    vo_docs: list = []
+
+    def on_telemetry(sample):
+        try:
+            doc = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            return
+        loop.call_soon_threadsafe(answers.put_nowait, doc)
+    tel_sub = bus.session.declare_subscriber(f"companion/{opts.vehicle}/vo", on_telemetry)
+    executor = None
+    info = dict(frames_published=0, frames_answered=0, frames_unanswered=0, render_ms=[],
+                latency_ms=[], usec_mismatch=0, usec_late=0, render_skipped=0, stop_reason="")
+    pending: dict[int, tuple] = {}          # seq -> (t_capture, wall time published)
+    vpe_by_usec: dict[int, object] = {}
+
+    async def heartbeat_task():
+        while True:
+            link.send_heartbeat()
+            link.send_system_time(core.t)
+            await asyncio.sleep(1.0)
+
+    hb = asyncio.create_task(heartbeat_task())
+
+    def flush() -> None:
+        for smp in core.outbox:
+            if smp.kind == "attitude":
+                link.send_attitude(smp.t, *smp.data)
+            elif smp.kind == "ahrs2":
+                link.send_ahrs2(smp.data[0], -core.ekf.pos[2])
+            elif smp.kind == "imu":
+                link.send_scaled_imu(smp.t, *smp.data)
+            elif smp.kind == "distance":
+                r, lo, hi = smp.data
+                link.send_distance(smp.t, r, lo, hi, below_min=core.rf.true_range(core.truth) < lo)
+        core.outbox.clear()
+        while link.rate_requests:
+            stream, hz = link.rate_requests.popleft()
+            if hz is None or stream not in core.rates:
+                continue
+            default = dict(attitude=settings.attitude_hz, ahrs2=settings.ahrs2_hz,
+                           imu=settings.scaled_imu_hz, distance=settings.distance_hz)[stream]
+            core.set_rate(stream, default if hz < 0 else min(hz, settings.physics_hz))
+        if link.origin is not None and core.k % int(settings.physics_hz / 5) == 0:
+            link.send_global_position(core.t, core.ekf.pos, core.ekf.vel, core.ekf.attitude[2])
+
+    def take_vision() -> None:
+        while not link.vision.empty():
+            vm = link.vision.get_nowait()
+            if vm.name != "VISION_POSITION_ESTIMATE":
+                continue
+            vpe_by_usec[vm.usec] = vm
+            t_cap = vm.usec / 1e6
+            core.fuse_vision(t_cap, vm.position, vm.covariance, vm.reset_counter, core.t)
+            seq = next((s for s, (tc, _) in pending.items() if abs(tc - t_cap) < 0.0015), None)
+            if seq is None:
+                info["usec_mismatch"] += 1
+            else:
+                tc, wall_pub = pending[seq]
+                info["latency_ms"].append((time.monotonic() - wall_pub) * 1e3)
+                if abs(t_cap - tc) * 1e3 > opts.max_latency_ms:
+                    info["usec_late"] += 1
+
+    def render(t_cap: float, k: int):
+        s = core.truth
+        p = s.position.copy()
+        p[2] -= h_home
+        t0 = time.perf_counter()
+        img = renderer.render(camera, p, Attitude(*s.attitude), s.velocity, s.rates, k)
+        return img, (time.perf_counter() - t0) * 1e3
+
+    def summary(reason: str) -> dict:
+        info["stop_reason"] = reason
+        m = core.metrics()
+        m["clock"] = "lockstep" if opts.lockstep else "realtime"
+        m["wall_s"] = round(time.monotonic() - wall0, 2)
+        m["frames"] = dict(published=info["frames_published"], answered=info["frames_answered"],
+                           unanswered=info["frames_unanswered"], render_skipped=info["render_skipped"],
+                           render_ms_p50=_percentile(info["render_ms"], 50))
+        m["latency_ms"] = dict(p50=_percentile(info["latency_ms"], 50), p99=_percentile(info["latency_ms"], 99))
+        m["link"] = dict(link.stats, usec_mismatch=info["usec_mismatch"], usec_late=info["usec_late"],
+                         malformed_examples=link.malformed_examples)
+        m["stop_reason"] = reason
+        m["vo"] = _vo_summary(vo_docs)
+        return m
+
+    reason = "mission complete"
+    try:
+        # ---- wait for the companion (HEARTBEAT on MAVLink, subscriber on the frame key)
+        if opts.wait_companion:
+            t_end = time.monotonic() + opts.connect_timeout_s
+            while not (link.companion_seen and bus.subscribed):
+                if stop.is_set():
+                    raise WorldError("stopped while waiting for the companion")
+                if time.monotonic() > t_end:
+                    missing = []
+                    if not link.companion_seen:
+                        missing.append(f"no HEARTBEAT on MAVLink udp 127.0.0.1:{opts.mavlink_port} "
+                                       f"(start it with --mavlink udpout:127.0.0.1:{opts.mavlink_port})")
+                    if not bus.subscribed:
+                        missing.append(f"no subscriber on Zenoh key {bus.key} (connect it with "
+                                       f"--zenoh-connect {opts.zenoh_listen[0]})")
+                    raise WorldError(f"no companion after {opts.connect_timeout_s:.0f} s: " + "; ".join(missing))
+                flush()
+                await asyncio.sleep(0.05)
+            log(f"sim: companion connected (system {link.companion_ids}), flying {core.mission.name}")
+        if renderer is not None and opts.render:
+            import concurrent.futures
+            executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="render")
+        next_progress = 0.0
+        missed = 0
+        last_frame: tuple | None = None     # (seq, t_capture, image) rendered, not yet published
+        while not core.finished:
+            if stop.is_set():
+                reason = "interrupted"
+                break
+            t_next = core.camera.next_t
+            # physics up to the next frame, telemetry out every ~10 ms of sim time
+            while core.t + 1e-9 < t_next and not core.finished:
+                core.advance_to(min(t_next, core.t + 0.01))
+                flush()
+                if realtime:
+                    lag = core.t - (time.monotonic() - wall0)
+                    if lag > 0:
+                        await asyncio.sleep(lag)
+                    take_vision()
+                    while not answers.empty():
+                        vo_docs.append(answers.get_nowait())
+            if core.finished:
+                break
+            if not core.camera.due(core.t):
+                continue
+            k, t_cap = core.camera.index, core.camera.last
+            img = None
+            if renderer is not None and opts.render:
+                if realtime and (time.monotonic() - wall0) - t_cap > 1.0 / settings.fps:
+                    info["render_skipped"] += 1      # the sim fell behind the wall clock
+                else:
+                    try:
+                        img, ms = await loop.run_in_executor(executor, render, t_cap, k)
+                    except Exception as e:
+                        s = core.truth
+                        raise WorldError(f"renderer failed at t = {core.t:.2f} s, position "
+                                         f"{np.round(s.position, 2).tolist()}, attitude (deg) "
+                                         f"{np.round(np.degrees(s.attitude), 1).tolist()}: {e}") from None
+                    info["render_ms"].append(ms)
+            if opts.lockstep and last_frame is not None:
+                # wait for the previous frame's answer (the VO ran while we rendered this one)
+                seq = last_frame[0]
+                ok = await _await_answer(seq, answers, vo_docs, link, opts.answer_timeout_s, stop)
+                if ok:
+                    # the VPE may trail the telemetry message by a moment: wait for it briefly
+                    doc = vo_docs[-1]
+                    if doc.get("sent"):
+                        t_us = int(round(pending[seq][0] * 1e6))
+                        t_end = time.monotonic() + 0.5
+                        while t_us not in vpe_by_usec and time.monotonic() < t_end:
+                            take_vision()
+                            if t_us in vpe_by_usec:
+                                break
+                            await asyncio.sleep(0.001)
+                    take_vision()
+                    info["frames_answered"] += 1
+                    missed = 0
+                else:
+                    info["frames_unanswered"] += 1
+                    missed += 1
+                    if missed >= opts.max_missed:
+                        reason = (f"the companion stopped answering: {missed} frames in a row without "
+                                  f"a result within {opts.answer_timeout_s:.1f} s each (is it still "
+                                  f"running, is the Zenoh peer there?)")
+                        raise WorldError(reason)
+                pending.pop(seq, None)
+            take_vision()
+            if img is not None:
+                bus.publish(img, t_cap, k)
+                info["frames_published"] += 1
+                pending[k] = (t_cap, time.monotonic())
+                last_frame = (k, t_cap)
+                if len(pending) > 64:
+                    for s_old in sorted(pending)[:-64]:
+                        pending.pop(s_old)
+            if link.companion_seen and opts.wait_companion and time.monotonic() - link.companion_seen > 5.0:
+                raise WorldError("the companion's HEARTBEAT stopped (nothing for 5 s): it exited or "
+                                 "the MAVLink link broke")
+            if progress is not None and core.t >= next_progress:
+                next_progress = core.t + 1.0
+                progress(core, info)
+        if core.finished and not core.runner.done:
+            reason = f"time limit {settings.t_max:.0f} s reached before the mission ended"
+        # last answer
+        if opts.lockstep and last_frame is not None and not stop.is_set():
+            if await _await_answer(last_frame[0], answers, vo_docs, link, 1.0, stop):
+                info["frames_answered"] += 1
+            await asyncio.sleep(0.05)
+            take_vision()
+    except WorldError as e:
+        e.metrics = summary(str(e))
+        e.core = core
+        raise
+    finally:
+        hb.cancel()
+        try:
+            await hb
+        except (asyncio.CancelledError, Exception):
+            pass
+        if executor is not None:
+            executor.shutdown(wait=True)
+        try:
+            tel_sub.undeclare()
+        except Exception:
+            pass
+        bus.close()
+        link.close()
+    out = summary(reason)
+    out["_core"] = core
+    return out
+
+
+async def _await_answer(seq: int, answers: asyncio.Queue, docs: list, link, timeout: float,
+                        stop: asyncio.Event) -> bool:
+    """Wait for the companion's per-frame telemetry message for frame ``seq``."""
+    t_end = time.monotonic() + timeout
+    while True:
+        while not answers.empty():
+            d = answers.get_nowait()
+            docs.append(d)
+            ws = d.get("wire_seq")
+            if ws is not None and ws >= seq:
+                return True
+        left = t_end - time.monotonic()
+        if left <= 0 or stop.is_set():
+            return False
+        try:
+            d = await asyncio.wait_for(answers.get(), timeout=min(left, 0.2))
+        except asyncio.TimeoutError:
+            continue
+        docs.append(d)
+        ws = d.get("wire_seq")
+        if ws is not None and ws >= seq:
+            return True
+
+
+def _vo_summary(docs: list, band=(700, 1300)) -> dict:
+    if not docs:
+        return {}
+    st = [d.get("status") for d in docs]
+    feats = np.array([d.get("features") or 0 for d in docs], float)
+    ok = [s in ("ok", "init") for s in st]
+    return dict(results=len(docs), tracked=int(sum(ok)),
+                lost=int(sum(1 for s in st if s == "lost")),
+                keyframes=int(sum(1 for d in docs if d.get("keyframe"))),
+                features_in_band=round(float(np.mean((feats >= band[0]) & (feats <= band[1]))), 3),
+                vo_ms_p50=_percentile([d.get("vo_ms") or 0 for d in docs], 50),
+                dropped=int(max((d.get("dropped") or 0) for d in docs)),
+                statuses={s: st.count(s) for s in set(st) if s})

@@ -1,0 +1,117 @@
+"""python -m sim -- run the SITL world alone (a companion connects to it; see docs/sitl.md).
+
+    python -m sim --mission square --mavlink-port 14560 --zenoh-port 7447
+    companion run --mavlink udpout:127.0.0.1:14560 --frames zenoh:companion/uav1/camera/down \\
+                  --zenoh-connect tcp/127.0.0.1:7447 --lockstep
+
+Exit status: 0 mission flown, 1 mission not completed (or a fatal error), 2 bad arguments,
+3 no companion, 130 interrupted.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import signal
+import sys
+from pathlib import Path
+
+from sim.missions import MISSIONS
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m sim", description=__doc__.split("\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=__doc__.split("\n", 2)[2])
+    p.add_argument("--mission", default="square", choices=sorted(MISSIONS))
+    p.add_argument("--seconds", type=float, default=300.0, help="sim time limit, s")
+    p.add_argument("--mavlink-port", type=int, default=14560, help="UDP port the autopilot stand-in "
+                   "listens on (127.0.0.1)")
+    p.add_argument("--zenoh-port", type=int, default=7447, help="Zenoh TCP port the frame bus listens on")
+    p.add_argument("--zenoh-listen", metavar="ENDPOINT", help="Zenoh listen endpoint instead of "
+                   "tcp/127.0.0.1:PORT (e.g. tcp/192.168.1.10:7447 for a companion on a real Pi)")
+    p.add_argument("--vehicle", default="uav1")
+    p.add_argument("--realtime", action="store_true", help="sim time follows the wall clock "
+                   "(default: lockstep, waits for each frame's answer)")
+    p.add_argument("--fps", type=float, default=30.0)
+    p.add_argument("--map", metavar="PATH", help="orthophoto instead of the procedural terrain")
+    p.add_argument("--mpp", type=float, default=0.05, help="metres per pixel of --map / terrain")
+    p.add_argument("--preset", choices=("hard", "clean"), default="hard", help="renderer preset")
+    p.add_argument("--open-loop", action="store_true", help="fly on the truth, only log the vision")
+    p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot")
+    p.add_argument("--vision-floor", type=float, default=0.2, help="VISO_POS_M_NSE, m")
+    p.add_argument("--cov-mode", choices=("ardupilot", "diagonal"), default="ardupilot")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--jpeg", type=int, metavar="QUALITY", help="JPEG frames on the bus (default raw gray8)")
+    p.add_argument("--connect-timeout", type=float, default=60.0, help="s to wait for the companion")
+    p.add_argument("--no-wait", action="store_true", help="fly without waiting for a companion")
+    p.add_argument("--out", metavar="DIR", help="write metrics.json, TUM tracks and truth log here")
+    p.add_argument("--json", action="store_true", help="print metrics as JSON")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    from sim.world import RunOptions, SimSettings, WorldError, make_renderer, run_world
+    from sim.demo import write_outputs
+    settings = SimSettings(mission=args.mission, t_max=args.seconds, fps=args.fps, seed=args.seed,
+                           nav="truth" if args.open_loop else "ekf", autopilot=args.autopilot,
+                           vision_floor_m=args.vision_floor, cov_mode=args.cov_mode)
+    listen = args.zenoh_listen or f"tcp/127.0.0.1:{args.zenoh_port}"
+    opts = RunOptions(mavlink_port=args.mavlink_port, zenoh_listen=(listen,), vehicle=args.vehicle,
+                      lockstep=not args.realtime, connect_timeout_s=args.connect_timeout,
+                      wait_companion=not args.no_wait, jpeg_quality=args.jpeg)
+    try:
+        renderer, terrain = make_renderer(args.map, args.mpp, args.seed, args.preset)
+    except (OSError, ValueError) as e:
+        print(f"sim: cannot load the terrain: {e}", file=sys.stderr)
+        return 2
+
+    def progress(core, info):
+        if not args.json:
+            p = core.truth.position
+            print(f"\rsim t={core.t:6.1f}s {core.runner.phase:7s} wp {len(core.runner.reached)}/"
+                  f"{len(core.mission.waypoints)} pos ({p[0]:6.1f},{p[1]:6.1f},{-p[2]:5.1f}) "
+                  f"frames {info['frames_published']} answered {info['frames_answered']}",
+                  end="", file=sys.stderr, flush=True)
+
+    async def amain():
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for s in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(s, stop.set)
+        return await run_world(settings, opts, renderer=renderer, terrain=terrain, stop=stop,
+                               progress=progress, log=lambda m: print(m, file=sys.stderr))
+
+    code = 0
+    try:
+        metrics = asyncio.run(amain())
+    except WorldError as e:
+        print(f"\nsim: {e}", file=sys.stderr)
+        metrics = getattr(e, "metrics", None)
+        code = 3 if "no companion" in str(e) else 1
+        if metrics is not None and args.out:
+            write_outputs(Path(args.out), e.core, metrics)
+        if metrics is None:
+            return code
+    else:
+        print(file=sys.stderr)
+        core = metrics.pop("_core")
+        if args.out:
+            write_outputs(Path(args.out), core, metrics)
+        if metrics["stop_reason"] == "interrupted":
+            code = 130
+        elif not metrics.get("mission_complete"):
+            code = 1
+    metrics.pop("_core", None)
+    if args.json:
+        print(json.dumps(metrics, indent=1))
+    else:
+        print(json.dumps({k: metrics.get(k) for k in ("mission", "waypoints_reached", "estimator_error_m",
+                                                       "landing_error_m", "frames", "latency_ms",
+                                                       "stop_reason")}))
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

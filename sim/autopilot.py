@@ -1,0 +1,331 @@
+"""The MAVLink side of the autopilot stand-in, on MAVSDK's server side.
+
+The stand-in is a MAVSDK server component (``ComponentType.AUTOPILOT``, system 1, component 1,
+MAV_TYPE_QUADROTOR) listening on ``udpin://127.0.0.1:PORT`` -- only on loopback (MAVSDK's
+documented ``udp://:PORT`` would bind every interface). The companion is therefore tested
+against a MAVLink stack we did not write. What goes through which MAVSDK API, and why:
+
+* ATTITUDE -- ``TelemetryServer.publish_attitude`` (its EulerAngle.timestamp_us becomes
+  time_boot_ms, so sim time goes out unchanged).
+* AHRS2, SCALED_IMU, DISTANCE_SENSOR, SYSTEM_TIME, GLOBAL_POSITION_INT, GPS_GLOBAL_ORIGIN,
+  TIMESYNC replies, COMMAND_ACK and our HEARTBEAT -- ``MavlinkDirectServer.send_message``.
+  TelemetryServer has no AHRS2; its publish_distance_sensor / publish_scaled_imu stamp
+  time_boot_ms with MAVSDK's own wall-clock boot time, which is not sim time in lockstep mode.
+* HEARTBEAT -- MAVSDK sends its own once a peer is connected (MAV_TYPE set to QUADROTOR through
+  the C API, but always MAV_AUTOPILOT_GENERIC: there is no API for the autopilot field). We also
+  send one at 1 Hz that says ArduPilot (MAV_AUTOPILOT_ARDUPILOTMEGA, custom_mode GUIDED) or PX4
+  (MAV_AUTOPILOT_PX4, OFFBOARD), armed, MAV_STATE_ACTIVE. A companion therefore sees both; the
+  flavour is the one that is not GENERIC.
+* Incoming VISION_POSITION_ESTIMATE / VISION_SPEED_ESTIMATE / ODOMETRY / TIMESYNC /
+  SET_GPS_GLOBAL_ORIGIN / HEARTBEAT -- ``MavlinkDirectServer.subscribe_message`` (MAVSDK's
+  server plugins have no receiver for vision messages; MAVSDK does not answer TIMESYNC).
+* COMMAND_LONG SET_MESSAGE_INTERVAL (511) / REQUEST_MESSAGE (512) -- ``subscribe_command``;
+  MAVSDK leaves the ack to us while subscribed.
+
+MAVSDK's libmav drops frames with a bad CRC before we see them; "malformed" below counts
+messages that decode but carry bad contents (NaN or infinite position, a covariance that is not
+21 numbers, a time going backwards).
+
+The plugins' synchronous calls are used from the event loop thread (each ~15 us) so that the
+order of samples on the wire is the order they were produced; MAVSDK's callbacks arrive on its
+own thread and are handed to the loop with call_soon_threadsafe.
+"""
+from __future__ import annotations
+
+import asyncio
+import ctypes
+import json
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+__all__ = ["AutopilotLink", "VisionMessage", "MAV_AUTOPILOT"]
+
+MAV_AUTOPILOT = {"ardupilot": 3, "px4": 12}
+_CUSTOM_MODE = {"ardupilot": 4, "px4": (6 << 16)}    # GUIDED / OFFBOARD
+# message ids the companion may ask for with SET_MESSAGE_INTERVAL -> our stream names
+STREAM_IDS = {30: "attitude", 178: "ahrs2", 26: "imu", 132: "distance", 2: "system_time",
+              33: "global_position"}
+
+
+@dataclass
+class VisionMessage:
+    """A decoded vision message from the companion. t_rx: sim time at reception (s)."""
+    name: str
+    usec: int
+    position: tuple
+    attitude: tuple
+    covariance: list
+    reset_counter: int
+    t_rx: float
+    sysid: int
+    compid: int
+    raw: dict = field(repr=False, default_factory=dict)
+
+
+class AutopilotLink:
+    """The stand-in's MAVLink endpoint. ``clock()`` returns sim time in seconds (time since
+    boot); it stamps every message and answers TIMESYNC."""
+
+    def __init__(self, port: int, clock, flavour: str = "ardupilot", system_id: int = 1,
+                 host: str = "127.0.0.1"):
+        if flavour not in MAV_AUTOPILOT:
+            raise ValueError(f"autopilot flavour {flavour!r}: choose 'ardupilot' or 'px4'")
+        if host != "127.0.0.1":
+            raise ValueError(f"autopilot stand-in binds loopback only, got host {host!r}")
+        self.port = int(port)
+        self.clock = clock
+        self.flavour = flavour
+        self.system_id = system_id
+        self.vision: asyncio.Queue = asyncio.Queue()
+        self.rate_requests: deque = deque()      # (stream name, Hz) for the world to apply
+        self.origin: tuple | None = None
+        self.companion_seen: float | None = None  # wall time of the last companion HEARTBEAT
+        self.companion_ids: tuple | None = None
+        self.stats = dict(vision_decoded=0, malformed=0, non_monotonic=0, timesync_answered=0,
+                          commands=0, heartbeats_rx=0, by_type={})
+        self.malformed_examples: list[str] = []
+        self._last_usec: int | None = None
+        self._mavsdk = None
+        self._subs: list = []
+
+    # ------------------------------------------------------------------------------------------
+    async def start(self) -> None:
+        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
+        from mavsdk.cmavsdk_loader import _cmavsdk_lib as lib
+        from mavsdk.plugins.mavlink_direct_server import MavlinkDirectServer, MavlinkMessage
+        from mavsdk.plugins.telemetry_server import (AngularVelocityBody, EulerAngle,
+                                                     TelemetryServer)
+        self._Msg, self._Euler, self._Rates = MavlinkMessage, EulerAngle, AngularVelocityBody
+        _quiet_mavsdk_log()
+        cfg = Configuration.create_with_component_type(ComponentType.AUTOPILOT)
+        cfg.system_id = self.system_id
+        try:   # MAV_TYPE_QUADROTOR in MAVSDK's heartbeat (C API; the Python class lacks it)
+            lib.mavsdk_configuration_set_mav_type.argtypes = [ctypes.c_void_p, ctypes.c_int]
+            lib.mavsdk_configuration_set_mav_type(cfg._handle, 2)
+        except (AttributeError, TypeError):
+            pass
+        self._mavsdk = Mavsdk(cfg)
+        url = f"udpin://127.0.0.1:{self.port}"
+        try:
+            await self._mavsdk.add_any_connection(url)
+        except MavsdkConnectionError as e:
+            self._mavsdk.destroy()
+            self._mavsdk = None
+            raise RuntimeError(f"autopilot stand-in: cannot listen on {url} ({e}); is the port "
+                               "in use? choose another with --mavlink-port") from None
+        sc = await self._mavsdk.server_component()
+        self._tel = TelemetryServer(sc)
+        self._direct = MavlinkDirectServer(sc)
+        loop = asyncio.get_running_loop()
+
+        def on_msg(m, _ud=None):
+            loop.call_soon_threadsafe(self._on_message, m)
+
+        def on_cmd(m, _ud=None):
+            loop.call_soon_threadsafe(self._on_command, m)
+
+        for name in ("VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE", "ODOMETRY", "TIMESYNC",
+                     "SET_GPS_GLOBAL_ORIGIN", "HEARTBEAT"):
+            self._subs.append(("m", self._direct.subscribe_message(name, on_msg)))
+        for cmd in (511, 512):
+            self._subs.append(("c", self._direct.subscribe_command(cmd, on_cmd)))
+
+    def close(self) -> None:
+        if self._mavsdk is not None:
+            try:
+                for kind, h in self._subs:
+                    (self._direct.unsubscribe_message if kind == "m" else self._direct.unsubscribe_command)(h)
+            except Exception:
+                pass
+            self._subs.clear()
+            self._mavsdk.destroy()
+            self._mavsdk = None
+
+    # ------------------------------------------------------------------------------------------
+    def _send(self, name: str, fields: dict, target: tuple = (0, 0)) -> None:
+        self._direct.send_message(self._Msg(name, 0, 0, target[0], target[1], json.dumps(fields)))
+
+    def _ms(self, t: float | None = None) -> int:
+        return int(round((self.clock() if t is None else t) * 1000.0)) & 0xFFFFFFFF
+
+    def send_heartbeat(self) -> None:
+        self._send("HEARTBEAT", dict(type=2, autopilot=MAV_AUTOPILOT[self.flavour],
+                                     base_mode=128 | 64 | 16 | 8 | 1,  # armed, stabilize, guided, custom
+                                     custom_mode=_CUSTOM_MODE[self.flavour], system_status=4,
+                                     mavlink_version=3))
+
+    def send_attitude(self, t: float, att: tuple, rates: tuple) -> None:
+        self._tel.publish_attitude(
+            self._Euler(math.degrees(att[0]), math.degrees(att[1]), math.degrees(att[2]), int(round(t * 1e6))),
+            self._Rates(float(rates[0]), float(rates[1]), float(rates[2])))
+
+    def send_ahrs2(self, att: tuple, alt: float = 0.0, lat: int = 0, lon: int = 0) -> None:
+        self._send("AHRS2", dict(roll=float(att[0]), pitch=float(att[1]), yaw=float(att[2]),
+                                 altitude=float(alt), lat=lat, lng=lon))
+
+    def send_scaled_imu(self, t: float, accel, gyro) -> None:
+        # SCALED_IMU: mG and mrad/s, body FRD
+        self._send("SCALED_IMU", dict(time_boot_ms=self._ms(t),
+                                      xacc=_i16(accel[0] / 9.80665 * 1000), yacc=_i16(accel[1] / 9.80665 * 1000),
+                                      zacc=_i16(accel[2] / 9.80665 * 1000),
+                                      xgyro=_i16(gyro[0] * 1000), ygyro=_i16(gyro[1] * 1000),
+                                      zgyro=_i16(gyro[2] * 1000), xmag=0, ymag=0, zmag=0, temperature=0))
+
+    def send_distance(self, t: float, dist_m: float | None, min_m: float, max_m: float,
+                      below_min: bool = True) -> None:
+        lo, hi = int(round(min_m * 100)), int(round(max_m * 100))
+        if dist_m is None:   # out of range: outside [min, max] and signal_quality 1 (invalid)
+            cur, q = (max(lo - 1, 0) if below_min else hi + 1), 1
+        else:
+            cur, q = int(round(dist_m * 100)), 100
+        self._send("DISTANCE_SENSOR", dict(time_boot_ms=self._ms(t), min_distance=lo, max_distance=hi,
+                                           current_distance=cur, type=0, id=0,
+                                           orientation=25, covariance=255, horizontal_fov=0.0,
+                                           vertical_fov=0.0, quaternion=[0.0, 0.0, 0.0, 0.0],
+                                           signal_quality=q))
+
+    def send_system_time(self, t: float) -> None:
+        self._send("SYSTEM_TIME", dict(time_unix_usec=int(time.time() * 1e6), time_boot_ms=self._ms(t)))
+
+    def send_global_position(self, t: float, pos_ned, vel_ned, yaw: float) -> None:
+        """GLOBAL_POSITION_INT from the local estimate once an EKF origin was set."""
+        if self.origin is None:
+            return
+        lat0, lon0, alt0 = self.origin
+        lat = lat0 + math.degrees(pos_ned[0] / 6378137.0)
+        lon = lon0 + math.degrees(pos_ned[1] / (6378137.0 * math.cos(math.radians(lat0))))
+        self._send("GLOBAL_POSITION_INT", dict(
+            time_boot_ms=self._ms(t), lat=int(lat * 1e7), lon=int(lon * 1e7),
+            alt=int((alt0 - pos_ned[2]) * 1000), relative_alt=int(-pos_ned[2] * 1000),
+            vx=int(vel_ned[0] * 100), vy=int(vel_ned[1] * 100), vz=int(vel_ned[2] * 100),
+            hdg=int((math.degrees(yaw) % 360) * 100)))
+
+    # ------------------------------------------------------------------------------------------
+    def _bad(self, why: str) -> None:
+        self.stats["malformed"] += 1
+        if len(self.malformed_examples) < 10:
+            self.malformed_examples.append(why)
+
+    def _on_message(self, m) -> None:
+        name = m.message_name
+        by = self.stats["by_type"]
+        by[name] = by.get(name, 0) + 1
+        try:
+            f = json.loads(m.fields_json)
+        except ValueError:
+            self._bad(f"{name}: fields are not JSON")
+            return
+        if name == "HEARTBEAT":
+            if m.system_id == self.system_id and m.component_id == 1:
+                return                                       # our own (MAVSDK echoes nothing, but be safe)
+            self.stats["heartbeats_rx"] += 1
+            self.companion_seen = time.monotonic()
+            self.companion_ids = (m.system_id, m.component_id)
+            return
+        if name == "TIMESYNC":
+            if int(f.get("tc1", 0)) == 0:                    # a request: answer with our clock (ns)
+                self._send("TIMESYNC", dict(tc1=int(self.clock() * 1e9), ts1=int(f.get("ts1", 0)),
+                                            target_system=m.system_id, target_component=m.component_id))
+                self.stats["timesync_answered"] += 1
+            return
+        if name == "SET_GPS_GLOBAL_ORIGIN":
+            try:
+                self.origin = (f["latitude"] / 1e7, f["longitude"] / 1e7, f["altitude"] / 1000.0)
+            except (KeyError, TypeError):
+                self._bad("SET_GPS_GLOBAL_ORIGIN without latitude/longitude/altitude")
+                return
+            self._send("GPS_GLOBAL_ORIGIN", dict(latitude=f["latitude"], longitude=f["longitude"],
+                                                 altitude=f["altitude"], time_usec=int(self.clock() * 1e6)))
+            return
+        if name in ("VISION_POSITION_ESTIMATE", "ODOMETRY"):
+            try:
+                usec = int(f["usec"] if name == "VISION_POSITION_ESTIMATE" else f["time_usec"])
+                pos = (_num(f["x"]), _num(f["y"]), _num(f["z"]))
+                if name == "VISION_POSITION_ESTIMATE":
+                    att = (_num(f["roll"]), _num(f["pitch"]), _num(f["yaw"]))
+                    cov = [_num(c) for c in f.get("covariance", [])]
+                else:
+                    att = (float("nan"),) * 3
+                    cov = [_num(c) for c in f.get("pose_covariance", [])]
+                rc = int(f.get("reset_counter", 0))
+            except (KeyError, TypeError, ValueError) as e:
+                self._bad(f"{name}: missing or bad field ({e})")
+                return
+            if not all(math.isfinite(v) for v in pos):
+                self._bad(f"{name}: position {pos} is not finite")
+                return
+            if len(cov) != 21:
+                self._bad(f"{name}: covariance has {len(cov)} values, expected 21")
+                return
+            if name == "VISION_POSITION_ESTIMATE":
+                if self._last_usec is not None and usec <= self._last_usec and rc == getattr(self, "_last_rc", rc):
+                    self.stats["non_monotonic"] += 1
+                self._last_usec, self._last_rc = usec, rc
+                self.stats["vision_decoded"] += 1
+            self.vision.put_nowait(VisionMessage(name, usec, pos, att, cov, rc, self.clock(),
+                                                 m.system_id, m.component_id, f))
+            return
+        if name == "VISION_SPEED_ESTIMATE":
+            return  # counted in by_type; the stand-in's EKF fuses position only
+
+    def _on_command(self, m) -> None:
+        self.stats["commands"] += 1
+        try:
+            f = json.loads(m.fields_json)
+            cmd = int(f["command"])
+        except (ValueError, KeyError, TypeError):
+            self._bad("COMMAND_LONG with bad fields")
+            return
+        result = 0
+        if cmd == 511:
+            msg_id, interval = int(f.get("param1", -1)), float(f.get("param2", 0))
+            stream = STREAM_IDS.get(msg_id)
+            if stream is None:
+                result = 3            # MAV_RESULT_UNSUPPORTED
+            else:
+                hz = 0.0 if interval < 0 else (-1.0 if interval == 0 else 1e6 / max(interval, 1.0))
+                self.rate_requests.append((stream, hz))
+        elif cmd == 512:
+            msg_id = int(f.get("param1", -1))
+            if STREAM_IDS.get(msg_id) is None:
+                result = 3
+            else:
+                self.rate_requests.append((STREAM_IDS[msg_id], None))   # once
+        self._send("COMMAND_ACK", dict(command=cmd, result=result, progress=0, result_param2=0,
+                                       target_system=m.system_id, target_component=m.component_id),
+                   target=(m.system_id, m.component_id))
+
+
+_LOG_HOOKED = False
+
+
+def _quiet_mavsdk_log() -> None:
+    """MAVSDK prints every INFO/DEBUG line on stdout; keep only its warnings and errors, on the
+    Python logger 'sim.mavsdk'."""
+    global _LOG_HOOKED
+    if _LOG_HOOKED:
+        return
+    try:
+        import logging
+        from mavsdk.logging import LogLevel, log_subscribe
+        lg = logging.getLogger("sim.mavsdk")
+
+        def cb(level, message, file, line):
+            if level >= LogLevel.WARN:
+                lg.warning("MAVSDK: %s", message)
+            return True
+        log_subscribe(cb)
+        _LOG_HOOKED = True
+    except Exception:
+        pass
+
+
+def _num(v) -> float:
+    """A JSON field as float; MAVSDK writes NaN/inf as null."""
+    return float("nan") if v is None else float(v)
+
+
+def _i16(v: float) -> int:
+    return int(max(-32768, min(32767, round(v))))

@@ -1,0 +1,64 @@
+"""Publish rendered camera frames on the Zenoh frame bus (format: companion.framewire,
+documented in docs/sitl.md).
+
+Key ``companion/<vehicle>/camera/down``. One sample per frame: the 32-byte framewire header
+(sequence number, capture time in autopilot boot time -- clock flag 1 -- width, height,
+encoding) followed by raw gray8 pixels, or JPEG when ``jpeg_quality`` is given. The session is
+opened with :func:`companion.zenoh_session.open_session`: scouting off, explicit endpoints
+(the sim listens, by default on ``tcp/127.0.0.1:<port>``; a companion connects to it).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from companion import framewire
+from companion.zenoh_session import open_session
+
+__all__ = ["FramePublisher", "frame_key"]
+
+
+def frame_key(vehicle: str) -> str:
+    if not vehicle or "/" in vehicle or "*" in vehicle:
+        raise ValueError(f"vehicle name {vehicle!r} must be a non-empty Zenoh key chunk (no '/', '*')")
+    return f"companion/{vehicle}/camera/down"
+
+
+class FramePublisher:
+    """``publish(image, t_s, seq)``: one frame, capture time ``t_s`` in seconds of sim (autopilot
+    boot) time. ``subscribed`` says whether any subscriber matches the key right now."""
+
+    def __init__(self, vehicle: str = "uav1", listen=("tcp/127.0.0.1:0",), connect=(),
+                 jpeg_quality: int | None = None):
+        import zenoh
+        self.key = frame_key(vehicle)
+        self.session = open_session(list(listen), list(connect))
+        self.pub = self.session.declare_publisher(
+            self.key, congestion_control=zenoh.CongestionControl.DROP,
+            reliability=zenoh.Reliability.RELIABLE)
+        self.jpeg_quality = jpeg_quality
+        self.sent = 0
+        self.bytes = 0
+
+    @property
+    def subscribed(self) -> bool:
+        try:
+            return bool(self.pub.matching_status.matching)
+        except Exception:
+            return False
+
+    def publish(self, image: np.ndarray, t_s: float, seq: int) -> None:
+        msg = framewire.encode(image, int(round(t_s * 1e6)), seq, framewire.CLOCK_AUTOPILOT,
+                               jpeg_quality=self.jpeg_quality)
+        self.pub.put(msg)
+        self.sent += 1
+        self.bytes += len(msg)
+
+    def close(self) -> None:
+        try:
+            self.pub.undeclare()
+        except Exception:
+            pass
+        try:
+            self.session.close()
+        except Exception:
+            pass
