@@ -37,6 +37,8 @@ import statistics
 from collections import deque
 from dataclasses import dataclass
 
+import numpy as np
+
 __all__ = ["ClockFilter", "RebootDetector", "TimesyncSample"]
 
 _MAX_SKEW = 200e-6
@@ -166,19 +168,19 @@ class ClockFilter:
             skew = 0.0
             if max(mids) - min(mids) > 5.0 and len(samples) >= 8:
                 # The skew that makes the intervals agree best: width(k) = min(hi) - max(lo) is
-                # concave in k, so a ternary search finds its maximum.
-                def width(k):
-                    lo_ = max(s.t_sent - s.t_remote - k * (m - t_ref) for s, m in zip(samples, mids))
-                    hi_ = min(s.t_recv - s.t_remote - k * (m - t_ref) for s, m in zip(samples, mids))
-                    return hi_ - lo_
-                a_, b_ = -_MAX_SKEW, _MAX_SKEW
-                for _ in range(40):
-                    m1, m2 = a_ + (b_ - a_) / 3, b_ - (b_ - a_) / 3
-                    if width(m1) < width(m2):
-                        a_ = m1
-                    else:
-                        b_ = m2
-                skew = 0.5 * (a_ + b_)
+                # concave in k; evaluate it on a grid over +-200 ppm, then refine once.
+                a = np.array([s.t_sent - s.t_remote for s in samples])
+                b = np.array([s.t_recv - s.t_remote for s in samples])
+                d = np.array(mids) - t_ref
+                lo_k, hi_k = -_MAX_SKEW, _MAX_SKEW
+                for _ in range(2):
+                    ks = np.linspace(lo_k, hi_k, 201)
+                    kd = ks[:, None] * d[None, :]
+                    width = (b[None, :] - kd).min(axis=1) - (a[None, :] - kd).max(axis=1)
+                    j = int(np.argmax(width))
+                    step = ks[1] - ks[0]
+                    lo_k, hi_k = ks[j] - step, ks[j] + step
+                skew = float(ks[j])
             # Interval intersection: the autopilot stamped tc1 between our send and receive, so
             # each sample bounds the (de-skewed) offset to [t_sent - tc1, t_recv - tc1].
             lo = max(s.t_sent - s.t_remote - skew * (m - t_ref) for s, m in zip(samples, mids))

@@ -1,0 +1,276 @@
+"""companion bench service: latency frame capture -> VISION_POSITION_ESTIMATE on the wire, CPU
+share and RSS of the on-board service at 30 fps (640x480 by default).
+
+Setup (all real, on 127.0.0.1): an autopilot peer in a *separate process* (pymavlink over UDP:
+ATTITUDE 50 Hz, DISTANCE_SENSOR 20 Hz, answers TIMESYNC) receives the estimates and stamps each
+on arrival with CLOCK_MONOTONIC (the same clock across processes on Linux). The service runs in
+this process with ``[output] time_base = companion`` so ``usec`` is the frame's capture time on
+that clock: latency = arrival - usec. Frames are a camera stand-in: pre-rendered views of a
+textured plane (companion.odometry.synthetic, the vehicle moving north at 3 m/s, 20 m up; a
+random texture crop if that module is absent), stamped when they are handed over at 30 fps.
+
+Rows (same run, same peer):
+* ``raw pymavlink``  -- baseline: encode + sendto of one VPE per frame from the camera thread,
+  no asyncio, no VO (the floor of the latency).
+* ``service, no VO`` -- the whole service with a zero-cost estimator (the shell's overhead).
+* ``service + VO``   -- the service with the real VO (companion.odometry.VisualOdometry).
+
+CPU share = process CPU time (user + system, all threads, including the frame stand-in) / wall
+time, in % of one core. RSS = this process's resident set after the run (VmRSS) and its peak.
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import os
+import resource
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+
+from companion.bench.common import environment, single_thread, table
+
+
+def add_arguments(p):
+    p.add_argument("--seconds", type=float, default=10.0, help="measurement time per row (s)")
+    p.add_argument("--fps", type=float, default=30.0)
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--height", type=int, default=480)
+    p.add_argument("--no-vo", action="store_true", help="skip the real-VO row")
+
+
+# ------------------------------------------------------------------------------ peer process
+def _peer_main(port_file: str, seconds: float) -> None:
+    from pymavlink.dialects.v20 import ardupilotmega as M
+    mav = M.MAVLink(None, 1, 1)
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    s.settimeout(0.002)
+    with open(port_file, "w") as f:
+        f.write(str(s.getsockname()[1]))
+    boot0 = time.monotonic() - 50.0
+    addr = None
+    lat, usecs = [], []
+    t_end = time.monotonic() + seconds
+    next_att = next_hb = next_d = time.monotonic()
+    while time.monotonic() < t_end:
+        try:
+            data, addr = s.recvfrom(65536)
+            t = time.monotonic()
+            for m in mav.parse_buffer(data) or []:
+                typ = m.get_type()
+                if typ == "VISION_POSITION_ESTIMATE":
+                    lat.append((t - m.usec / 1e6) * 1e3)
+                    usecs.append(m.usec)
+                elif typ == "TIMESYNC" and m.tc1 == 0:
+                    s.sendto(M.MAVLink_timesync_message(int((t - boot0) * 1e9), m.ts1).pack(mav), addr)
+        except (socket.timeout, BlockingIOError):
+            pass
+        now = time.monotonic()
+        if addr is None:
+            continue
+        if now >= next_hb:
+            next_hb += 1.0
+            s.sendto(M.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3).pack(mav), addr)
+        if now >= next_att:
+            next_att += 0.02
+            s.sendto(M.MAVLink_attitude_message(int((now - boot0) * 1000), 0.0, 0.0, 0.0, 0, 0, 0).pack(mav), addr)
+        if now >= next_d:
+            next_d += 0.05
+            s.sendto(M.MAVLink_distance_sensor_message(int((now - boot0) * 1000), 20, 10000, 2000, 0, 0,
+                                                       25, 0).pack(mav), addr)
+    print(json.dumps({"latency_ms": lat, "usec": usecs}))
+
+
+class _Peer:
+    def __init__(self, seconds: float, tmpdir: str):
+        pf = os.path.join(tmpdir, f"peer-port-{os.getpid()}-{time.monotonic_ns()}")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", f"from companion.bench.service import _peer_main; _peer_main({pf!r}, {seconds})"],
+            stdout=subprocess.PIPE, text=True)
+        t_end = time.monotonic() + 20
+        while not (os.path.exists(pf) and open(pf).read().strip()):
+            if time.monotonic() > t_end or self.proc.poll() is not None:
+                raise RuntimeError("bench peer did not start")
+            time.sleep(0.02)
+        self.port = int(open(pf).read())
+        os.unlink(pf)
+
+    def result(self) -> dict:
+        out, _ = self.proc.communicate(timeout=60)
+        return json.loads(out)
+
+
+# ------------------------------------------------------------------------------ frames
+def _frames(w: int, h: int, fps: float, n: int) -> list[np.ndarray]:
+    try:
+        from companion.geometry import Camera
+        from companion.odometry.synthetic import PlanarWorld, procedural_texture
+        from companion.types import Attitude
+        cam = Camera(w, h, 0.78 * w, 0.78 * w, (w - 1) / 2, (h - 1) / 2)
+        world = PlanarWorld(procedural_texture(2048, seed=3), m_per_px=0.05)
+        return [world.render(cam, (3.0 * i / fps - 20.0, 0.0, -20.0), Attitude(0.0, 0.0, 0.0))
+                for i in range(n)]
+    except Exception:
+        import cv2
+        rng = np.random.default_rng(0)
+        tex = cv2.GaussianBlur(rng.integers(0, 256, (h, w + 4 * n), np.uint8), (0, 0), 2.0)
+        return [np.ascontiguousarray(tex[:, 4 * i: 4 * i + w]) for i in range(n)]
+
+
+def _camera_source(frames, fps, w, h):
+    from companion.service.frames import CLOCK_LOCAL, FrameSource
+
+    class Camera(FrameSource):
+        kind = "bench-camera"
+
+        def _run(self, stop):
+            period = 1.0 / fps
+            t_next = time.monotonic()
+            i = 0
+            while not stop.is_set():
+                wait = t_next - time.monotonic()
+                if wait > 0:
+                    stop.wait(wait)
+                t = time.monotonic()
+                self._emit(frames[i % len(frames)], t, CLOCK_LOCAL, t)
+                i += 1
+                t_next += period
+    return Camera("bench", w, h)
+
+
+class _NoVO:
+    def process(self, frame, t, attitude, altitude):
+        from companion.types import Estimate, Status
+        c = np.zeros(21)
+        c[0] = c[6] = c[11] = 0.25
+        return Estimate(t, np.array([0.0, 0.0, -altitude]), 0.0, c, Status.OK)
+
+
+def _cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _rss_mb() -> float:
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+def _summary(name, lat, n_frames, wall, cpu, extra=None) -> dict:
+    lat = np.asarray(lat, float)
+    row = {"path": name, "sent": int(len(lat)), "rate_hz": len(lat) / wall if wall else 0.0,
+           "p50_ms": float(np.percentile(lat, 50)) if len(lat) else math.nan,
+           "p99_ms": float(np.percentile(lat, 99)) if len(lat) else math.nan,
+           "max_ms": float(lat.max()) if len(lat) else math.nan,
+           "cpu_pct": 100.0 * cpu / wall if wall else math.nan, "rss_mb": _rss_mb(),
+           "frames": n_frames}
+    row.update(extra or {})
+    return row
+
+
+def _bench_raw(frames, args, tmpdir) -> dict:
+    from pymavlink.dialects.v20 import ardupilotmega as M
+    peer = _Peer(args.seconds + 1.0, tmpdir)
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    s.connect(("127.0.0.1", peer.port))
+    mav = M.MAVLink(None, 1, 197)
+    cov = [0.25] + [0.0] * 20
+    period = 1.0 / args.fps
+    c0, w0 = _cpu(), time.monotonic()
+    t_next = w0
+    n = 0
+    while time.monotonic() - w0 < args.seconds:
+        wait = t_next - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        t = time.monotonic()
+        _ = frames[n % len(frames)]
+        s.send(M.MAVLink_vision_position_estimate_message(int(t * 1e6), 0, 0, -20, 0, 0, 0, cov, 0).pack(mav))
+        n += 1
+        t_next += period
+    wall, cpu = time.monotonic() - w0, _cpu() - c0
+    s.close()
+    res = peer.result()
+    return _summary("raw pymavlink encode+send", res["latency_ms"], n, wall, cpu)
+
+
+def _bench_service(frames, args, tmpdir, estimator, name) -> dict:
+    from companion.config import Config
+    from companion.service import Service
+    peer = _Peer(args.seconds + 3.0, tmpdir)
+    cfg = Config().replace(mavlink={"url": f"udpout:127.0.0.1:{peer.port}", "autopilot": "px4"},
+                           output={"time_base": "companion", "fill": "none"},
+                           camera={"width": args.width, "height": args.height,
+                                   "fx": 0.78 * args.width, "fy": 0.78 * args.width,
+                                   "cx": (args.width - 1) / 2, "cy": (args.height - 1) / 2})
+    if estimator == "vo":
+        from companion.odometry import VisualOdometry
+        estimator = VisualOdometry(cfg)
+        # warm up (numba compile / caches) outside the measurement
+        from companion.types import Attitude
+        for i in range(3):
+            estimator.process(frames[i], 0.001 * (i + 1), Attitude(0.0, 0.0, 0.0), 20.0)
+        estimator = VisualOdometry(cfg)
+    src = _camera_source(frames, args.fps, args.width, args.height)
+    out = {}
+
+    async def main():
+        svc = Service(cfg, estimator=estimator, frames=src)
+        stop = asyncio.Event()
+        task = asyncio.create_task(svc.run(stop))
+        await asyncio.sleep(1.5)                  # link up, timesync, attitude flowing
+        n0, d0 = src.stats["frames"], src.slot.dropped
+        c0, w0 = _cpu(), time.monotonic()
+        await asyncio.sleep(args.seconds)
+        out.update(wall=time.monotonic() - w0, cpu=_cpu() - c0, frames=src.stats["frames"] - n0,
+                   dropped=src.slot.dropped - d0, t0=w0, stats=dict(svc.stats),
+                   vo_ms=[v for t, v in svc.vo_times if t >= w0])
+        stop.set()
+        await task
+    asyncio.run(main())
+    res = peer.result()
+    lat = [l for l, u in zip(res["latency_ms"], res["usec"]) if out["t0"] <= u / 1e6 <= out["t0"] + out["wall"]]
+    vo = np.asarray(out["vo_ms"]) if out["vo_ms"] else np.array([math.nan])
+    return _summary(name, lat, out["frames"], out["wall"], out["cpu"],
+                    {"dropped": out["dropped"], "vo_p50_ms": float(np.median(vo)),
+                     "declined": out["stats"]["vpe_declined"]})
+
+
+def run(args) -> dict:
+    import tempfile
+    single_thread()
+    n = int(min(300, max(30, args.fps * 4)))
+    frames = _frames(args.width, args.height, args.fps, n)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        rows.append(_bench_raw(frames, args, tmp))
+        rows.append(_bench_service(frames, args, tmp, _NoVO(), "service, no VO"))
+        if not args.no_vo:
+            try:
+                import companion.odometry  # noqa: F401
+                rows.append(_bench_service(frames, args, tmp, "vo", "service + VO"))
+            except ImportError as e:
+                print(f"(no VO row: {e})", file=sys.stderr)
+    base = rows[0]
+    for r in rows:
+        r["p99_vs_raw"] = r["p99_ms"] / base["p99_ms"] if base["p99_ms"] > 0 else math.nan
+    cols = ["path", "frames", "sent", "rate_hz", "p50_ms", "p99_ms", "max_ms", "p99_vs_raw",
+            "cpu_pct", "rss_mb", "dropped", "vo_p50_ms"]
+    print(table(rows, cols, f"service latency capture -> VPE on the wire, {args.width}x{args.height} "
+                            f"@ {args.fps:g} fps, {args.seconds:g} s per row (targets: p99 <= 25 ms, "
+                            f"cpu <= 60 %)"))
+    return {"rows": rows, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+            "args": vars(args), "environment": environment()}
