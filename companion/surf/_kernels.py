@@ -796,8 +796,7 @@ def describe_levels_kernel(L, S, xs, ys, sizes, angles, upright, extended, DW, o
             else:
                 bhi = blo + 1
                 wlo = (bhi * bhi - t) / (bhi * bhi - blo * blo)
-                _patch_level(L, blo, xs[k], ys[k], sin_d, cos_d, c, wlo, patch, False)
-                _patch_level(L, bhi, xs[k], ys[k], sin_d, cos_d, c, 1.0 - wlo, patch, True)
+                _patch_level2(L, blo, bhi, wlo, xs[k], ys[k], sin_d, cos_d, c, patch)
         _gradients(patch, DW, DXa, DYa)
         _accumulate(DXa, DYa, extended, out, k)
 
@@ -857,3 +856,47 @@ def _accumulate(DXa, DYa, extended, out, k):
     sc = 1.0 / (math.sqrt(sq) + 1.1920929e-07)
     for q in range(dsize):
         out[k, q] *= sc
+
+
+@njit(fastmath=True, **_NB)
+def _patch_level2(L, blo, bhi, wlo, x0, y0, sin_d, cos_d, c, patch):
+    """patch = wlo * bilinear(L[blo-1]) + (1 - wlo) * bilinear(L[bhi-1]) at OpenCV's rotated
+    patch-pixel centres, one pass (coordinates clamped to the image = border replication).
+    Even box sides are centred half a pixel up-left, so they are sampled half a pixel later."""
+    H = L.shape[1]
+    W = L.shape[2]
+    shl = 0.5 if blo % 2 == 0 else 0.0
+    shh = 0.5 if bhi % 2 == 0 else 0.0
+    A = L[blo - 1]
+    B = L[bhi - 1]
+    wl = np.float32(wlo)
+    wh = np.float32(1.0 - wlo)
+    xmax = W - 1.0
+    ymax = H - 1.0
+    for dy in range(21):
+        v = (dy - 10) * c
+        bx = x0 + v * sin_d
+        by = y0 + v * cos_d
+        for dx in range(21):
+            u = (dx - 10) * c
+            xr = bx + u * cos_d
+            yr = by - u * sin_d
+            x = min(max(xr + shl, 0.0), xmax)
+            y = min(max(yr + shl, 0.0), ymax)
+            ix = min(int(x), W - 2)
+            iy = min(int(y), H - 2)
+            fx = np.float32(x - ix)
+            fy = np.float32(y - iy)
+            t0 = np.float32(A[iy, ix]) + (np.float32(A[iy, ix + 1]) - np.float32(A[iy, ix])) * fx
+            t1 = np.float32(A[iy + 1, ix]) + (np.float32(A[iy + 1, ix + 1]) - np.float32(A[iy + 1, ix])) * fx
+            va = t0 + (t1 - t0) * fy
+            x = min(max(xr + shh, 0.0), xmax)
+            y = min(max(yr + shh, 0.0), ymax)
+            ix = min(int(x), W - 2)
+            iy = min(int(y), H - 2)
+            fx = np.float32(x - ix)
+            fy = np.float32(y - iy)
+            t0 = np.float32(B[iy, ix]) + (np.float32(B[iy, ix + 1]) - np.float32(B[iy, ix])) * fx
+            t1 = np.float32(B[iy + 1, ix]) + (np.float32(B[iy + 1, ix + 1]) - np.float32(B[iy + 1, ix])) * fx
+            vb = t0 + (t1 - t0) * fy
+            patch[dy, dx] = wl * va + wh * vb
