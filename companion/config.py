@@ -191,7 +191,7 @@ class OdometryConfig:
                                "(relief, slopes)", "rad", min=0.0)
     tilt_gain: float = param(0.05, "per keyframe, pull of the chained tilt estimate toward the "
                              "telemetry", "", min=0.0, max=1.0)
-    yaw_gain: float = param(0.05, "per keyframe, pull of the chained yaw estimate toward the "
+    yaw_gain: float = param(1.0, "per keyframe, pull of the chained yaw estimate toward the "
                             "telemetry yaw", "", min=0.0, max=1.0)
     sigma_yaw_deg: float = param(0.5, "1-sigma yaw error of a keyframe, for the covariance", "deg",
                                  min=0.0)

@@ -1,0 +1,206 @@
+"""Robust 2-D motion estimators keyframe -> frame on matched point sets (pure numpy/OpenCV).
+
+All estimators take ``src`` (N, 2) keyframe pixels and ``dst`` (N, 2) current-frame pixels (the
+same virtual nadir camera) and return a :class:`Fit`: the similarity as a 3x3 matrix ``M``
+(``dst ~ M @ [src, 1]``), the inlier mask, the inlier RMS residual in px and the number of
+hypotheses scored.
+
+* :func:`clustered_similarity` -- the paper's clustered RANSAC in its 1-point form. The matches'
+  displacements are first de-rotated and de-scaled by a predicted similarity (``prior``: the
+  previous frame's motion, or the telemetry yaw change and the altitude ratio), so every inlier has
+  nearly the same residual displacement; a 2-D vote over these displacements (bins of
+  ``2 * inlier_px``, peak found with a 3x3 box sum) gives the dominant cluster -- each bin is a
+  1-point hypothesis, all scored in one ``bincount``. The hypothesis is verified on all matches with
+  a loose gate, refined by least squares (Umeyama) on the inliers, and re-verified with shrinking
+  gates (3x, 1x ``inlier_px``).
+* :func:`ransac_similarity` -- cv2.estimateAffinePartial2D with RANSAC, then the same LS refit.
+* :func:`magsac_similarity` -- OpenCV's USAC_MAGSAC. OpenCV 5 does not accept USAC methods in
+  estimateAffinePartial2D, so it runs on estimateAffine2D (6 DOF) and the similarity is refitted by
+  LS on MAGSAC's inliers (said here because it is an approximation of "MAGSAC on a similarity").
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+__all__ = ["Fit", "fit_similarity_ls", "fit_homography_ls", "clustered_similarity",
+           "ransac_similarity", "magsac_similarity", "estimate", "ESTIMATORS"]
+
+
+@dataclass
+class Fit:
+    """Result of a robust fit. M: (3, 3) similarity (or homography) keyframe px -> frame px;
+    inliers: (N,) bool; residual_px: RMS residual of the inliers (px); hypotheses: scored count."""
+    M: np.ndarray
+    inliers: np.ndarray
+    residual_px: float
+    hypotheses: int = 0
+    ok: bool = True
+
+    @property
+    def n_inliers(self) -> int:
+        return int(np.count_nonzero(self.inliers))
+
+    @property
+    def scale(self) -> float:
+        return float(np.hypot(self.M[0, 0], self.M[1, 0]))
+
+    @property
+    def angle(self) -> float:
+        """Rotation of the similarity, rad (image x toward image y positive)."""
+        return float(np.arctan2(self.M[1, 0], self.M[0, 0]))
+
+
+def _failed(n: int) -> Fit:
+    return Fit(np.eye(3), np.zeros(n, bool), float("nan"), 0, False)
+
+
+def fit_similarity_ls(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Least-squares similarity (Umeyama, no reflection) src -> dst; (3, 3). Needs >= 2 points."""
+    src = np.asarray(src, np.float64)
+    dst = np.asarray(dst, np.float64)
+    ms, md = src.mean(0), dst.mean(0)
+    a, b = src - ms, dst - md
+    var = float((a * a).sum())
+    if var <= 1e-12:
+        M = np.eye(3)
+        M[:2, 2] = md - ms
+        return M
+    # For 2-D similarity: [c -s; s c] with c = sum(a.b)/var, s = sum(a x b)/var
+    c = float((a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]).sum()) / var
+    s = float((a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]).sum()) / var
+    M = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    M[:2, 2] = md - M[:2, :2] @ ms
+    return M
+
+
+def fit_homography_ls(src: np.ndarray, dst: np.ndarray) -> np.ndarray | None:
+    """Least-squares homography (normalised DLT, OpenCV method 0) src -> dst; None if degenerate."""
+    if len(src) < 8:
+        return None
+    H, _ = cv2.findHomography(np.asarray(src, np.float64), np.asarray(dst, np.float64), 0)
+    if H is None or not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-12:
+        return None
+    return H / H[2, 2]
+
+
+def apply(M: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Map (N, 2) points by a 3x3 matrix (projective division included)."""
+    p = np.asarray(pts, np.float64)
+    q = p @ M[:2, :2].T + M[:2, 2]
+    if M[2, 0] != 0.0 or M[2, 1] != 0.0 or M[2, 2] != 1.0:
+        w = p @ M[2, :2] + M[2, 2]
+        q = q / w[:, None]
+    return q
+
+
+def _residuals(M, src, dst) -> np.ndarray:
+    d = apply(M, src) - dst
+    return np.sqrt((d * d).sum(1))
+
+
+def _refine(M, src, dst, gates, min_pts=3):
+    """LS refits with shrinking inlier gates; returns (M, inliers, rms)."""
+    inl = None
+    for g in gates:
+        r = _residuals(M, src, dst)
+        new = r < g
+        if np.count_nonzero(new) < min_pts:
+            break
+        inl = new
+        M = fit_similarity_ls(src[inl], dst[inl])
+    if inl is None:
+        return M, np.zeros(len(src), bool), float("nan")
+    r = _residuals(M, src, dst)
+    inl = r < gates[-1]
+    rms = float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float("nan")
+    return M, inl, rms
+
+
+def clustered_similarity(src: np.ndarray, dst: np.ndarray, inlier_px: float = 2.0,
+                         prior: np.ndarray | None = None, min_inliers: int = 3) -> Fit:
+    """Clustered 1-point RANSAC (see module docstring). prior: (3, 3) predicted similarity."""
+    src = np.asarray(src, np.float64).reshape(-1, 2)
+    dst = np.asarray(dst, np.float64).reshape(-1, 2)
+    n = len(src)
+    if n < max(2, min_inliers):
+        return _failed(n)
+    P = np.eye(3) if prior is None else np.asarray(prior, np.float64)
+    r = dst - apply(P, src)
+    b = max(2.0 * float(inlier_px), 1.0)
+    ij = np.floor(r / b).astype(np.int64)
+    lo = ij.min(0)
+    ij -= lo - 1                                     # one empty cell of margin on each side
+    w, h = int(ij[:, 0].max()) + 2, int(ij[:, 1].max()) + 2
+    if w * h > 4_000_000:                            # wild displacements: keep the central ones
+        keep = np.all(np.abs(r - np.median(r, 0)) < 1000 * b, axis=1)
+        return clustered_similarity(src[keep], dst[keep], inlier_px, prior, min_inliers) \
+            if keep.sum() < n else _failed(n)
+    grid = np.bincount(ij[:, 1] * w + ij[:, 0], minlength=w * h).reshape(h, w).astype(np.int32)
+    box = cv2.boxFilter(grid.astype(np.float32), -1, (3, 3), normalize=False,
+                        borderType=cv2.BORDER_CONSTANT)
+    py, px = np.unravel_index(int(np.argmax(box)), box.shape)
+    near = (np.abs(ij[:, 0] - px) <= 1) & (np.abs(ij[:, 1] - py) <= 1)
+    if np.count_nonzero(near) < max(2, min_inliers):
+        return _failed(n)
+    c = np.median(r[near], axis=0)
+    M = P.copy()
+    M[:2, 2] += c                                   # correction of the prior's translation
+    # verify on all, refine on inliers (loose gate first: the prior's scale/rotation may be off)
+    M = fit_similarity_ls(src[np.sqrt(((r - c) ** 2).sum(1)) < 2.0 * b],
+                          dst[np.sqrt(((r - c) ** 2).sum(1)) < 2.0 * b])
+    M, inl, rms = _refine(M, src, dst, (4.0 * inlier_px, 2.0 * inlier_px, inlier_px))
+    ok = np.count_nonzero(inl) >= min_inliers
+    return Fit(M, inl, rms, int(w * h), ok)
+
+
+def ransac_similarity(src: np.ndarray, dst: np.ndarray, inlier_px: float = 2.0,
+                      prior: np.ndarray | None = None, min_inliers: int = 3) -> Fit:
+    """cv2.estimateAffinePartial2D (RANSAC, ``inlier_px``), then LS on its inliers."""
+    src = np.asarray(src, np.float32).reshape(-1, 2)
+    dst = np.asarray(dst, np.float32).reshape(-1, 2)
+    n = len(src)
+    if n < max(2, min_inliers):
+        return _failed(n)
+    A, mask = cv2.estimateAffinePartial2D(src, dst, method=cv2.RANSAC,
+                                          ransacReprojThreshold=float(inlier_px),
+                                          maxIters=2000, confidence=0.995, refineIters=0)
+    if A is None:
+        return _failed(n)
+    M = np.vstack([A, [0.0, 0.0, 1.0]])
+    M, inl, rms = _refine(M, src.astype(np.float64), dst.astype(np.float64), (inlier_px,))
+    return Fit(M, inl, rms, 2000, np.count_nonzero(inl) >= min_inliers)
+
+
+def magsac_similarity(src: np.ndarray, dst: np.ndarray, inlier_px: float = 2.0,
+                      prior: np.ndarray | None = None, min_inliers: int = 3) -> Fit:
+    """USAC_MAGSAC (on estimateAffine2D, see module docstring), then LS similarity on inliers."""
+    src = np.asarray(src, np.float32).reshape(-1, 2)
+    dst = np.asarray(dst, np.float32).reshape(-1, 2)
+    n = len(src)
+    if n < max(3, min_inliers):
+        return _failed(n)
+    A, mask = cv2.estimateAffine2D(src, dst, method=cv2.USAC_MAGSAC,
+                                   ransacReprojThreshold=float(inlier_px), maxIters=2000,
+                                   confidence=0.995)
+    if A is None or mask is None or mask.sum() < 2:
+        return _failed(n)
+    m = mask.ravel().astype(bool)
+    M = fit_similarity_ls(src[m], dst[m])
+    M, inl, rms = _refine(M, src.astype(np.float64), dst.astype(np.float64), (inlier_px,))
+    return Fit(M, inl, rms, 2000, np.count_nonzero(inl) >= min_inliers)
+
+
+ESTIMATORS = {"clustered": clustered_similarity, "ransac": ransac_similarity,
+              "magsac": magsac_similarity}
+
+
+def estimate(method: str, src, dst, inlier_px: float = 2.0, prior=None, min_inliers: int = 3) -> Fit:
+    """Dispatch by name ('clustered', 'ransac', 'magsac')."""
+    try:
+        fn = ESTIMATORS[method]
+    except KeyError:
+        raise ValueError(f"unknown estimator {method!r}; choose one of {', '.join(ESTIMATORS)}") from None
+    return fn(src, dst, inlier_px, prior, min_inliers)

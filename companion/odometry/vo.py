@@ -1,0 +1,546 @@
+"""Keyframe visual odometry: raw frame + attitude + altitude -> metric NED position (pure core).
+
+Per frame (details and what is approximated: docs/odometry.md):
+
+1. Validate the input (time, frame, attitude, altitude); a bad input returns an Estimate whose
+   status says what, at the last good pose (no jump), and leaves the keyframe untouched.
+2. Warp to the virtual nadir camera, north-up (:mod:`.rectify`), composed with the predicted
+   scale/rotation keyframe -> frame so that the frame looks like the keyframe.
+3. Keyframes: keypoints (adaptive SURF, :mod:`.features`). Between keyframes: KLT of the
+   keyframe's points straight from the keyframe image (default) or SURF + mutual-NN/ratio matching
+   to the keyframe (the paper's mode). Never matched to the previous frame (except fixed-step).
+4. Robust similarity (clustered 1-point RANSAC by default, :mod:`.estimators`), then a
+   least-squares plane homography on the inliers.
+5. The homography is decomposed with the (level) ground normal: residual rotation keyframe ->
+   frame and camera displacement / depth. The image's residual tilt is weighed against the
+   telemetry (which says "no residual tilt") by their variances; the yaw change comes from the
+   image. Metric scale: the keyframe's depth, estimated from the rangefinder readings over the
+   keyframe's lifetime mapped through the image's depth ratio (glitches gated out).
+6. New keyframe when the overlap drops (shift, scale, rotation) or the inliers do; fixed-step mode
+   for comparison.
+7. Covariance from the fit, the tilt, the yaw and the keyframe chain (:mod:`.covariance`).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from companion.geometry import R_BC_DEFAULT, Camera, euler_from_rotation, rotation_ned_body
+from companion.types import Attitude, Estimate, Status
+
+from ._timing import Stopwatch
+from .covariance import diagonal
+from .estimators import Fit, apply, estimate, fit_homography_ls
+from .features import make_detector
+from .geometry2d import decompose_plane_homography, rotmat, rotvec
+from .matching import match_descriptors
+from .rectify import NadirWarper
+from .tracker import track_klt
+
+__all__ = ["VisualOdometry", "VOState"]
+
+_E3 = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass
+class _KeyFrame:
+    index: int                  # keyframe number (0 = first)
+    t: float
+    image: np.ndarray           # virtual nadir view (north-up, nominal scale)
+    pyramid: list | None        # KLT pyramid of image
+    pts: np.ndarray             # (N, 2) float32 points tracked / matched (nominal px)
+    des: np.ndarray | None      # descriptors of pts (SURF mode)
+    binary: bool
+    n_features: int
+    threshold: float
+    pos: np.ndarray             # (2,) north, east of the camera (m)
+    d_prior: float              # depth (altitude) prior from the chain, m
+    d_prior_w: float            # its weight in range samples
+    d_sum: float = 0.0
+    d_w: float = 0.0
+    rejects: int = 0
+    rho_prior: np.ndarray = field(default_factory=lambda: np.zeros(2))   # residual tilt (rad)
+    Lam: np.ndarray = field(default_factory=lambda: np.eye(2))    # tilt regression information
+    b: np.ndarray = field(default_factory=lambda: np.zeros((2, 2)))
+    yaw_corr: float = 0.0       # residual yaw of this keyframe's north-up view (rad)
+    var_chain: float = 0.0      # accumulated horizontal position variance of this keyframe, m^2
+    frames: int = 0             # frames tracked against it
+    stats: tuple = (0.0, 1.0)   # grey mean / std (exposure compensation)
+
+    def depth(self, prior_w: float) -> float:
+        return (self.d_prior * self.d_prior_w + self.d_sum) / (self.d_prior_w + self.d_w)
+
+
+
+@dataclass
+class VOState:
+    """Snapshot of the odometry (read-only view for the shell/telemetry)."""
+    tracking: bool
+    frames: int
+    keyframes: int
+    reset_counter: int
+    position: np.ndarray
+    yaw: float
+    altitude: float
+    keyframe_t: float
+    last_status: Status
+
+
+def _as_attitude(a) -> Attitude | None:
+    if a is None:
+        return None
+    try:
+        if isinstance(a, Attitude):
+            r, p, y = a.roll, a.pitch, a.yaw
+        elif hasattr(a, "roll"):
+            r, p, y = a.roll, a.pitch, a.yaw
+        else:
+            r, p, y = (float(v) for v in a)
+        r, p, y = float(r), float(p), float(y)
+    except Exception:
+        return None
+    if not all(math.isfinite(v) for v in (r, p, y)):
+        return None
+    return Attitude(r, p, y)
+
+
+class VisualOdometry:
+    """Keyframe VO. ``VisualOdometry(config, camera=None)``; camera from ``config.camera`` if None.
+
+    ``process(frame, t, attitude, altitude) -> Estimate``: frame (H, W) uint8 raw camera image of
+    the configured size; t in s (strictly increasing); attitude :class:`companion.types.Attitude`
+    (rad, MAVLink ATTITUDE convention) or None; altitude above ground (m). Never raises on bad
+    input. ``clock``: a ``() -> seconds`` function for Estimate.timings, None = no timings.
+    """
+
+    def __init__(self, config, camera: Camera | None = None, *, clock="default"):
+        self.config = config
+        self.oc = config.odometry
+        self.camera = camera if camera is not None else Camera.from_config(config.camera)
+        self.warper = NadirWarper(self.camera, config.rectify.canvas_scale,
+                                  config.rectify.cache_tol_deg)
+        self.detector = make_detector(config)
+        if clock == "default":
+            import time
+            clock = time.perf_counter if self.oc.timings else None
+        self._clock = clock
+        self.c = np.array([self.warper.Kv[0, 2], self.warper.Kv[1, 2]])
+        self.f = self.warper.f
+        self.reset_counter = 0
+        self._init_state()
+
+    # ------------------------------------------------------------------ state
+    def _init_state(self) -> None:
+        self._kf: _KeyFrame | None = None
+        self._n_kf = 0
+        self._frames = 0
+        self._prev_t: float | None = None
+        self._pos = np.zeros(2)
+        self._alt = float("nan")
+        self._yaw = 0.0
+        self._cov = np.full(21, np.nan)
+        self._M = np.eye(3)              # last similarity keyframe -> frame (nominal px)
+        self._vel_px = np.zeros(2)       # image translation per frame
+        self._good = False               # a pose exists
+        self._need_reset = False         # next keyframe is a re-initialisation
+        self._last_status = Status.INIT
+        self._last_good_t: float | None = None
+        self._since_kf = 0
+
+    def reset(self) -> None:
+        """Forget everything; the next frame starts a new origin (counted as a reset)."""
+        if self._good:
+            self.reset_counter += 1
+        self._init_state()
+
+    @property
+    def state(self) -> VOState:
+        return VOState(self._kf is not None and self._good, self._frames, self._n_kf,
+                       self.reset_counter, np.array([self._pos[0], self._pos[1], -self._alt]),
+                       self._yaw, self._alt, self._kf.t if self._kf else float("nan"),
+                       self._last_status)
+
+    # ------------------------------------------------------------------ helpers
+    def _result(self, t, status, msg="", sw=None, **kw) -> Estimate:
+        self._last_status = status
+        pos = np.array([self._pos[0], self._pos[1], -self._alt if math.isfinite(self._alt) else 0.0])
+        return Estimate(t=float(t) if t is not None and np.isfinite(t) else float("nan"),
+                        position=pos, yaw=float(self._yaw), covariance=self._cov.copy(),
+                        status=status, reset_counter=self.reset_counter, message=msg,
+                        timings=sw.total() if sw else {}, **kw)
+
+    def _check_frame(self, frame):
+        if frame is None:
+            return None, "no frame"
+        if not isinstance(frame, np.ndarray):
+            return None, f"frame is a {type(frame).__name__}, want a numpy (H, W) uint8 array"
+        if frame.ndim == 3 and frame.shape[2] in (3, 4) and frame.dtype == np.uint8:
+            frame = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY if frame.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+        if frame.ndim != 2:
+            return None, f"frame has shape {frame.shape}, want (H, W) grey"
+        if frame.dtype != np.uint8:
+            return None, f"frame dtype is {frame.dtype}, want uint8"
+        h, w = frame.shape
+        if (w, h) != (self.camera.width, self.camera.height):
+            return None, (f"frame is {w}x{h}, the camera is {self.camera.width}x{self.camera.height}; "
+                          "fix [camera] width/height or the frame source")
+        return frame, ""
+
+    def _select(self, feats, mask) -> np.ndarray:
+        """Indices of up to klt_max_points strongest points, spread on a grid."""
+        n = feats.n
+        kmax = self.oc.klt_max_points
+        pts = feats.pts
+        h, w = mask.shape
+        xi = np.clip(pts[:, 0].astype(int), 0, w - 1)
+        yi = np.clip(pts[:, 1].astype(int), 0, h - 1)
+        idx = np.nonzero(mask[yi, xi] > 0)[0]
+        if len(idx) <= kmax:
+            return idx
+        g = max(2, int(round(math.sqrt(kmax / 4))))
+        cell = (np.minimum(pts[idx, 1] * g / h, g - 1).astype(int) * g
+                + np.minimum(pts[idx, 0] * g / w, g - 1).astype(int))
+        order = np.lexsort((-feats.response[idx], cell))
+        idx, cell = idx[order], cell[order]
+        rank = np.zeros(len(idx), int)
+        start = np.r_[0, np.nonzero(np.diff(cell))[0] + 1]
+        for s, e in zip(start, np.r_[start[1:], len(idx)]):
+            rank[s:e] = np.arange(e - s)
+        return idx[np.argsort(rank, kind="stable")[:kmax]]
+
+    def _make_keyframe(self, image, att, t, pos, d_prior, d_prior_w, rho_prior, yaw_corr, var_chain,
+                       var_rho=None):
+        oc = self.oc
+        margin = oc.klt_window // 2 + 2
+        mask = self.warper.mask(att, None, margin)
+        klt = oc.tracker == "klt"
+        feats = self.detector.detect_and_describe(image, mask, describe=not klt)
+        if feats.n < oc.min_inliers:
+            return None, feats
+        if klt:
+            sel = self._select(feats, mask)
+            pts = np.ascontiguousarray(feats.pts[sel], np.float32)
+            des = None
+            pyr = None
+        else:
+            pts, des, pyr = feats.pts, feats.descriptors, None
+        valid = image[::4, ::4][mask[::4, ::4] > 0]
+        stats = (float(valid.mean()), float(max(valid.std(), 1e-3))) if valid.size else (0.0, 1.0)
+        kf = _KeyFrame(self._n_kf, t, image, pyr, pts, des, feats.binary, feats.n, feats.threshold,
+                       np.array(pos, float), float(d_prior), float(d_prior_w),
+                       rho_prior=np.array(rho_prior, float), yaw_corr=float(yaw_corr),
+                       var_chain=float(var_chain), stats=stats)
+        var_rho = math.radians(oc.tilt_sigma_deg) ** 2 if var_rho is None else var_rho
+        Lam0 = np.diag([1.0 / var_rho, 1.0 / max(oc.tilt_relief, 1e-4) ** 2])
+        kf.Lam = Lam0
+        kf.b = Lam0 @ np.stack([kf.rho_prior, np.zeros(2)])
+        self._n_kf += 1
+        return kf, feats
+
+    def _covariance(self, h, tilt_frac, rms, n_inl, dist, dh, var_chain):
+        oc = self.oc
+        s_att = math.radians(self.config.attitude.sigma_deg)
+        s_px = max(rms / math.sqrt(max(n_inl, 1)) if math.isfinite(rms) else oc.sigma_px, oc.sigma_px)
+        var_fit = (s_px * h / self.f) ** 2
+        # the configured attitude sigma, scaled by the share of the telemetry's variance left
+        # after fusing the image tilt (1 = telemetry only)
+        var_tilt_ang = s_att ** 2 * tilt_frac
+        var_tilt = h * h * var_tilt_ang
+        s_yaw = math.radians(oc.sigma_yaw_deg)
+        var_yaw = (dist * s_yaw) ** 2
+        var_dh = (dh * s_att) ** 2
+        var_rel = var_fit + var_yaw + var_dh
+        var_xy = var_chain + var_rel + var_tilt
+        var_z = 0.03 ** 2 + (0.01 * h) ** 2
+        cov = diagonal(var_xy, var_xy, var_z, var_tilt_ang, var_tilt_ang, s_yaw ** 2)
+        return cov, var_rel
+
+    # ------------------------------------------------------------------ main entry
+    def process(self, frame, t, attitude, altitude) -> Estimate:
+        """One frame -> Estimate (see class docstring). Never raises."""
+        try:
+            return self._process(frame, t, attitude, altitude)
+        except Exception as e:  # noqa: BLE001 - the contract: never raise out of process
+            return self._result(t if isinstance(t, (int, float)) else float("nan"), Status.LOST,
+                                f"internal error, tracking dropped: {type(e).__name__}: {e}")
+
+    def _lost(self, t, msg, sw, **kw) -> Estimate:
+        self._kf = None
+        self._need_reset = self._good
+        return self._result(t, Status.LOST, msg, sw, **kw)
+
+    def _process(self, frame, t, attitude, altitude) -> Estimate:
+        oc = self.oc
+        sw = Stopwatch(self._clock)
+        # ---------------------------------------------------------------- 1. validate
+        try:
+            t = float(t)
+        except Exception:
+            return self._result(float("nan"), Status.BAD_TIME, f"timestamp {t!r} is not a number", sw)
+        if not math.isfinite(t):
+            return self._result(t, Status.BAD_TIME, f"timestamp {t} is not finite", sw)
+        if self._prev_t is not None and t <= self._prev_t:
+            return self._result(t, Status.BAD_TIME, f"timestamp {t:.6f} s is not after the previous "
+                                f"frame's {self._prev_t:.6f} s; frame ignored", sw)
+        frame, why = self._check_frame(frame)
+        if frame is None:
+            return self._result(t, Status.BAD_FRAME, why, sw)
+        att = _as_attitude(attitude)
+        if att is None:
+            return self._result(t, Status.NO_ATTITUDE, f"attitude {attitude!r} missing or not finite", sw)
+        try:
+            altitude = float(altitude)
+        except Exception:
+            altitude = float("nan")
+        if not math.isfinite(altitude) or altitude <= 0.0:
+            return self._result(t, Status.BAD_ALTITUDE, f"altitude {altitude} m must be a finite "
+                                "number > 0 (above ground)", sw)
+        small = frame[::8, ::8]
+        if float(small.std()) < oc.blank_std:
+            return self._result(t, Status.BLANK, f"frame is uniform (grey std {small.std():.2f} < "
+                                f"blank_std {oc.blank_std})", sw)
+        self._prev_t = t
+        self._frames += 1
+        sw.lap("validate")
+
+        # ---------------------------------------------------------------- 2. first / re-init keyframe
+        if self._kf is None:
+            image = self.warper.warp(frame, att)
+            sw.lap("rectify")
+            reinit = self._need_reset
+            pos = self._pos.copy() if reinit else np.zeros(2)
+            # re-initialisation: the altitude of the last good pose carries the scale over
+            d0 = altitude
+            kf, feats = self._make_keyframe(image, att, t, pos, d0, 1.0, np.zeros(2), 0.0,
+                                            float(self._cov[0]) if reinit and np.isfinite(self._cov[0]) else 0.0)
+            sw.lap("features")
+            if kf is None:
+                return self._result(t, Status.BLANK, f"only {feats.n} keypoints, need {oc.min_inliers}: "
+                                    "textureless view", sw, features=feats.n, threshold=feats.threshold)
+            self._kf = kf
+            if reinit:
+                self.reset_counter += 1
+                self._need_reset = False
+            self._alt = altitude
+            self._yaw = att.yaw
+            self._M = np.eye(3)
+            self._vel_px = np.zeros(2)
+            self._good = True
+            self._since_kf = 0
+            self._last_good_t = t
+            cov, _ = self._covariance(altitude, 1.0, float("nan"), 0, 0.0, 0.0, kf.var_chain)
+            self._cov = cov
+            msg = "re-initialised at the last good pose" if reinit else "first keyframe: origin"
+            return self._result(t, Status.INIT, msg, sw, keyframe=True, features=feats.n,
+                                threshold=feats.threshold)
+
+        kf = self._kf
+        # ---------------------------------------------------------------- 3. track / match
+        M_pred = self._M.copy()
+        M_pred[:2, 2] += self._vel_px
+        klt = oc.tracker == "klt"
+        if klt:
+            s = math.hypot(M_pred[0, 0], M_pred[1, 0])
+            th = math.atan2(M_pred[1, 0], M_pred[0, 0])
+            if abs(math.log(max(s, 1e-6))) > 0.03 or abs(th) > math.radians(2.0):
+                # view homography: undo the predicted scale/rotation about the principal point
+                c, sn = math.cos(-th) / s, math.sin(-th) / s
+                V = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
+                V[:2, 2] = self.c - V[:2, :2] @ self.c
+            else:
+                V = None
+            image = self.warper.warp(frame, att, V)
+            sw.lap("rectify")
+            # exposure compensation to the keyframe's grey statistics
+            sub = image[::4, ::4]
+            valid = sub[sub > 0]
+            if valid.size > 100:
+                mu, sd = float(valid.mean()), float(max(valid.std(), 1e-3))
+                a = kf.stats[1] / sd
+                b = kf.stats[0] - a * mu
+                if abs(a - 1.0) > 0.02 or abs(b) > 2.0:
+                    image_n = cv2.convertScaleAbs(image, alpha=a, beta=b)
+                else:
+                    image_n = image
+            else:
+                image_n = image
+            pred = apply(M_pred if V is None else V @ M_pred, kf.pts)
+            tracked, ok = track_klt(kf.image, image_n, kf.pts, pred, oc.klt_window, oc.klt_levels,
+                                    oc.klt_fb_px, kf_pyramid=kf.pyramid)
+            src = kf.pts[ok].astype(np.float64)
+            dst = tracked[ok].astype(np.float64)
+            if V is not None:
+                dst = apply(np.linalg.inv(V), dst)
+            n_cand = len(kf.pts)
+            features, threshold = kf.n_features, kf.threshold
+            sw.lap("track")
+        else:
+            V = None
+            image = self.warper.warp(frame, att)
+            sw.lap("rectify")
+            feats = self.detector.detect_and_describe(image, None, describe=True)
+            sw.lap("features")
+            pairs = match_descriptors(kf.des, feats.descriptors, oc.ratio, kf.binary, kf.pts, feats.pts,
+                                      M_pred if oc.guided_radius_px > 0 else None, oc.guided_radius_px)
+            src = kf.pts[pairs[:, 0]].astype(np.float64)
+            dst = feats.pts[pairs[:, 1]].astype(np.float64)
+            n_cand = len(pairs)
+            features, threshold = feats.n, feats.threshold
+            sw.lap("match")
+
+        # ---------------------------------------------------------------- 4. robust fit
+        if len(src) < oc.min_inliers:
+            return self._lost(t, f"only {len(src)} tracked/matched points (need {oc.min_inliers})", sw,
+                              features=features, threshold=threshold)
+        fit: Fit = estimate(oc.estimator, src, dst, oc.inlier_px, M_pred, oc.min_inliers)
+        sw.lap("estimate")
+        if not fit.ok or fit.n_inliers < oc.min_inliers:
+            return self._lost(t, f"{fit.n_inliers} inliers of {len(src)} (need {oc.min_inliers})", sw,
+                              features=features, threshold=threshold, inliers=fit.n_inliers)
+        inl = fit.inliers
+        n_inl = fit.n_inliers
+        H = fit.M
+        rms = fit.residual_px
+        si, di = src[inl], dst[inl]
+        if oc.model == "affine" and n_inl >= 6:
+            A2, _ = cv2.estimateAffine2D(si, di, method=cv2.LMEDS)
+            if A2 is not None:
+                H = np.vstack([A2, [0, 0, 1]])
+        elif (oc.model == "homography" or oc.tilt_from_image) and n_inl >= 30:
+            Hh = fit_homography_ls(si, di)
+            if Hh is not None:
+                rh = np.sqrt(((apply(Hh, si) - di) ** 2).sum(1))
+                rms_h = float(np.sqrt(np.mean(rh ** 2)))
+                if rms_h <= rms * 1.05 + 1e-9:
+                    H, rms = Hh, rms_h
+
+        # ---------------------------------------------------------------- 5. metric motion
+        Kv, Kvi = self.warper.Kv, self.warper.Kv_inv
+        A = Kvi @ H @ Kv
+        R_img, tt, lam = decompose_plane_homography(A, _E3)   # level ground in the keyframe view
+        rv = rotvec(R_img)
+        if H is not fit.M:
+            # yaw from the robust similarity (a poorly spread homography fit mixes tilt into it);
+            # an implausible tilt (beyond 6 sigma of the telemetry) means a bad homography fit
+            R_s, tt_s, lam_s = decompose_plane_homography(Kvi @ fit.M @ Kv, _E3)
+            if float(np.linalg.norm(rv[:2])) > 6.0 * math.radians(oc.tilt_sigma_deg) * 1.42:
+                A, R_img, tt, lam = Kvi @ fit.M @ Kv, R_s, tt_s, lam_s
+                H = fit.M
+                rms = fit.residual_px
+                rv = rotvec(R_s)
+            else:
+                pass  # rv[2] = rotvec(R_s)[2]
+        var_tel = math.radians(oc.tilt_sigma_deg) ** 2
+        use_tilt = oc.tilt_from_image and H[2, 0] != 0.0
+        if use_tilt:
+            # image tilt: rv_xy = rho_kf - rho_frame + eps * tau (eps: slope/normal error, learned)
+            q = float(np.mean(((si - self.c) ** 2).sum(1))) / (self.f * self.f)
+            var_fit = (2.0 * max(rms, 0.05) / self.f / (math.sqrt(n_inl) * max(q, 1e-3))) ** 2
+            var_xy = (oc.tilt_relief * float(np.linalg.norm(tt[:2]))) ** 2
+            tau = float(tt[2])
+            x = np.array([1.0, tau])
+            var_obs = var_tel + var_fit + var_xy
+            kf.Lam += np.outer(x, x) / var_obs
+            kf.b += np.outer(x, rv[:2]) / var_obs
+            P = np.linalg.inv(kf.Lam)
+            theta = P @ kf.b                        # row 0: rho_kf (nuisance); row 1: eps (x, y)
+            # relative tilt keyframe -> frame: the image's (slope term removed) against the
+            # telemetry's (the keyframe's tilt as assigned when it was made, the frame's = 0)
+            rel_img = rv[:2] - theta[1] * tau
+            var_img = P[1, 1] * tau * tau + var_fit + var_xy
+            g = var_tel / (var_tel + var_img)
+            rho_k = kf.rho_prior
+            rel = g * rel_img + (1.0 - g) * rho_k
+            rho_i = rho_k - rel
+            var_rho_i = var_tel * var_img / (var_tel + var_img)
+            rho_k_best = theta[0]                   # for the keyframe's own attitude (x altitude change)
+        else:
+            rho_k = kf.rho_prior
+            rho_i = np.zeros(2)
+            rel = rho_k
+            var_rho_i = var_tel
+            rho_k_best = rho_k
+        R_used = rotmat([rel[0], rel[1], rv[2]])
+        D_kf = rotmat([rho_k[0], rho_k[1], kf.yaw_corr])
+        tt_used = lam * (A @ _E3) - R_used @ _E3
+        v = -(R_used.T @ tt_used)                              # keyframe camera coords, depth units
+        dC = R_BC_DEFAULT @ D_kf @ v                           # NED, in units of the depth
+        # the keyframe's own tilt (best estimate, not the frozen one) only acts through the
+        # vertical motion: a climb seen through a tilted keyframe view drifts sideways
+        d_rho = np.array([rho_k_best[0] - rho_k[0], rho_k_best[1] - rho_k[1], 0.0])
+        dC[:2] += (R_BC_DEFAULT @ np.cross(d_rho, np.array([0.0, 0.0, v[2]])))[:2]
+        tilt_frac = var_rho_i / var_tel                          # telemetry variance left
+        # altitude: the keyframe depth from range readings mapped through the image depth ratio
+        ratio = 1.0 - float(dC[2])
+        sample = altitude / ratio if ratio > 0.05 else float("nan")
+        d_est = kf.depth(oc.alt_prior_weight)
+        glitch = False
+        if math.isfinite(sample):
+            if abs(sample / d_est - 1.0) > oc.alt_gate:
+                kf.rejects += 1
+                glitch = True
+                if kf.rejects >= oc.alt_max_rejects:      # a real step: follow the rangefinder
+                    kf.d_prior, kf.d_prior_w, kf.d_sum, kf.d_w = sample, 1.0, 0.0, 0.0
+                    kf.rejects = 0
+                    glitch = False
+            else:
+                kf.rejects = 0
+                kf.d_sum += sample
+                kf.d_w += 1.0
+        d_est = kf.depth(oc.alt_prior_weight)
+        kf.frames += 1
+        pos = kf.pos + d_est * dC[:2]
+        h = d_est * ratio
+        D_cur = D_kf @ R_used.T
+        R_nb = R_BC_DEFAULT @ D_cur @ R_BC_DEFAULT.T @ rotation_ned_body(att.roll, att.pitch, att.yaw)
+        yaw = euler_from_rotation(R_nb)[2]
+        dt = t - self._last_good_t if self._last_good_t is not None else float("nan")
+        vel = None
+        if math.isfinite(dt) and dt > 0 and math.isfinite(self._alt):
+            vel = np.array([(pos[0] - self._pos[0]) / dt, (pos[1] - self._pos[1]) / dt,
+                            -(h - self._alt) / dt])
+        dist = float(np.linalg.norm(pos - kf.pos))
+        kf_h = kf.depth(oc.alt_prior_weight)
+        cov, var_rel = self._covariance(h, tilt_frac, rms, n_inl, dist, h - kf_h, kf.var_chain)
+        sw.lap("motion")
+
+        # ---------------------------------------------------------------- 6. keyframe policy
+        self._since_kf += 1
+        Ms = fit.M
+        shift = float(np.linalg.norm(apply(Ms, self.c[None])[0] - self.c)) / self.camera.width
+        if oc.keyframe_policy == "fixed":
+            new_kf = self._since_kf >= oc.fixed_step
+        else:
+            new_kf = (shift > oc.keyframe_max_shift
+                      or abs(math.log(max(fit.scale, 1e-6))) > oc.keyframe_max_scale
+                      or abs(fit.angle) > math.radians(oc.keyframe_max_rot_deg)
+                      or n_inl < oc.keyframe_min_inliers)
+        vel_px = Ms[:2, 2] - self._M[:2, 2]
+        made_kf = False
+        if new_kf:
+            img_kf = image if V is None else self.warper.warp(frame, att)
+            rv_cur = rotvec(D_cur)
+            nk, feats = self._make_keyframe(img_kf, att, t, pos, h, oc.alt_prior_weight,
+                                            rv_cur[:2] * (1.0 - oc.tilt_gain),
+                                            rv_cur[2] * (1.0 - oc.yaw_gain), kf.var_chain + var_rel,
+                                            max(var_rho_i, 1e-12))
+            sw.lap("keyframe")
+            if nk is not None:
+                self._kf = nk
+                made_kf = True
+                self._since_kf = 0
+                # the image velocity carries over; the new keyframe's view is the current one
+                self._M = np.eye(3)
+                self._vel_px = Ms[:2, :2] @ np.zeros(2) + vel_px if self._frames > 2 else np.zeros(2)
+        if not made_kf:
+            self._M = Ms
+            self._vel_px = vel_px
+        self._pos, self._alt, self._yaw, self._cov = pos, h, yaw, cov
+        self._last_good_t = t
+        msg = "rangefinder reading rejected (glitch)" if glitch else ""
+        return self._result(t, Status.OK, msg, sw, keyframe=made_kf, features=features,
+                            threshold=threshold, inliers=n_inl,
+                            inlier_ratio=n_inl / max(n_cand, 1), residual_px=rms, velocity=vel)
