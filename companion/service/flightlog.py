@@ -238,10 +238,22 @@ def main(argv=None) -> int:
             print(f"wrote {n} poses to {a.tum}")
         if a.summary or not a.tum:
             counts: dict = {}
+            lat, status = [], {}
             for r in read_log(a.log):
                 counts[r.get("k")] = counts.get(r.get("k"), 0) + 1
+                if r.get("k") == "est":
+                    status[r.get("status")] = status.get(r.get("status"), 0) + 1
+                    if r.get("latency_ms") is not None:
+                        lat.append(r["latency_ms"])
             for k, v in sorted(counts.items()):
                 print(f"{k:8s} {v}")
+            if status:
+                print("status   " + ", ".join(f"{k} {v}" for k, v in sorted(status.items(), key=str)))
+            if lat:
+                lat.sort()
+                q = lambda f: lat[min(len(lat) - 1, int(f * len(lat)))]
+                print(f"latency  capture -> on the wire: p50 {q(0.5):.1f} ms, p99 {q(0.99):.1f} ms "
+                      f"({len(lat)} estimates; add [frames] latency_s for VISO_DELAY_MS / EKF2_EV_DELAY)")
     except FileNotFoundError as e:
         print(e, file=sys.stderr)
         return 2
