@@ -71,9 +71,8 @@ class SurfAdapter:
             r = self._det.detect_and_describe(image, mask)
             kp, des, thr = r.keypoints, r.descriptors, float(r.threshold)
         else:
-            r = self._det.detect(image, mask)
-            kp = getattr(r, "keypoints", r)
-            des, thr = None, float(getattr(r, "threshold", getattr(self._det, "threshold", np.nan)))
+            kp, thr = self._det.detect(image, mask)
+            des, thr = None, float(thr)
         pts = np.asarray(kp.pts, np.float32).reshape(-1, 2)
         if len(pts) == 0:
             return _empty(False)

@@ -1,0 +1,87 @@
+"""Robust 2-D estimators on synthetic match sets with known motion and outliers."""
+import math
+
+import numpy as np
+import pytest
+
+from companion.odometry.estimators import (apply, clustered_similarity, estimate, fit_similarity_ls,
+                                           magsac_similarity, ransac_similarity)
+from companion.odometry.geometry2d import decompose_plane_homography, rotmat
+
+
+def similarity(s, deg, tx, ty):
+    a = math.radians(deg)
+    return np.array([[s * math.cos(a), -s * math.sin(a), tx], [s * math.sin(a), s * math.cos(a), ty],
+                     [0, 0, 1.0]])
+
+
+def match_set(M, n=400, outliers=0.5, noise=0.3, seed=0):
+    rng = np.random.default_rng(seed)
+    src = rng.uniform([0, 0], [640, 480], (n, 2))
+    dst = apply(M, src) + rng.normal(0, noise, (n, 2))
+    k = int(round(outliers * n))
+    bad = rng.choice(n, k, replace=False)
+    dst[bad] = rng.uniform([0, 0], [640, 480], (k, 2))
+    truth = np.ones(n, bool)
+    truth[bad] = False
+    return src, dst, truth
+
+
+def corner_error(M_est, M):
+    c = np.array([[0, 0], [640, 0], [0, 480], [640, 480], [320, 240]], float)
+    return float(np.abs(apply(M_est, c) - apply(M, c)).max())
+
+
+def test_ls_similarity_exact():
+    M = similarity(1.07, -12.0, 33.0, -7.5)
+    src = np.random.default_rng(1).uniform(0, 500, (20, 2))
+    assert corner_error(fit_similarity_ls(src, apply(M, src)), M) < 1e-9
+
+
+@pytest.mark.parametrize("method", ["clustered", "ransac", "magsac"])
+def test_estimators_find_motion_with_half_outliers(method):
+    M = similarity(1.04, 5.0, 25.0, -40.0)
+    src, dst, truth = match_set(M, outliers=0.5, seed=3)
+    prior = similarity(1.04, 5.3, 0.0, 0.0)      # scale/rotation predicted, translation not
+    fit = estimate(method, src, dst, 2.0, prior)
+    assert fit.ok
+    assert corner_error(fit.M, M) < 0.3
+    found = fit.inliers
+    assert (found & truth).sum() >= 0.95 * truth.sum()
+    assert (found & ~truth).sum() <= 0.03 * (~truth).sum() + 2
+
+
+def test_clustered_handles_70_percent_outliers():
+    M = similarity(0.93, -8.0, -60.0, 18.0)
+    src, dst, truth = match_set(M, n=500, outliers=0.7, seed=5)
+    prior = similarity(0.935, -7.6, 0.0, 0.0)
+    fit = clustered_similarity(src, dst, 2.0, prior)
+    assert fit.ok and corner_error(fit.M, M) < 0.3
+    assert (fit.inliers & truth).sum() >= 0.95 * truth.sum()
+    # without any prior, a pure translation with 70 % outliers
+    M2 = similarity(1.0, 0.0, 47.0, -21.0)
+    src, dst, truth = match_set(M2, n=500, outliers=0.7, seed=6)
+    fit2 = clustered_similarity(src, dst, 2.0)
+    assert fit2.ok and corner_error(fit2.M, M2) < 0.3
+
+
+def test_estimators_fail_cleanly_on_noise_only():
+    rng = np.random.default_rng(9)
+    src = rng.uniform(0, 640, (200, 2))
+    dst = rng.uniform(0, 640, (200, 2))
+    for fn in (clustered_similarity, ransac_similarity, magsac_similarity):
+        fit = fn(src, dst, 2.0, None, 25)
+        assert not fit.ok or fit.n_inliers < 25
+    assert not clustered_similarity(src[:1], dst[:1]).ok
+
+
+def test_decompose_plane_homography_recovers_motion():
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
+    R = rotmat([0.01, -0.02, 0.3])
+    t_over_d = np.array([0.1, -0.05, 0.2])
+    n = np.array([0.0, 0.0, 1.0])
+    H = K @ (R + np.outer(t_over_d, n)) @ np.linalg.inv(K)
+    A = np.linalg.inv(K) @ (H * 3.7) @ K          # any scale
+    R2, t2, lam = decompose_plane_homography(A, n)
+    assert np.abs(R2 - R).max() < 1e-9
+    assert np.abs(t2 - t_over_d).max() < 1e-9

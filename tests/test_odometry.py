@@ -1,0 +1,168 @@
+"""Keyframe VO on short synthetic flights over a textured plane (companion.odometry.synthetic):
+accuracy, hover without new keyframes, bad input, recovery, baseline."""
+import math
+
+import numpy as np
+import pytest
+
+from companion.config import Config
+from companion.geometry import Camera
+from companion.odometry import VisualOdometry
+from companion.odometry.baseline import BaselineOdometry
+from companion.odometry.synthetic import PlanarWorld, make_flight, procedural_texture
+from companion.types import Attitude, Status
+
+
+@pytest.fixture(scope="module")
+def world():
+    return PlanarWorld(procedural_texture(1536, seed=4), 0.05)
+
+
+def cfg(**odo):
+    return Config().replace(odometry=odo) if odo else Config()
+
+
+def run(vo, seq):
+    p0 = seq[0].truth_pos
+    out = []
+    for s in seq:
+        e = vo.process(s.frame, s.t, s.attitude, s.altitude)
+        truth = s.truth_pos - p0
+        truth[2] = s.truth_pos[2]           # z = -altitude above the (flat) ground
+        out.append((e, truth))
+    return out
+
+
+def path_length(seq):
+    return sum(float(np.linalg.norm(seq[i + 1].truth_pos[:2] - seq[i].truth_pos[:2]))
+               for i in range(len(seq) - 1))
+
+
+@pytest.mark.parametrize("tracker", ["klt", "surf"])
+def test_line_with_turning_yaw_reaches_accuracy(world, tracker):
+    c = cfg(tracker=tracker)
+    cam = Camera.from_config(c.camera)
+    seq = make_flight("line", 150, cam, world, seed=1, speed=6.0, altitude=22.0, tilt_deg=6.0,
+                      yaw_rate_dps=8.0, climb_m=4.0)
+    res = run(VisualOdometry(c, cam), seq)
+    assert all(e.status.has_position for e, _ in res)
+    e, truth = res[-1]
+    err = float(np.linalg.norm(e.position[:2] - truth[:2]))
+    assert err < 0.004 * path_length(seq)             # < 0.4 % of ~30 m with clean telemetry
+    assert abs(e.position[2] - truth[2]) < 0.1          # altitude follows the climb
+    yaw_true = seq[-1].truth_att.yaw
+    assert abs(math.remainder(e.yaw - yaw_true, 2 * math.pi)) < math.radians(0.3)
+    assert sum(e.keyframe for e, _ in res) >= 2         # it did move through keyframes
+    cov = e.covariance
+    assert cov.shape == (21,) and cov[0] > 0 and cov[6] > 0 and cov[11] > 0
+
+
+def test_hover_with_wobble_climb_and_noisy_late_attitude(world):
+    c = cfg(detector="orb")
+    cam = Camera.from_config(c.camera)
+    seq = make_flight("hover", 240, cam, world, seed=2, altitude=20.0, tilt_deg=5.0, climb_m=8.0,
+                      att_noise_deg=0.25, att_lag_s=0.01, alt_noise=0.03)
+    res = run(VisualOdometry(c, cam), seq)
+    assert sum(e.keyframe for e, _ in res) == 1         # only the first frame
+    errs = [float(np.linalg.norm(e.position[:2] - t[:2])) for e, t in res]
+    assert errs[-1] < 0.05
+    # telemetry passed through would be off by ~ altitude x 0.25 deg x sqrt(2) ~ 0.1 m
+    off = VisualOdometry(cfg(detector="orb", tilt_from_image=False), cam)
+    res_off = run(off, seq)
+    errs_off = [float(np.linalg.norm(e.position[:2] - t[:2])) for e, t in res_off]
+    assert np.sqrt(np.mean(np.square(errs))) < 0.6 * np.sqrt(np.mean(np.square(errs_off)))
+
+
+def test_rangefinder_glitch_does_not_jump(world):
+    c = cfg(detector="orb")
+    cam = Camera.from_config(c.camera)
+    seq = make_flight("line", 90, cam, world, seed=3, speed=5.0, altitude=25.0, glitch_every=13,
+                      alt_noise=0.05)
+    res = run(VisualOdometry(c, cam), seq)
+    errs = [float(np.linalg.norm(e.position - t)) for e, t in res]
+    assert max(errs) < 0.3
+    assert any("glitch" in e.message for e, _ in res)
+
+
+def test_bad_inputs_give_status_and_no_jump(world):
+    c = cfg(detector="orb")
+    cam = Camera.from_config(c.camera)
+    seq = make_flight("line", 40, cam, world, seed=5, speed=4.0)
+    vo = VisualOdometry(c, cam)
+    for s in seq[:20]:
+        e = vo.process(s.frame, s.t, s.attitude, s.altitude)
+    good = e.position.copy()
+    s = seq[20]
+    cases = [
+        (np.zeros((480, 640), np.uint8), s.t, s.attitude, s.altitude, Status.BLANK),
+        (np.full((480, 640), 128, np.uint8), s.t, s.attitude, s.altitude, Status.BLANK),
+        (np.zeros((100, 100), np.uint8), s.t, s.attitude, s.altitude, Status.BAD_FRAME),
+        (s.frame.astype(np.float32) * np.nan, s.t, s.attitude, s.altitude, Status.BAD_FRAME),
+        (None, s.t, s.attitude, s.altitude, Status.BAD_FRAME),
+        (s.frame, s.t, None, s.altitude, Status.NO_ATTITUDE),
+        (s.frame, s.t, Attitude(float("nan"), 0.0, 0.0), s.altitude, Status.NO_ATTITUDE),
+        (s.frame, s.t, s.attitude, 0.0, Status.BAD_ALTITUDE),
+        (s.frame, s.t, s.attitude, -3.0, Status.BAD_ALTITUDE),
+        (s.frame, s.t, s.attitude, float("nan"), Status.BAD_ALTITUDE),
+        (s.frame, seq[5].t, s.attitude, s.altitude, Status.BAD_TIME),
+        (s.frame, float("nan"), s.attitude, s.altitude, Status.BAD_TIME),
+    ]
+    for frame, t, att, alt, want in cases:
+        e = vo.process(frame, t, att, alt)
+        assert e.status is want, (want, e.status, e.message)
+        assert e.message
+        assert not e.status.has_position
+        assert np.allclose(e.position, good)
+    # tracking continues against the same keyframe, no reset
+    p0 = seq[0].truth_pos
+    for s in seq[20:]:
+        e = vo.process(s.frame, s.t, s.attitude, s.altitude)
+        assert e.status is Status.OK
+    assert e.reset_counter == 0
+    assert np.linalg.norm(e.position[:2] - (seq[-1].truth_pos - p0)[:2]) < 0.1
+
+
+def test_lost_then_recovery_from_last_good_pose(world):
+    c = cfg(detector="orb")
+    cam = Camera.from_config(c.camera)
+    seq = make_flight("line", 30, cam, world, seed=6, speed=4.0)
+    vo = VisualOdometry(c, cam)
+    for s in seq[:15]:
+        e = vo.process(s.frame, s.t, s.attitude, s.altitude)
+    last = e.position.copy()
+    other = PlanarWorld(procedural_texture(1024, seed=99), 0.05)     # somewhere else entirely
+    f = other.render(cam, seq[15].truth_pos, seq[15].truth_att)
+    e = vo.process(f, seq[15].t, seq[15].attitude, seq[15].altitude)
+    assert e.status is Status.LOST and np.allclose(e.position, last)
+    e = vo.process(seq[16].frame, seq[16].t, seq[16].attitude, seq[16].altitude)
+    assert e.status is Status.INIT and e.keyframe
+    assert e.reset_counter == 1
+    assert np.allclose(e.position[:2], last[:2])
+    e = vo.process(seq[17].frame, seq[17].t, seq[17].attitude, seq[17].altitude)
+    assert e.status is Status.OK and e.reset_counter == 1
+    # process never raises, whatever it gets
+    for junk in ("frame", 3, np.zeros((480, 640, 7), np.uint8)):
+        assert vo.process(junk, 99.0, seq[0].attitude, 20.0).status is Status.BAD_FRAME
+
+
+def test_fixed_step_policy_and_estimators(world):
+    cam = Camera.from_config(Config().camera)
+    seq = make_flight("line", 40, cam, world, seed=7, speed=5.0)
+    res = run(VisualOdometry(cfg(detector="orb", keyframe_policy="fixed", fixed_step=5), cam), seq)
+    kf = [i for i, (e, _) in enumerate(res) if e.keyframe]
+    assert kf[:4] == [0, 5, 10, 15]
+    for est in ("ransac", "magsac"):
+        res = run(VisualOdometry(cfg(detector="orb", estimator=est), cam), seq)
+        e, truth = res[-1]
+        assert e.status is Status.OK
+        assert np.linalg.norm(e.position[:2] - truth[:2]) < 0.1
+
+
+def test_baseline_runs(world):
+    cam = Camera.from_config(Config().camera)
+    seq = make_flight("line", 40, cam, world, seed=8, speed=5.0)
+    res = run(BaselineOdometry(Config(), cam), seq)
+    assert all(e.status.has_position for e, _ in res)
+    e, truth = res[-1]
+    assert np.linalg.norm(e.position[:2] - truth[:2]) < 0.02 * path_length(seq)
+    assert BaselineOdometry(Config(), cam).process(None, 0.0, None, 1.0).status is Status.BAD_FRAME
