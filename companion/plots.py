@@ -45,7 +45,7 @@ def plot_trajectory(path, runs, groundtruth=None, title: str = "") -> Path:
         gt = gt[sel] if sel.sum() >= 2 else gt
     fig = plt.figure(figsize=(15, 8.5), dpi=110)
     gs = GridSpec(3, 2, figure=fig, width_ratios=[1.0, 1.35], hspace=0.38, wspace=0.18,
-                  left=0.05, right=0.94, top=0.90, bottom=0.07)
+                  left=0.05, right=0.94, top=0.87, bottom=0.07)
     ax_top = fig.add_subplot(gs[:, 0])
     ax_err = fig.add_subplot(gs[0, 1])
     ax_n = fig.add_subplot(gs[1, 1], sharex=ax_err)

@@ -180,3 +180,30 @@ def test_replay_command_writes_outputs(tmp_path, monkeypatch, capsys):
     assert on_disk == doc
     assert on_disk["ate_rmse_m"] < 1e-6 and on_disk["frames"] == len(f)
     assert on_disk["keyframes"] == 4
+
+
+# ------------------------------------------------------------------------------------------------
+def test_end_to_end_rendered_flight_real_vo(tmp_path, capsys):
+    """Render a tiny hard flight (fig3: 15 m, tilting, 8 s at 10 fps, 240x180), replay it with
+    the real VO through the CLI, and check the outputs and the accuracy."""
+    from companion.cli import main
+    from sim.flights import generate_flight
+    cam = Camera(240, 180, 187.5, 187.5, 119.5, 89.5)
+    flight = generate_flight("fig3", tmp_path / "fig3", seed=0, preset="hard", fps=10, duration=8.0,
+                             camera=cam, progress=False)
+    capsys.readouterr()
+    assert main(["replay", str(flight), "--json", "--out", str(tmp_path / "vo")]) == 0
+    m = json.loads(capsys.readouterr().out)
+    assert m == json.loads((tmp_path / "vo" / "metrics.json").read_text())
+    assert m["frames"] == 81 and m["frames_lost"] <= 4
+    assert m["path_length_m"] > 10
+    assert m["ate_rmse_m"] < 0.5 and m["final_drift_m"] < 0.6 and m["max_frame_error_m"] < 0.5
+    assert 1 <= m["keyframes"] < 40
+    est = np.loadtxt(tmp_path / "vo" / "estimate.tum")
+    assert len(est) == m["frames"] - m["frames_lost"]
+    assert (tmp_path / "vo" / "trajectory.png").stat().st_size > 20_000
+    # the baseline runs over the same flight
+    assert main(["replay", str(flight), "--baseline", "--json", "--no-plot"]) == 0
+    mb = json.loads(capsys.readouterr().out)
+    assert mb["vo"] == "baseline" and mb["frames"] == 81 and math.isfinite(mb["ate_rmse_m"])
+    assert (flight / "replay-baseline" / "estimate.tum").is_file()

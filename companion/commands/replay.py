@@ -54,11 +54,9 @@ def make_vo(kind: str, camera, config=None):
                               "fy": camera.fy, "cx": camera.cx, "cy": camera.cy,
                               "dist": list(camera.dist), "mount": list(camera.mount)})
     if kind == "baseline":
-        from companion.odometry.baseline import BaselineVO
-        try:
-            return BaselineVO(cfg)
-        except TypeError:
-            return BaselineVO(camera)
+        from companion.odometry import baseline
+        cls = getattr(baseline, "BaselineOdometry", None) or getattr(baseline, "BaselineVO")
+        return cls(cfg)
     from companion.odometry import VisualOdometry
     return VisualOdometry(cfg)
 
