@@ -47,6 +47,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-wait", action="store_true", help="fly without waiting for a companion")
     p.add_argument("--out", metavar="DIR", help="write metrics.json, TUM tracks and truth log here")
     p.add_argument("--json", action="store_true", help="print metrics as JSON")
+    p.add_argument("--progress-jsonl", action="store_true", help="one JSON progress line per "
+                   "simulated second on stdout (for `companion demo`)")
+    p.add_argument("--camera-config", metavar="FILE", help="companion TOML whose [camera] the "
+                   "frames are rendered with (default: companion's default camera)")
     return p
 
 
@@ -67,8 +71,25 @@ def main(argv=None) -> int:
         print(f"sim: cannot load the terrain: {e}", file=sys.stderr)
         return 2
 
+    camera = None
+    if args.camera_config:
+        from companion.config import ConfigError, load_config
+        from companion.geometry import Camera
+        try:
+            camera = Camera.from_config(load_config(args.camera_config).camera)
+        except ConfigError as e:
+            print(f"sim: --camera-config: {e}", file=sys.stderr)
+            return 2
+
     def progress(core, info):
-        if not args.json:
+        if args.progress_jsonl:
+            p = core.truth.position
+            print(json.dumps(dict(t=round(core.t, 2), phase=core.runner.phase, wp=len(core.runner.reached),
+                                  n_wp=len(core.mission.waypoints), pos=[round(float(v), 2) for v in p],
+                                  frames=info["frames_published"], answered=info["frames_answered"],
+                                  est_err=round(float(__import__("numpy").linalg.norm(core.ekf.pos - p)), 2))),
+                  flush=True)
+        elif not args.json:
             p = core.truth.position
             print(f"\rsim t={core.t:6.1f}s {core.runner.phase:7s} wp {len(core.runner.reached)}/"
                   f"{len(core.mission.waypoints)} pos ({p[0]:6.1f},{p[1]:6.1f},{-p[2]:5.1f}) "
@@ -80,7 +101,7 @@ def main(argv=None) -> int:
         loop = asyncio.get_running_loop()
         for s in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(s, stop.set)
-        return await run_world(settings, opts, renderer=renderer, terrain=terrain, stop=stop,
+        return await run_world(settings, opts, renderer=renderer, terrain=terrain, camera=camera, stop=stop,
                                progress=progress, log=lambda m: print(m, file=sys.stderr))
 
     code = 0
@@ -105,7 +126,9 @@ def main(argv=None) -> int:
             code = 1
     metrics.pop("_core", None)
     if args.json:
-        print(json.dumps(metrics, indent=1))
+        print(json.dumps(metrics, indent=1, default=str))
+    elif args.progress_jsonl:
+        print(json.dumps(dict(done=True, code=code)), flush=True)
     else:
         print(json.dumps({k: metrics.get(k) for k in ("mission", "waypoints_reached", "estimator_error_m",
                                                        "landing_error_m", "frames", "latency_ms",

@@ -140,6 +140,11 @@ class F450:
         f["fcs/cmdFL_ext_nd"] = roll + pitch - yaw
         f["fcs/cmdAR_ext_nd"] = -roll - pitch - yaw
 
+    def set_ground_height(self, h: float) -> None:
+        """Height (m, up) of the ground under the vehicle relative to the start point's ground,
+        so the gear meets the terrain's relief (JSBSim's terrain is otherwise flat)."""
+        self.fdm["position/terrain-elevation-asl-ft"] = (self._h0 + float(h)) / FT
+
     def step(self) -> None:
         self.fdm.run()
         self.t += self.dt

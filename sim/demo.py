@@ -95,3 +95,239 @@ def plot_track(path: Path, tr, es, vi, mission, metrics) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+# ================================================================================================
+# `companion demo`: the sim and the companion service as two processes on free loopback ports
+# ================================================================================================
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+VEHICLE = "uav1"
+
+
+def free_port(kind=socket.SOCK_DGRAM) -> int:
+    """A port that is free on 127.0.0.1 right now (UDP for MAVLink, TCP for Zenoh)."""
+    s = socket.socket(socket.AF_INET, kind)
+    s.bind(("127.0.0.1", 0))
+    p = s.getsockname()[1]
+    s.close()
+    return p
+
+
+def add_demo_arguments(p) -> None:
+    from sim.missions import MISSIONS
+    p.add_argument("--mission", default="square", choices=sorted(MISSIONS),
+                   help="square (60 m at 40 m, default), urban, tilt, hover, short")
+    p.add_argument("--seconds", type=float, default=None, help="sim time limit, s (default: the "
+                   "mission's estimated time + 60 s)")
+    p.add_argument("--map", metavar="PATH", help="your orthophoto instead of the procedural terrain")
+    p.add_argument("--mpp", type=float, default=0.05, help="metres per pixel of --map")
+    p.add_argument("--airframe", default="f450", choices=("f450",),
+                   help="JSBSim airframe (the fixed-wing option is not built yet)")
+    p.add_argument("--realtime", action="store_true", help="sim time follows the wall clock "
+                   "(default: lockstep -- deterministic, waits for each frame's estimate)")
+    p.add_argument("--open-loop", action="store_true", help="fly on the truth, only log the VO")
+    p.add_argument("--fps", type=float, default=10.0, help="camera frame rate (default 10 so the "
+                   "default run fits in ~2 min on 2 cores; the sim supports 30)")
+    p.add_argument("--attitude-source", choices=("ATTITUDE", "AHRS2", "IMU"), default=None,
+                   help="what the companion de-tilts with (default: its config, ATTITUDE)")
+    p.add_argument("--config", metavar="FILE", help="companion TOML (also gives the camera the sim renders)")
+    p.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[],
+                   help="companion config override, passed to `companion run --set`")
+    p.add_argument("--vision-floor", type=float, default=0.2, help="stand-in's VISO_POS_M_NSE, m")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="out", help="output folder (default out/)")
+    p.add_argument("--json", action="store_true", help="print metrics.json instead of the table")
+
+
+def _stop_process(proc: subprocess.Popen, sig=signal.SIGTERM, wait_s: float = 5.0) -> int | None:
+    """Signal one child by PID, wait, then SIGKILL it if it is still there."""
+    if proc.poll() is not None:
+        return proc.returncode
+    try:
+        os.kill(proc.pid, sig)
+    except ProcessLookupError:
+        return proc.poll()
+    try:
+        return proc.wait(wait_s)
+    except subprocess.TimeoutExpired:
+        try:
+            os.kill(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        return proc.wait(5.0)
+
+
+def _tail(path: Path, n: int = 8) -> str:
+    try:
+        lines = [ln for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return ""
+    return "\n".join("    " + ln for ln in lines[-n:])
+
+
+def build_commands(args, out: Path, pm: int, pz: int) -> tuple[list, list]:
+    from sim.missions import get_mission
+    py = sys.executable
+    seconds = args.seconds if args.seconds else get_mission(args.mission).estimated_duration() + 60.0
+    sim_cmd = [py, "-m", "sim", "--mission", args.mission, "--seconds", f"{seconds:.1f}",
+               "--mavlink-port", str(pm), "--zenoh-port", str(pz), "--vehicle", VEHICLE,
+               "--fps", str(args.fps), "--seed", str(args.seed), "--out", str(out),
+               "--progress-jsonl", "--vision-floor", str(args.vision_floor), "--mpp", str(args.mpp)]
+    if args.map:
+        sim_cmd += ["--map", args.map]
+    if args.realtime:
+        sim_cmd.append("--realtime")
+    if args.open_loop:
+        sim_cmd.append("--open-loop")
+    if args.config:
+        sim_cmd += ["--camera-config", args.config]
+    comp_cmd = [py, "-m", "companion.cli", "run", "--mavlink", f"udpout:127.0.0.1:{pm}",
+                "--frames", f"zenoh:companion/{VEHICLE}/camera/down",
+                "--zenoh-connect", f"tcp/127.0.0.1:{pz}", "--log-dir", str(out / "flightlog")]
+    if not args.realtime:
+        comp_cmd.append("--lockstep")
+    if args.config:
+        comp_cmd += ["--config", args.config]
+    sets = list(args.set)
+    if args.attitude_source:
+        sets.append(f"attitude.source={args.attitude_source}")
+    for s in sets:
+        comp_cmd += ["--set", s]
+    return sim_cmd, comp_cmd
+
+
+def run_demo(args) -> int:
+    """Start both processes, show progress, print the table; 0 = mission flown."""
+    from sim.missions import get_mission
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in ("metrics.json", "track.png"):
+        (out / stale).unlink(missing_ok=True)
+    pm, pz = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
+    sim_cmd, comp_cmd = build_commands(args, out, pm, pz)
+    (out / "commands.txt").write_text(" ".join(sim_cmd) + "\n" + " ".join(comp_cmd) + "\n")
+    env = dict(os.environ, PYTHONUNBUFFERED="1", MPLBACKEND="Agg")
+    sim_log, comp_log = open(out / "sim.log", "w"), open(out / "companion.log", "w")
+    procs: list[subprocess.Popen] = []
+    interrupted = False
+    mission = get_mission(args.mission)
+    quiet = args.json
+    t0 = time.monotonic()
+    try:
+        # own sessions: a terminal Ctrl-C reaches only us; we stop the children in order
+        sim = subprocess.Popen(sim_cmd, stdout=subprocess.PIPE, stderr=sim_log, env=env, text=True,
+                               start_new_session=True)
+        procs.append(sim)
+        comp = subprocess.Popen(comp_cmd, stdout=comp_log, stderr=subprocess.STDOUT, env=env,
+                                start_new_session=True)
+        procs.append(comp)
+        if not quiet:
+            print(f"companion demo: {mission.description}; sim pid {sim.pid} (MAVLink udp 127.0.0.1:{pm}, "
+                  f"Zenoh tcp/127.0.0.1:{pz}), companion pid {comp.pid}; logs in {out}/", file=sys.stderr)
+        last = {}
+
+        def reader():
+            for line in sim.stdout:
+                try:
+                    last.update(json.loads(line))
+                except ValueError:
+                    pass
+        th = threading.Thread(target=reader, daemon=True)
+        th.start()
+        bar = None
+        if not quiet:
+            from tqdm import tqdm
+            bar = tqdm(total=round(mission.estimated_duration()), unit="sim s", file=sys.stderr,
+                       bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} sim s [{elapsed}<{remaining}] {postfix}")
+        comp_dead_reported = False
+        while sim.poll() is None:
+            time.sleep(0.25)
+            if bar is not None and "t" in last:
+                bar.n = min(float(last["t"]), bar.total)
+                bar.set_postfix_str(f"{last.get('phase', '')} wp {last.get('wp', 0)}/{last.get('n_wp', 0)} "
+                                    f"frames {last.get('answered', 0)} err {last.get('est_err', 0):.2f} m",
+                                    refresh=False)
+                bar.refresh()
+            if comp.poll() is not None and not comp_dead_reported:
+                comp_dead_reported = True
+                print(f"\ncompanion demo: the companion exited early (status {comp.returncode}); "
+                      f"last lines of {out}/companion.log:\n{_tail(out / 'companion.log')}", file=sys.stderr)
+                _stop_process(sim, signal.SIGINT, 15.0)
+        if bar is not None:
+            bar.close()
+        th.join(2.0)
+    except KeyboardInterrupt:
+        interrupted = True
+        print("\ncompanion demo: interrupted -- stopping the sim (it writes what it has) and the "
+              "companion", file=sys.stderr)
+    finally:
+        if procs:
+            _stop_process(procs[0], signal.SIGINT, 20.0)      # sim: writes its outputs on SIGINT
+        for p in procs[1:]:
+            _stop_process(p, signal.SIGTERM, 5.0)
+        sim_log.close()
+        comp_log.close()
+    wall = time.monotonic() - t0
+    mpath = out / "metrics.json"
+    if not mpath.exists():
+        print(f"companion demo: the sim wrote no metrics; last lines of {out}/sim.log:\n"
+              f"{_tail(out / 'sim.log')}", file=sys.stderr)
+        return 130 if interrupted else 1
+    metrics = json.loads(mpath.read_text())
+    metrics["demo_wall_s"] = round(wall, 1)
+    metrics["companion_cmd"] = " ".join(comp_cmd)
+    mpath.write_text(json.dumps(metrics, indent=1))
+    if args.json:
+        print(json.dumps(metrics, indent=1))
+    else:
+        print(format_table(metrics))
+        print(f"\nwrote {out}/: track.png, estimate.tum, groundtruth.tum, vo.tum, metrics.json, "
+              f"sim.log, companion.log, flightlog/", file=sys.stderr)
+    if interrupted:
+        return 130
+    ok = metrics.get("mission_complete") and metrics.get("waypoints_reached") == metrics.get("waypoints_total")
+    return 0 if ok else 1
+
+
+def format_table(m: dict) -> str:
+    def g(d, *ks, fmt="{}"):
+        for k in ks:
+            if not isinstance(d, dict) or d.get(k) is None:
+                return "-"
+            d = d[k]
+        return fmt.format(d)
+    fr, vo, lat = m.get("frames", {}), m.get("vo", {}), m.get("latency_ms", {})
+    wall = m.get("wall_s") or 0
+    rows = [
+        ("mission", f"{m.get('mission')} ({m.get('clock')}, {m.get('nav')}) -- {m.get('stop_reason')}"),
+        ("waypoints reached", f"{m.get('waypoints_reached')}/{m.get('waypoints_total')}"),
+        ("estimator error vs truth, m", f"mean {g(m, 'estimator_error_m', 'mean')}  max "
+                                         f"{g(m, 'estimator_error_m', 'max')}  final {g(m, 'estimator_error_m', 'final')}"),
+        ("VO error vs truth, m", f"mean {g(m, 'vision', 'error_mean_m')}  max {g(m, 'vision', 'error_max_m')}"),
+        ("EKF tilt error, deg", f"rms {g(m, 'attitude_error_deg', 'ekf_tilt_rms')}  max "
+                                 f"{g(m, 'attitude_error_deg', 'ekf_tilt_max')}  (AHRS2 rms "
+                                 f"{g(m, 'attitude_error_deg', 'ahrs2_tilt_rms')})"),
+        ("landing error, m", g(m, "landing_error_m")),
+        ("path length, m", g(m, "path_length_m")),
+        ("frames published / answered / dropped", f"{fr.get('published')} / {fr.get('answered')} / "
+                                                   f"{(fr.get('unanswered') or 0) + (vo.get('dropped') or 0)}"),
+        ("estimates fused / rejected / resets", f"{g(m, 'vision', 'fused')} / {g(m, 'vision', 'rejected')} / "
+                                                 f"{g(m, 'vision', 'resets')}"),
+        ("fps (answered frames per wall s)", f"{(fr.get('answered') or 0) / wall:.1f}" if wall else "-"),
+        ("latency frame -> VPE, ms", f"p50 {lat.get('p50')}  p99 {lat.get('p99')}"),
+        ("frames with N in band", g(vo, "features_in_band")),
+        ("keyframes", g(vo, "keyframes")),
+        ("estimates malformed / non-monotonic / late", f"{g(m, 'link', 'malformed')} / "
+                                                        f"{g(m, 'link', 'non_monotonic')} / {g(m, 'link', 'usec_late')}"),
+        ("wall time, s", g(m, "demo_wall_s")),
+    ]
+    w = max(len(r[0]) for r in rows)
+    return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)

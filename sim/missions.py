@@ -50,6 +50,16 @@ class Mission:
     def home(self) -> np.ndarray:
         return np.array([0.0, 0.0, 0.0])
 
+    def estimated_duration(self) -> float:
+        """Rough flight time in s (legs at speed, holds, climb, landing), for progress bars."""
+        t = -self.waypoints[0].position[2] / self.climb_rate + 3.0
+        prev = np.array(self.waypoints[0].position, float)
+        for wp in self.waypoints:
+            p = np.array(wp.position, float)
+            t += float(np.linalg.norm(p - prev)) / wp.speed + wp.hold + 1.0
+            prev = p
+        return t + (-prev[2]) / self.land_rate + 3.0
+
 
 def _square(alt: float = 40.0, side: float = 60.0, speed: float = 5.0) -> Mission:
     z = -alt

@@ -71,6 +71,7 @@ class Sample:
 class SimCore:
     def __init__(self, s: SimSettings, ground: Callable[[float, float], float] | None = None):
         self.s = s
+        self.ground = ground if s.relief else None
         self.mission = get_mission(s.mission)
         dt = 1.0 / s.physics_hz
         self.air = F450(dt=dt)
@@ -163,6 +164,8 @@ class SimCore:
                         self.outbox.append(Sample(kind, t, (self.ekf.attitude, tuple(self.ekf.rates))))
                     else:
                         self.outbox.append(Sample(kind, t, (self.ahrs.attitude,)))
+        if self.ground is not None and self.k % 20 == 0:
+            self.air.set_ground_height(self.ground(s.position[0], s.position[1]))
         nav = self.nav()
         sp, ff, yaw, idle = self.runner.update(t, nav.position, nav.velocity[2])
         if not self.ekf.initialized:
@@ -264,6 +267,10 @@ class RunOptions:
     wait_companion: bool = True        # False: fly anyway (the EKF then has no vision)
     jpeg_quality: int | None = None    # frame bus encoding (None = raw gray8)
     max_latency_ms: float = 200.0      # an estimate's usec must be within this of its capture
+    max_speed: float = 1.0             # lockstep: sim time at most this x wall time (0 = no limit).
+    # 1.0 because the companion maps autopilot time to its own clock with a TIMESYNC filter that
+    # assumes the two clocks run at the same rate (+-200 ppm): a sim running faster than the wall
+    # clock makes that mapping step backwards and the VO drops the frames as BAD_TIME.
     render: bool = True
 
 
@@ -434,6 +441,9 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
             executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="render")
         next_progress = 0.0
         missed = 0
+        wall_fly0 = time.monotonic() - core.t
+        if realtime:
+            wall0 = wall_fly0
         last_frame: tuple | None = None     # (seq, t_capture, image) rendered, not yet published
         while not core.finished:
             if stop.is_set():
@@ -444,6 +454,10 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
             while core.t + 1e-9 < t_next and not core.finished:
                 core.advance_to(min(t_next, core.t + 0.01))
                 flush()
+                if opts.lockstep and opts.max_speed > 0:
+                    ahead = core.t / opts.max_speed - (time.monotonic() - wall_fly0)
+                    if ahead > 0.002:
+                        await asyncio.sleep(ahead)
                 if realtime:
                     lag = core.t - (time.monotonic() - wall0)
                     if lag > 0:
