@@ -408,3 +408,48 @@ def test_sanitize_covariance():
     bad[6] = -1.0
     c, rep = sanitize_covariance(bad, 10.0, 1.5, 0.05, 2.0)
     assert rep and c[6] > 0
+
+
+def test_real_vo_end_to_end_positions_on_the_wire():
+    """The real VO (companion.odometry.VisualOdometry) inside the service: frames of a textured
+    plane passing below at 3 m/s north, 20 m up, level; the estimates on the wire follow."""
+    vo_mod = pytest.importorskip("companion.odometry")
+    from companion.geometry import Camera
+    from companion.odometry.synthetic import PlanarWorld, procedural_texture
+    from companion.service.frames import FrameSource
+    from companion.types import Attitude
+    w, h, fps, v = 320, 240, 15.0, 3.0
+    cam = Camera(w, h, 250.0, 250.0, (w - 1) / 2, (h - 1) / 2)
+    world = PlanarWorld(procedural_texture(1024, seed=5), m_per_px=0.1)
+    first = {}
+
+    class Plane(FrameSource):
+        kind = "plane"
+
+        def _run(self, stop):
+            i = 0
+            while not stop.is_set() and i < 200:
+                t = time.monotonic()
+                first.setdefault("t", t)
+                img = world.render(cam, (v * (t - first["t"]) - 15.0, 0.0, -20.0), Attitude(0, 0, 0.0))
+                self._emit(img, t, "local", t)
+                i += 1
+                stop.wait(1 / fps)
+    peer = Peer(attitude=lambda tb: (0.0, 0.0, 0.0))
+    try:
+        cfg = make_cfg(peer, camera={"width": w, "height": h, "fx": 250.0, "fy": 250.0,
+                                     "cx": (w - 1) / 2, "cy": (h - 1) / 2})
+        vo = vo_mod.VisualOdometry(cfg)
+        svc = run_service(cfg, vo, sleeper(4.0), frames=Plane("plane", w, h))
+        vpe = peer.msgs("VISION_POSITION_ESTIMATE")
+        assert len(vpe) >= 10, svc.stats
+        x0 = vpe[0].x
+        for m in vpe[1:]:
+            t_local = m.usec / 1e6 + peer.boot0
+            truth = v * (t_local - first["t"])
+            moved = m.x - x0 + v * (svc.clock.to_local(vpe[0].usec / 1e6) - first["t"])
+            assert moved == pytest.approx(truth, abs=0.05 + 0.03 * truth)
+            assert abs(m.y) < 0.2 and m.z == pytest.approx(-20.0, abs=0.3)
+            assert 0 < m.covariance[0] < 25 and math.isfinite(m.covariance[6])
+    finally:
+        peer.close()
