@@ -306,6 +306,12 @@ def orientation(S, xs, ys, sizes, apt, aptw, angles, valid):
     hiy = np.zeros(72)
     lox = np.zeros(72)
     loy = np.zeros(72)
+    ex = np.zeros(85)
+    ey = np.zeros(85)
+    ehx = np.zeros(85)
+    ehy = np.zeros(85)
+    elx = np.zeros(85)
+    ely = np.zeros(85)
     X = np.empty(ns)
     Y = np.empty(ns)
     A = np.empty(ns, np.int64)
@@ -317,11 +323,14 @@ def orientation(S, xs, ys, sizes, apt, aptw, angles, valid):
             continue
         h = g // 2
         w = 1.0 / (h * g)
+        xk = xs[k]
+        yk = ys[k]
         off = (g - 1) / 2.0
         na = 0
         for q in range(ns):
-            x = int(np.rint(xs[k] + apt[q, 0] * s - off))
-            y = int(np.rint(ys[k] + apt[q, 1] * s - off))
+            # cvRound; floor(v + 0.5) differs from round-half-even only on exact .5 ties
+            x = int(math.floor(xk + apt[q, 0] * s - off + 0.5))
+            y = int(math.floor(yk + apt[q, 1] * s - off + 0.5))
             if y < 0 or y >= H1 - g or x < 0 or x >= W1 - g:
                 continue
             # dx: right half minus left half; dy: top half minus bottom half (OpenCV's patterns)
@@ -374,20 +383,34 @@ def orientation(S, xs, ys, sizes, apt, aptw, angles, valid):
             elif r <= -1:
                 lox[bq] += X[q]
                 loy[bq] += Y[q]
+        # unrolled circle: E[i] = block (i - 6) mod 72, i = 0 .. 84, so window m reads
+        # full blocks E[m+1 .. m+11], the top part of E[m] and the bottom part of E[m+12]
+        for i in range(85):
+            q = i - 6
+            if q < 0:
+                q += 72
+            elif q >= 72:
+                q -= 72
+            ex[i] = fx[q]
+            ey[i] = fy[q]
+            ehx[i] = hix[q]
+            ehy[i] = hiy[q]
+            elx[i] = lox[q]
+            ely[i] = loy[q]
         sx = 0.0
         sy = 0.0
-        for q in range(-5, 6):
-            sx += fx[q % 72]
-            sy += fy[q % 72]
+        for i in range(1, 12):
+            sx += ex[i]
+            sy += ey[i]
         best = 0.0
         bx = 0.0
         by = 0.0
         for m in range(72):
             if m > 0:
-                sx += fx[(m + 5) % 72] - fx[(m - 6) % 72]
-                sy += fy[(m + 5) % 72] - fy[(m - 6) % 72]
-            wx = sx + hix[(m - 6) % 72] + lox[(m + 6) % 72]
-            wy = sy + hiy[(m - 6) % 72] + loy[(m + 6) % 72]
+                sx += ex[m + 11] - ex[m]
+                sy += ey[m + 11] - ey[m]
+            wx = sx + ehx[m] + elx[m + 12]
+            wy = sy + ehy[m] + ely[m + 12]
             mod = wx * wx + wy * wy
             if mod > best:
                 best = mod

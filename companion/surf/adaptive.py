@@ -125,27 +125,28 @@ class SurfDetector:
     def _count(self, pyr: HessianPyramid, h: float, mask, clear) -> int:
         return pyr.count(h, mask, clear=clear)
 
-    def _grid(self, pyr: HessianPyramid, h: float, mask, dist) -> Keypoints:
+    def _grid(self, pyr: HessianPyramid, h: float, mask, clear) -> Keypoints:
         cols, rows = self.adaptive.grid
         target = (self.adaptive.range_min + self.adaptive.range_max) // 2
-        kp = self._at(pyr, max(h * self.adaptive.grid_relax, self.adaptive.h_min), mask, dist)
-        if len(kp) <= target:
-            return kp
-        H, W = pyr.shape
-        cell = (np.minimum((kp.y * rows / H).astype(np.int64), rows - 1) * cols
-                + np.minimum((kp.x * cols / W).astype(np.int64), cols - 1))
-        quota = -(-target // (cols * rows))
-        # keypoints are sorted strongest first: rank within the cell = running count
-        order = np.argsort(cell, kind="stable")
-        cs = cell[order]
-        start = np.r_[0, np.flatnonzero(np.diff(cs)) + 1]
-        rank = np.empty(len(kp), np.int64)
-        rank[order] = np.arange(len(kp)) - np.repeat(start, np.diff(np.r_[start, len(kp)]))
-        keep = rank < quota
-        if keep.sum() < target:
-            rest = np.flatnonzero(~keep)[: target - int(keep.sum())]
-            keep[rest] = True
-        return kp.subset(np.flatnonzero(keep))
+        low = max(h * self.adaptive.grid_relax, self.adaptive.h_min)
+        idx, x, y, _ = pyr.candidates(low, mask, clear=clear)      # strongest first
+        if len(idx) > target:
+            H, W = pyr.shape
+            cell = (np.minimum((y * rows / H).astype(np.int64), rows - 1) * cols
+                    + np.minimum((x * cols / W).astype(np.int64), cols - 1))
+            quota = -(-target // (cols * rows))
+            # rank within the cell = running count in strength order
+            order = np.argsort(cell, kind="stable")
+            cs = cell[order]
+            start = np.r_[0, np.flatnonzero(np.diff(cs)) + 1]
+            rank = np.empty(len(idx), np.int64)
+            rank[order] = np.arange(len(idx)) - np.repeat(start, np.diff(np.r_[start, len(idx)]))
+            keep = rank < quota
+            if keep.sum() < target:
+                rest = np.flatnonzero(~keep)[: target - int(keep.sum())]
+                keep[rest] = True
+            idx = idx[keep]
+        return pyr.oriented(idx, upright=self.surf.upright)
 
     # ------------------------------------------------------------------------------------
     def detect(self, image, mask: np.ndarray | None = None) -> tuple[Keypoints, float]:
@@ -202,7 +203,9 @@ class SurfDetector:
         cfg = self.adaptive
         ctl = self.controller
         target = (cfg.range_min + cfg.range_max) // 2
-        floor = max(ctl.h * cfg.k ** 4, cfg.h_min)
+        # maxima down to one controller step below the last frame's h usually suffice; else
+        # go down geometrically
+        floor = max(ctl.h * cfg.k, cfg.h_min)
         while True:
             resp = pyr.responses_above(floor, mask, clear=dist)
             if len(resp) > target or floor <= cfg.h_min:

@@ -69,5 +69,11 @@ def describe(image, keypoints: Keypoints, upright: bool = False, extended: bool 
     elif min(img.shape) < 2:
         K.describe_fast_kernel(S, *args, _DW, out)
     else:
-        K.describe_levels_kernel(box_levels(img, keypoints.size, upright), S, *args, _DW, out)
+        # process keypoints grouped by box level and by row: better cache locality
+        c = np.floor(keypoints.size * np.float32(1.2 * 21 / 9)) / 21
+        order = np.lexsort((keypoints.y, np.floor(c)))
+        args = tuple(a[order] if isinstance(a, np.ndarray) else a for a in args)
+        tmp = np.empty_like(out)
+        K.describe_levels_kernel(box_levels(img, keypoints.size, upright), S, *args, _DW, tmp)
+        out[order] = tmp
     return out

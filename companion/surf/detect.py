@@ -231,7 +231,17 @@ class HessianPyramid:
         are dropped, as OpenCV does. ``mask``: uint8, 0 = excluded (OpenCV's test + valid centre);
         ``clear = (dist, r)``: also drop keypoints within r*s of an invalid pixel (``dist`` =
         cv2.distanceTransform of the valid mask)."""
+        return self.oriented(self._select(threshold, mask, clear), upright=upright)
+
+    def candidates(self, threshold: float, mask: np.ndarray | None = None, *, clear=None) -> tuple:
+        """(idx, x, y, response) of the cached maxima above ``threshold`` passing the mask tests,
+        strongest first, without orientation; ``oriented(idx)`` makes Keypoints of a selection."""
         idx = self._select(threshold, mask, clear)
+        return idx, self._cf[idx, 0], self._cf[idx, 1], self._cf[idx, 3]
+
+    def oriented(self, idx: np.ndarray, *, upright: bool = False) -> Keypoints:
+        """Keypoints of the cached maxima ``idx`` (from :meth:`candidates`), oriented."""
+        idx = np.asarray(idx, np.int64)
         cf = self._cf[idx]
         x, y, size, resp = (np.ascontiguousarray(cf[:, c]) for c in range(4))
         angle = np.full(len(idx), 270.0 if upright else -1.0, np.float32)
