@@ -1,7 +1,5 @@
 """Flight log: append-only JSON lines, fsync at least every fsync_s, rotation, read back, TUM."""
-import json
 import math
-import os
 import subprocess
 import sys
 import time

@@ -100,7 +100,7 @@ def test_video_file(tmp_path):
 
 
 def test_zenoh_frames_with_both_clock_flags():
-    import zenoh  # noqa: F401
+    pytest.importorskip("zenoh")
     from companion.zenoh_session import open_session
     port = free_port()
     pub_s = open_session([f"tcp/127.0.0.1:{port}"])

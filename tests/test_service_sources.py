@@ -18,7 +18,6 @@ import pytest
 
 from companion import framewire
 from companion.service.altitude import AltitudeSource, AltitudeUnavailable
-from companion.types import Status
 from tests.test_service import StandIn, make_cfg, run_service, sleeper
 from tests.test_service_peer import M, Peer
 

@@ -28,7 +28,6 @@ import resource
 import socket
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
@@ -246,6 +245,7 @@ def _bench_service(frames, args, tmpdir, estimator, name) -> dict:
     vo = np.asarray(out["vo_ms"]) if out["vo_ms"] else np.array([math.nan])
     return _summary(name, lat, out["frames"], out["wall"], out["cpu"],
                     {"dropped": out["dropped"], "vo_p50_ms": float(np.median(vo)),
+                     "vo_p99_ms": float(np.percentile(vo, 99)),
                      "declined": out["stats"]["vpe_declined"]})
 
 
@@ -268,7 +268,7 @@ def run(args) -> dict:
     for r in rows:
         r["p99_vs_raw"] = r["p99_ms"] / base["p99_ms"] if base["p99_ms"] > 0 else math.nan
     cols = ["path", "frames", "sent", "rate_hz", "p50_ms", "p99_ms", "max_ms", "p99_vs_raw",
-            "cpu_pct", "rss_mb", "dropped", "vo_p50_ms"]
+            "cpu_pct", "rss_mb", "dropped", "vo_p50_ms", "vo_p99_ms"]
     print(table(rows, cols, f"service latency capture -> VPE on the wire, {args.width}x{args.height} "
                             f"@ {args.fps:g} fps, {args.seconds:g} s per row (targets: p99 <= 25 ms, "
                             f"cpu <= 60 %)"))
