@@ -21,10 +21,10 @@ __all__ = ["add_arguments", "run_scripted_demo"]
 def add_arguments(p) -> None:
     from sim.flights import ROUTES
     p.add_argument("--route", default="square", choices=list(ROUTES), help="scripted route (default square)")
-    p.add_argument("--seconds", type=float, default=24.0, help="flight length in s (default 24)")
-    p.add_argument("--fps", type=float, default=15.0, help="frame rate (default 15)")
-    p.add_argument("--width", type=int, default=320, help="image width px (default 320; f = 500 x width / 640)")
-    p.add_argument("--height", type=int, default=240, help="image height px (default 240)")
+    p.add_argument("--seconds", type=float, default=20.0, help="flight length in s (default 20)")
+    p.add_argument("--fps", type=float, default=10.0, help="frame rate (default 10)")
+    p.add_argument("--width", type=int, default=480, help="image width px (default 480; f = 500 x width / 640)")
+    p.add_argument("--height", type=int, default=360, help="image height px (default 360)")
     p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     p.add_argument("--preset", default="hard", choices=["hard", "clean"], help="default hard")
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")

@@ -96,6 +96,9 @@ class RouteSpec:
     image_format: str = "jpg"      # hard preset: JPEG frames
     lighting: bool = False         # ask the renderer for lighting changes (see generate_flight)
     max_tilt_deg: float | None = None  # scale the manoeuvre so max |roll|, |pitch| is this
+    # where the seed's start offset is moved over the procedural terrain: "any" (as drawn),
+    # "textured" (short routes: a hover over a pond would only test blank frames) or "lowtex"
+    placement: str = "textured"
 
 
 def _turtle(segments, start_xy, start_alt, heading, accel=1.5):
@@ -280,14 +283,15 @@ def _lighting(rng, scale=1.0):
 ROUTES: dict[str, RouteSpec] = {
     "square": RouteSpec("square", "60 m square at 40 m AGL, 5 m/s, rounded corners", _square),
     "fig5": RouteSpec("fig5", "paper Fig. 5-like urban route: legs, turns, spiral climb 15 -> 60 m, "
-                      "about 1.6 km", _fig5),
+                      "about 1.7 km", _fig5, placement="any"),
     "fig3": RouteSpec("fig3", "paper Fig. 3-like: 15 m AGL, pitch/roll within +-15 deg, 60 s", _fig3,
                        max_tilt_deg=14.5),
     "tilt30": RouteSpec("tilt30", "pitch/roll within +-30 deg at 30 m AGL, 60 s", _tilt30,
                          max_tilt_deg=29.0),
     "hover": RouteSpec("hover", "60 s hover at 20 -> 30 m (slow 10 m climb), +-5 deg wobble", _hover,
                        turbulence_m=0.0, max_tilt_deg=5.0),
-    "lowtex": RouteSpec("lowtex", "2 x 400 m legs at 25 m crossing low-texture areas", _lowtex),
+    "lowtex": RouteSpec("lowtex", "2 x 400 m legs at 25 m crossing low-texture areas", _lowtex,
+                        placement="lowtex"),
     "lighting": RouteSpec("lighting", "150 x 80 m rectangle at 30 m under changing light", _lighting,
                           lighting=True),
 }
@@ -447,11 +451,14 @@ def place_over_low_texture(tr: Trajectory, terrain, seed: int, target: float = 0
                            spread_m: float = 600.0) -> Trajectory:
     """Shift the route (a grid of candidate offsets) so that about ``target`` of its path lies
     over low-texture ground (parks, ponds, plain roofs and asphalt): texture = intensity
-    standard deviation of a 12 x 12 m patch sampled at 1 m under each path point (every 10 m);
-    "low" = below the 15th percentile of all candidates' patches."""
+    standard deviation of a 12 x 12 m patch sampled at 1 m under each path point (every 10 m
+    of path, at least 12 points); "low" = below the 15th percentile of all candidates' patches.
+    ``target = 0`` places the route over textured ground."""
     rng = np.random.default_rng([seed, 99])
-    step = max(1, int(10.0 / max(tr.path_length() / len(tr), 1e-6)))
-    pts = tr.position[::step, :2]
+    L = tr.path_length()
+    n_pts = max(12, int(L / 10.0))
+    idx = np.unique(np.linspace(0, len(tr) - 1, n_pts).astype(int))
+    pts = tr.position[idx, :2]
     gx, gy = np.meshgrid(np.linspace(-6, 6, 9), np.linspace(-6, 6, 9))
     base = rng.uniform(-spread_m, spread_m, 2)
     offs = [base + np.array([a, b]) for a in np.linspace(-spread_m, spread_m, 7)
@@ -464,8 +471,11 @@ def place_over_low_texture(tr: Trajectory, terrain, seed: int, target: float = 0
         stds.append(v.std(axis=1))
     thr = np.percentile(np.concatenate(stds), 15)
     frac = np.array([(s < thr).mean() for s in stds])
-    best = int(np.argmin(np.abs(frac - target)))
-    return _shift(tr, offs[best])
+    if target <= 0:   # textured: fewest low-texture points, then the most texture overall
+        score = frac - 1e-3 * np.array([np.median(s) for s in stds]) / max(float(thr), 1e-9)
+    else:
+        score = np.abs(frac - target)
+    return _shift(tr, offs[int(np.argmin(score))])
 
 
 # --------------------------------------------------------------------------------------------
@@ -549,8 +559,12 @@ def generate_flight(route: str, out_dir, seed: int = 0, preset: str = "hard", fp
     camera = camera or default_camera()
     terrain = terrain if terrain is not None else ProceduralTerrain(seed=seed)
     dense = dense_trajectory(route, seed)
-    if route == "lowtex" and getattr(terrain, "shape", None) is None:
-        dense = place_over_low_texture(dense, terrain, seed)
+    if getattr(terrain, "shape", None) is None and ROUTES[route].placement != "any":
+        # an unbounded terrain: move the route to ground that suits it (see RouteSpec.placement)
+        target = 0.35 if ROUTES[route].placement == "lowtex" else 0.0
+        moved = place_over_low_texture(dense if duration is None else dense.truncate(duration),
+                                       terrain, seed, target=target)
+        dense = _shift(dense, moved.position[0, :2] - dense.position[0, :2])
     full = dense                                   # telemetry runs a little past the last frame
     if duration is not None:
         dense = dense.truncate(duration)

@@ -109,6 +109,12 @@ from companion.geometry import Camera  # noqa: E402
 TINY = Camera(48, 36, 40.0, 40.0, 23.5, 17.5)
 
 
+def _placed(tr, flight):
+    """The route moved to where generate_flight placed it (over textured ground)."""
+    from sim.flights import _shift
+    return _shift(tr, flight.groundtruth[0, 1:3] - tr.position[0, :2])
+
+
 @pytest.fixture(scope="module")
 def hard_fig3(tmp_path_factory):
     from sim.flights import generate_flight
@@ -126,7 +132,7 @@ def test_hard_telemetry_model(hard_fig3):
     th, h = f.telemetry.altitude_samples()
     assert np.median(np.diff(ta)) == pytest.approx(0.02, abs=1e-6)          # 50 Hz
     assert np.median(np.diff(th)) == pytest.approx(0.05, abs=1e-6)          # 20 Hz
-    tr = dense_trajectory("fig3", 3)
+    tr = _placed(dense_trajectory("fig3", 3), f)
     # attitude: 0.25 deg noise around the truth 10 ms earlier; regress the lag
     err = np.angle(np.exp(1j * (rpy - tr.sample(ta).attitude)))
     rate = (tr.sample(ta + 0.001).attitude - tr.sample(ta - 0.001).attitude) / 0.002
@@ -143,6 +149,7 @@ def test_hard_telemetry_model(hard_fig3):
     assert 1 <= glitch.sum() <= 15
     np.testing.assert_allclose(th[glitch], f.meta["telemetry"]["glitch_times"], atol=1e-3)
     assert rel[~glitch].std() == pytest.approx(1.0, rel=0.15)
+    # placed over textured ground: the first frame is not blank
     # ground truth at the frame times, frames as JPEG of the camera's size
     assert len(f) == 121 and f.groundtruth.shape == (121, 8)
     np.testing.assert_allclose(f.groundtruth[:, 0], f.frame_times, atol=1e-6)
@@ -164,7 +171,7 @@ def test_clean_is_exact_and_deterministic(tmp_path):
         np.testing.assert_array_equal(x, y)
     ta, rpy = a.telemetry.attitude_samples()
     th, h = a.telemetry.altitude_samples()
-    tr = dense_trajectory("square", 1)
+    tr = _placed(dense_trajectory("square", 1), a)
     truth = tr.sample(ta).attitude
     np.testing.assert_allclose(np.angle(np.exp(1j * (rpy - truth))), 0, atol=1e-7)
     np.testing.assert_allclose(h, -tr.sample(th).position[:, 2], atol=1e-3)   # clean: flat ground
