@@ -68,3 +68,17 @@ def test_reboot_detector():
     f.add_arrival(1.0, 2.0)
     f.reset()
     assert f.source is None
+
+
+def test_timesync_in_another_clock_than_time_boot_ms_is_detected():
+    f = ClockFilter(window=32)
+    for i in range(20):                  # messages: time_boot_ms clock, offset 7 s, 1 ms latency
+        f.add_arrival(i * 0.05, i * 0.05 + 7.001)
+    simulate(f, offset=-1e6, n=10, t_start=0.0)  # TIMESYNC answers in another (larger) clock
+    assert f.inconsistent and f.source == "arrival"
+    assert abs(f.offset() - 7.001) < 1e-6
+    g = ClockFilter(window=32)
+    for i in range(20):
+        g.add_arrival(1000 + i * 0.05 - 7.0, 1000 + i * 0.05 + 0.002)
+    simulate(g, offset=7.0, n=10)
+    assert not g.inconsistent and g.source == "timesync"

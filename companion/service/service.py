@@ -150,6 +150,8 @@ class Service:
         self.telemetry = None
         self.notifier = Notifier()
         self._executor = None
+        self._vo_shift = 0.0
+        self._last_t_vo: float | None = None
         self._frame_event: asyncio.Event | None = None
         self._stopping = False
         self.fatal: str | None = None
@@ -620,25 +622,33 @@ class Service:
             except AltitudeUnavailable as e:
                 altitude = float("nan")
                 why = why or str(e)
+            # The VO's time: the frame's own clock (strictly increasing for one source; not the
+            # mapped one, which moves when the clock filter updates), shifted forward if that
+            # clock restarts (autopilot reboot) so the VO does not see time going back.
+            t_vo = frame.t + self._vo_shift
+            if self._last_t_vo is not None and t_vo < self._last_t_vo - 1.0:
+                self._vo_shift += self._last_t_vo - t_vo + 1.0 / max(self.cfg.frames.fps, 1.0)
+                t_vo = frame.t + self._vo_shift
+            self._last_t_vo = t_vo if self._last_t_vo is None else max(self._last_t_vo, t_vo)
             t0 = time.perf_counter()
             try:
-                est = await loop.run_in_executor(self._executor, self._process, frame, t_local, att, altitude)
+                est = await loop.run_in_executor(self._executor, self._process, frame, t_vo, att, altitude)
             except RuntimeError:        # executor shut down while stopping
                 return
             vo_ms = (time.perf_counter() - t0) * 1e3
             self.vo_times.append((time.monotonic(), vo_ms))
             self._on_estimate(frame, est, t_local, t_ap, att, altitude, vo_ms, why)
 
-    def _process(self, frame, t_local, att, altitude) -> Estimate:
+    def _process(self, frame, t_vo, att, altitude) -> Estimate:
         try:
-            est = self.estimator.process(frame.image, t_local, att, altitude)
+            est = self.estimator.process(frame.image, t_vo, att, altitude)
         except Exception as e:      # the VO contract says it never raises; be safe anyway
             self.stats["vo_errors"] += 1
             log.exception("VO raised")
-            est = Estimate(t_local, np.full(3, np.nan), float("nan"), np.full(21, np.nan),
+            est = Estimate(t_vo, np.full(3, np.nan), float("nan"), np.full(21, np.nan),
                            Status.BAD_FRAME, message=f"VO raised {e!r}")
         if self.flightlog is not None:
-            self.flightlog.frame(t_local, frame.image, att, altitude if math.isfinite(altitude) else None)
+            self.flightlog.frame(t_vo, frame.image, att, altitude if math.isfinite(altitude) else None)
         return est
 
     def _usec(self, t_local: float, t_ap: float | None) -> int | None:

@@ -26,7 +26,9 @@ Two kinds of samples feed :class:`ClockFilter`:
    envelope) approaches the offset from above. Used only while no TIMESYNC sample is available
    (an autopilot that does not answer TIMESYNC). Approximation: it is biased by the smallest
    latency seen (on a serial link ~ the message's transmission time, a few hundred us at
-   921600 baud) plus the time_boot_ms quantisation (up to 1 ms).
+   921600 baud) plus the time_boot_ms quantisation (up to 1 ms). The same envelope checks the
+   TIMESYNC result: an offset above it (+3 ms) or more than 0.25 s below it means the autopilot's
+   TIMESYNC clock is not the clock of its message timestamps, and the arrival filter is used.
 
 :class:`RebootDetector` spots an autopilot reboot from its boot time going back.
 """
@@ -77,6 +79,10 @@ class ClockFilter:
         self._arr: deque[tuple[float, float]] = deque(maxlen=self.window)  # (local, local-remote)
         self._fit: tuple[float, float, float] | None = None   # (t_ref local, offset at ref, skew)
         self.rejected = 0
+        # True when the TIMESYNC offset contradicts the arrival times of timestamped messages
+        # (an autopilot whose TIMESYNC clock is not its time_boot_ms clock): then the arrival
+        # filter is used.
+        self._inconsistent = False
 
     # ------------------------------------------------------------------ input
     def add_timesync(self, t_sent: float, t_remote: float, t_recv: float) -> bool:
@@ -102,16 +108,25 @@ class ClockFilter:
         self._ts.clear()
         self._arr.clear()
         self._fit = None
+        self._inconsistent = False
 
     # ------------------------------------------------------------------ output
     @property
     def source(self) -> str | None:
-        """'timesync', 'arrival' or None (no mapping yet)."""
-        if self._ts:
+        """'timesync', 'arrival' or None (no mapping yet). 'arrival' also when the autopilot's
+        TIMESYNC answers contradict its message timestamps (see ``inconsistent``)."""
+        self._solve()
+        if self._ts and not self._inconsistent:
             return "timesync"
         if self._arr:
             return "arrival"
-        return None
+        return "timesync" if self._ts else None
+
+    @property
+    def inconsistent(self) -> bool:
+        """True when the TIMESYNC offset contradicts the message arrival times (see module doc)."""
+        self._solve()
+        return self._inconsistent
 
     @property
     def timesync_samples(self) -> int:
@@ -190,6 +205,13 @@ class ClockFilter:
             else:   # inconsistent samples (clock step, wrong skew): robust median
                 off = statistics.median(samples[i].offset - skew * (mids[i] - t_ref) for i in keep)
             self._fit = (t_ref, off, skew)
+            if self._arr:
+                # latency >= 0, so every arrival bounds the offset from above (+ 1 ms for the
+                # time_boot_ms truncation); a transport latency beyond 0.25 s is implausible.
+                arr_off = min(a[1] for a in self._arr)
+                self._inconsistent = not (arr_off - 0.25 <= off <= arr_off + 0.003)
+                if self._inconsistent:
+                    self._fit = (max(a[0] for a in self._arr), arr_off, 0.0)
         elif self._arr:
             t_ref = max(a[0] for a in self._arr)
             self._fit = (t_ref, min(a[1] for a in self._arr), 0.0)
