@@ -305,6 +305,34 @@ def test_autopilot_reboot_rerequests_streams_and_bumps_reset_counter():
         peer.close()
 
 
+def test_heartbeat_loss_then_back_rerequests_streams_and_never_sends_stale_positions():
+    peer = Peer()
+    marks = {}
+
+    async def during(svc):
+        await asyncio.sleep(1.5)
+        marks["n_req"] = len(peer.msgs("COMMAND_LONG"))
+        peer.mute = True                                   # autopilot silent (cable pulled)
+        await asyncio.sleep(2.0)
+        marks["lost"] = svc.stats["link_lost"]
+        marks["vpe_during"] = len(peer.msgs("VISION_POSITION_ESTIMATE"))
+        peer.mute = False
+        await asyncio.sleep(2.0)
+    try:
+        cfg = make_cfg(peer, mavlink={"timeout_s": 1.0})
+        svc = run_service(cfg, StandIn(), during)
+        assert marks["lost"] == 1
+        assert len(peer.msgs("COMMAND_LONG")) > marks["n_req"]          # re-requested when back
+        # while the autopilot was silent its attitude went stale: no estimate can be made
+        vpe = peer.timed("VISION_POSITION_ESTIMATE")
+        assert len(vpe) > marks["vpe_during"]                            # flowing again after
+        usecs = [m.usec for _, m in vpe]
+        gaps = np.diff(usecs) / 1e6
+        assert gaps.max() > 1.5                                          # the silent period
+    finally:
+        peer.close()
+
+
 def test_tcp_link_reconnects_after_the_peer_drops():
     peer = Peer(mode="tcp")
 

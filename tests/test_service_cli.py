@@ -5,6 +5,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -106,3 +107,19 @@ def test_port_in_use_is_a_clear_fatal_error():
         assert p.returncode == 1 and "in use" in p.stderr.lower()
     finally:
         s.close()
+
+
+def test_check_config_checks_the_machine(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text('[mavlink]\nsigning_key = "/nonexistent/key"\n[frames]\nsource = "/nonexistent/v.mp4"\n'
+                 '[telemetry]\nenabled = true\n')
+    p = subprocess.run([sys.executable, "-m", "companion.cli", "check-config", str(f)],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 1
+    assert "signing key file" in p.stderr and "no such file" in p.stderr
+    assert "warning: [telemetry]" in p.stderr
+    assert "[mavlink]" in p.stdout                                    # the effective config
+    ok = subprocess.run([sys.executable, "-m", "companion.cli", "check-config",
+                         str(Path(__file__).parents[1] / "deploy" / "companion.example.toml"),
+                         "--no-machine"], capture_output=True, text=True, timeout=60)
+    assert ok.returncode == 0, ok.stderr

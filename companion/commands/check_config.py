@@ -1,4 +1,8 @@
-"""companion check-config FILE: validate a TOML config and print the effective one."""
+"""companion check-config FILE: validate a TOML config and print the effective one.
+
+Besides the typed checks (unknown keys, wrong types, ranges, impossible combinations), the
+configuration is checked against this machine (link URL, signing key file, frame source, log
+directory; see companion.service.preflight): errors exit 1, warnings are printed only."""
 from __future__ import annotations
 
 import sys
@@ -9,6 +13,8 @@ from companion.config import ConfigError, load_config
 def add_arguments(p):
     p.add_argument("file", nargs="?", help="TOML config file (omit to print the defaults)")
     p.add_argument("--no-docs", action="store_true", help="omit the comment on each key")
+    p.add_argument("--no-machine", action="store_true",
+                   help="skip the checks against this machine (files, devices, directories)")
 
 
 def run(args) -> int:
@@ -18,4 +24,11 @@ def run(args) -> int:
         print(e, file=sys.stderr)
         return 2
     sys.stdout.write(cfg.to_toml(with_docs=not args.no_docs))
-    return 0
+    if args.no_machine:
+        return 0
+    from companion.service.preflight import preflight
+    problems = preflight(cfg)
+    src = args.file or "defaults"
+    for level, msg in problems:
+        print(f"{src}: {level}: {msg}", file=sys.stderr)
+    return 1 if any(level == "error" for level, _ in problems) else 0
