@@ -170,20 +170,31 @@ def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0):
     cap = out_f.shape[0]
     A = np.empty((3, 3))
     b = np.empty(3)
+    flag = np.empty(max(C, 1), np.bool_)
     for l in range(1, nl - 1):
         size = sizes[l]
         margin = (sizes[l + 1] // 2) // step + 1
         D0 = dets[l - 1]
         D1 = dets[l]
         D2 = dets[l + 1]
+        nj = C - 2 * margin
+        if nj <= 0:
+            continue
         for i in range(margin, R - margin):
-            for j in range(margin, C - margin):
-                v = D1[i, j]
-                if v <= thr:
+            # vectorised pre-pass over the row: above threshold and above both row neighbours
+            rc = D1[i, margin:]
+            rl = D1[i, margin - 1:]
+            rr = D1[i, margin + 1:]
+            for q in range(nj):
+                v = rc[q]
+                flag[q] = (v > thr) & (v > rl[q]) & (v > rr[q])
+            for q in range(nj):
+                if not flag[q]:
                     continue
-                if not (v > D1[i, j - 1] and v > D1[i, j + 1] and v > D1[i - 1, j - 1]
-                        and v > D1[i - 1, j] and v > D1[i - 1, j + 1] and v > D1[i + 1, j - 1]
-                        and v > D1[i + 1, j] and v > D1[i + 1, j + 1]):
+                j = q + margin
+                v = D1[i, j]
+                if not (v > D1[i - 1, j - 1] and v > D1[i - 1, j] and v > D1[i - 1, j + 1]
+                        and v > D1[i + 1, j - 1] and v > D1[i + 1, j] and v > D1[i + 1, j + 1]):
                     continue
                 ismax = True
                 for dd in range(2):
@@ -800,26 +811,32 @@ def describe_levels_kernel(L, S, xs, ys, sizes, angles, upright, extended, DW, o
         if ws < 1:
             ws = 1
         c = ws / float(P + 1)
-        t = c * c - 2.0 if upright else c * c
+        t = c * c - 2.0 if upright else c * c + 1.0
         if t < 1.0:
             t = 1.0
         if t > nb * nb:
             _patch_integral(S, xs[k], ys[k], angles[k], c, upright, patch)
         else:
+            x0 = xs[k]
+            y0 = ys[k]
             if upright:
                 sin_d = 1.0
                 cos_d = 0.0
+                # OpenCV's upright window starts at whole pixels: same centre quantisation
+                hw = (ws - 1) / 2.0
+                x0 = math.floor(x0 - hw + 0.5) + hw
+                y0 = math.floor(y0 + hw + 0.5) - hw
             else:
                 d = angles[k] * (math.pi / 180.0)
                 sin_d = -math.sin(d)
                 cos_d = math.cos(d)
             blo = min(int(math.sqrt(t)), nb)
             if blo >= nb or blo * blo == t:
-                _patch_level(L, blo, xs[k], ys[k], sin_d, cos_d, c, 1.0, patch, False)
+                _patch_level(L, blo, x0, y0, sin_d, cos_d, c, 1.0, patch, False)
             else:
                 bhi = blo + 1
                 wlo = (bhi * bhi - t) / (bhi * bhi - blo * blo)
-                _patch_level2(L, blo, bhi, wlo, xs[k], ys[k], sin_d, cos_d, c, patch)
+                _patch_level2(L, blo, bhi, wlo, x0, y0, sin_d, cos_d, c, patch)
         _gradients(patch, DW, DXa, DYa)
         _accumulate(DXa, DYa, extended, out, k)
 
