@@ -189,17 +189,18 @@ def register_centre(rectified: np.ndarray, mask: np.ndarray, nadir: np.ndarray, 
     """Register the rectified frame to the exact nadir view; return (|camera-centre error| px,
     converged).
 
-    The warp W (nadir -> rectified pixels) starts from ORB matches + MAGSAC homography (robust to
-    the paper form's 100+ px offsets and to periodic texture; phase correlation if too few
-    matches) and is refined by ECC (homography) on the valid mask. The error is |W(c) - c| at the
-    nadir view's principal point c (the point straight below the camera). converged = ECC
-    converged and agrees with the start within 3 px at c."""
+    The warp W (nadir -> rectified pixels) is refined by ECC (homography, on the valid mask) from
+    three starts -- identity, ORB matches + MAGSAC homography (for the paper form's 100+ px
+    offsets), phase correlation -- and the result with the highest ECC correlation is kept
+    (periodic texture such as crop rows can hold a wrong start). The error is |W(c) - c| at the
+    nadir view's principal point c (the point straight below the camera). converged = the best
+    correlation is >= 0.9."""
     import cv2
     m = mask > 0
     if m.mean() < 0.05:
         return float("nan"), False
     c = np.array([[virt.cx, virt.cy]])
-    W0 = None
+    starts = [np.eye(3)]
     orb = cv2.ORB_create(3000)
     ka, da = orb.detectAndCompute(nadir, None)
     kb, db = orb.detectAndCompute(rectified, cv2.erode(mask, np.ones((9, 9), np.uint8)))
@@ -210,25 +211,28 @@ def register_centre(rectified: np.ndarray, mask: np.ndarray, nadir: np.ndarray, 
             pb = np.float32([kb[x.trainIdx].pt for x in mt])
             Hab, inl = cv2.findHomography(pa, pb, cv2.USAC_MAGSAC, 1.5)
             if Hab is not None and int(inl.sum()) >= 12:
-                W0 = Hab
-    if W0 is None:
-        a = nadir.astype(np.float32)
-        b = rectified.astype(np.float32)
-        fill = float(b[m].mean())
-        win = cv2.createHanningWindow((a.shape[1], a.shape[0]), cv2.CV_32F)
-        (dx, dy), _ = cv2.phaseCorrelate(a - a.mean(), np.where(m, b, fill).astype(np.float32) - fill, win)
-        W0 = np.array([[1, 0, dx], [0, 1, dy], [0, 0, 1]], float)
+                starts.append(Hab)
+    a = nadir.astype(np.float32)
+    b = rectified.astype(np.float32)
+    fill = float(b[m].mean())
+    win = cv2.createHanningWindow((a.shape[1], a.shape[0]), cv2.CV_32F)
+    (dx, dy), _ = cv2.phaseCorrelate(a - a.mean(), np.where(m, b, fill).astype(np.float32) - fill, win)
+    starts.append(np.array([[1, 0, dx], [0, 1, dy], [0, 0, 1]], float))
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-6)
-    try:
-        # template = rectified (masked), input = nadir: nadir(Winv x) ~ rectified(x)
-        Winv = np.linalg.inv(W0).astype(np.float32)
-        _, Winv = cv2.findTransformECC(rectified, nadir, Winv, cv2.MOTION_HOMOGRAPHY, crit,
-                                       cv2.erode(mask, np.ones((5, 5), np.uint8)), 5)
-        W = np.linalg.inv(Winv.astype(np.float64))
-        converged = bool(np.linalg.norm(apply_homography(W, c) - apply_homography(W0, c)) < 3.0)
-    except cv2.error:
-        W, converged = W0, False
-    return float(np.linalg.norm(apply_homography(W, c) - c)), converged
+    emask = cv2.erode(mask, np.ones((5, 5), np.uint8))
+    best_rho, best_W = -1.0, starts[0]
+    for W0 in starts:
+        try:
+            # template = rectified (masked), input = nadir: nadir(Winv x) ~ rectified(x)
+            Winv = np.linalg.inv(W0).astype(np.float32)
+            rho, Winv = cv2.findTransformECC(rectified, nadir, Winv, cv2.MOTION_HOMOGRAPHY, crit, emask, 5)
+        except cv2.error:
+            continue
+        if rho > best_rho:
+            best_rho, best_W = float(rho), np.linalg.inv(Winv.astype(np.float64))
+        if best_rho > 0.98:
+            break                 # an essentially perfect alignment: no need to try other starts
+    return float(np.linalg.norm(apply_homography(best_W, c) - c)), best_rho >= 0.9
 
 
 def make_renderer(seed: int):
@@ -274,7 +278,8 @@ def run_case(case: Case, frames: int, fps: float, register_every: int, renderer,
     if centre:
         c = np.asarray(centre)
         res.update(centre_frames=len(c), centre_mean_px=float(np.nanmean(c)), centre_max_px=float(np.nanmax(c)),
-                   centre_mean_cm=float(np.nanmean(c)) * gsd_cm, centre_failures=failures)
+                   centre_mean_cm=float(np.nanmean(c)) * gsd_cm, centre_failures=failures,
+                   centre_px=[float(x) for x in c])
     return res
 
 
@@ -294,11 +299,11 @@ def plot(results: list[dict], path: str) -> None:
     for r in results:
         if r["amp_deg"] != 15.0 or r["distorted"]:
             continue
-        y = np.maximum(np.asarray(r["per_frame_mean_px"]), 1e-6)
+        y = np.maximum(np.asarray(r["per_frame_mean_px"]), 1e-6)      # exact: ~1e-13, drawn at 1e-6
         ax1.semilogy(t, y, label=f"{r['case']} (mean {r['grid_mean_px']:.3g} px)")
     ax1.axhline(1.47, color="k", ls="--", lw=0.8, label="paper: 1.47 px")
     ax1.axhline(0.2, color="g", ls=":", lw=0.8, label="target 0.2 px")
-    ax1.set_ylabel("per-frame mean grid error, px")
+    ax1.set_ylabel("per-frame mean grid error, px (floor 1e-6)")
     ax1.set_xlabel("time, s")
     ax1.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
