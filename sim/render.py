@@ -141,15 +141,17 @@ def _gauss(seed, frame, idx):
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _maps_kernel(xy, poses, hgrid, lamg, gstep, use_h, K, inv, ox, oy, n0, e0, maxdist,
-                 maps, lam_out):
+                 map1, map2, lam_out):
     """Per pixel: level (bilinear in the grid ``lamg``), ground point(s), remap coordinates.
 
     xy (H, W, 2) undistorted normalised rays; poses (H, nsub, 12) rows [R_nc row-major, p];
     hgrid: ground height at the grid nodes (relief; bilinear between nodes); K: samples along the
     exposure (ground points interpolated between the start and end poses); inv/ox/oy (nL,):
     pixels per metre and mosaic origin (level pixels, incl. the -0.5 of pixel centres) of each
-    active level. maps (K, nL, H, W, 2) float32 receives mosaic (x, y) for cv2.remap, -1e5 where
-    a ray finds no ground (sky, or farther than maxdist).
+    active level. The result goes straight into cv2.remap's fixed-point map format (what
+    cv2.convertMaps makes): map1 (K, nL, H, W, 2) int16 = integer mosaic (x, y), map2
+    (K, nL, H, W) uint16 = 32 * (y fraction in 1/32) + (x fraction in 1/32); rays that find no
+    ground (sky, or farther than maxdist) get x = y = -30000 (border = haze).
     """
     H = xy.shape[0]
     W = xy.shape[1]
@@ -157,7 +159,8 @@ def _maps_kernel(xy, poses, hgrid, lamg, gstep, use_h, K, inv, ox, oy, n0, e0, m
     nL = inv.shape[0]
     gh = lamg.shape[0]
     gw = lamg.shape[1]
-    flat = maps.reshape(K * nL, H * W * 2)
+    f1 = map1.reshape(K * nL, H * W * 2)
+    f2 = map2.reshape(K * nL, H * W)
     md2 = maxdist * maxdist
     for r in range(H):
         gy = r / gstep
@@ -202,7 +205,7 @@ def _maps_kernel(xy, poses, hgrid, lamg, gstep, use_h, K, inv, ox, oy, n0, e0, m
                 if dz > 1e-9 and t > 0.0:
                     nb = b9 + t * dx
                     eb = b10 + t * dy
-            base = (r * W + c) * 2
+            pix = r * W + c
             for k in range(K):
                 f = (k + 0.5) / K
                 n = na + f * (nb - na) - n0
@@ -210,14 +213,18 @@ def _maps_kernel(xy, poses, hgrid, lamg, gstep, use_h, K, inv, ox, oy, n0, e0, m
                 for l in range(nL):
                     row = k * nL + l
                     if ok:
-                        # quantise the absolute level coordinate to the 1/32 px cv2.remap uses:
-                        # the result is then independent of the mosaic's origin (determinism
-                        # whatever the cache history)
-                        flat[row, base] = math.floor((e * inv[l] - 0.5) * 32.0 + 0.5) * 0.03125 - ox[l]
-                        flat[row, base + 1] = math.floor((n * inv[l] - 0.5) * 32.0 + 0.5) * 0.03125 - oy[l]
+                        # absolute level coordinate in 1/32 px (rounded like cv2.convertMaps), then
+                        # relative to the mosaic: the result does not depend on the mosaic origin
+                        # (determinism whatever the cache history)
+                        qx = int(math.floor((e * inv[l] - 0.5) * 32.0 + 0.5)) - ox[l] * 32
+                        qy = int(math.floor((n * inv[l] - 0.5) * 32.0 + 0.5)) - oy[l] * 32
+                        f1[row, 2 * pix] = qx >> 5
+                        f1[row, 2 * pix + 1] = qy >> 5
+                        f2[row, pix] = (qy & 31) * 32 + (qx & 31)
                     else:
-                        flat[row, base] = -1e5
-                        flat[row, base + 1] = -1e5
+                        f1[row, 2 * pix] = -30000
+                        f1[row, 2 * pix + 1] = -30000
+                        f2[row, pix] = 0
 
 
 @njit(cache=True, nogil=True)
@@ -616,15 +623,18 @@ class Renderer:
         nL = len(levels)
         if relief:
             hgrid = np.ascontiguousarray(hgrid, dtype=np.float64)
-        maps = np.empty((K, nL, H, W, 2), np.float32)
+        map1 = np.empty((K, nL, H, W, 2), np.int16)
+        map2 = np.empty((K, nL, H, W), np.uint16)
         lam_px = np.empty((H, W), np.float32)
-        _maps_kernel(xy, poses, hgrid, lam, gstep, relief, K, inv, np.array(ox, float),
-                     np.array(oy, float), float(terr.n0), float(terr.e0), float(maxdist), maps, lam_px)
-        imgs = np.empty((K, nL, H, W), np.float32)
+        _maps_kernel(xy, poses, hgrid, lam, gstep, relief, K, inv, np.array(ox, np.int64),
+                     np.array(oy, np.int64), float(terr.n0), float(terr.e0), float(maxdist),
+                     map1, map2, lam_px)
+        imgs = np.empty((K, nL, H, W), mosaics[0].dtype)
+        fill = float(terr.fill) if imgs.dtype != np.uint8 else float(round(terr.fill))
         for k in range(K):
             for li in range(nL):
-                cv2.remap(mosaics[li], maps[k, li], None, cv2.INTER_LINEAR, dst=imgs[k, li],
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=float(terr.fill))
+                cv2.remap(mosaics[li], map1[k, li], map2[k, li], cv2.INTER_LINEAR, dst=imgs[k, li],
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=fill)
         rc2 = max(cam.cx ** 2, (cam.width - 1 - cam.cx) ** 2) + max(cam.cy ** 2, (cam.height - 1 - cam.cy) ** 2)
         out8 = np.empty((H, W), np.uint8)
         outf = np.empty((H, W) if want_float else (1, 1), np.float32)

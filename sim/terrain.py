@@ -270,7 +270,10 @@ class TiledTerrain:
             (a0, a1, b0, b1), img = hit
             if a0 <= ty0 and ty1 <= a1 and b0 <= tx0 and tx1 <= b1:
                 return img, (a0, b0)
-        ty0, ty1, tx0, tx1 = ty0 - 1, ty1 + 1, tx0 - 1, tx1 + 1
+        # slack: none for the first mosaic of a level (a single frame needs none), one tile on
+        # every side once the view has moved out of a mosaic (a flight then reuses it)
+        slack = 1 if hit is not None else 0
+        ty0, ty1, tx0, tx1 = ty0 - slack, ty1 + slack, tx0 - slack, tx1 + slack
         ny, nx = ty1 - ty0 + 1, tx1 - tx0 + 1
         if ny * T >= 32000 or nx * T >= 32000:
             raise ValueError(f"mosaic: level {level} range {rng} is too large for one remap "

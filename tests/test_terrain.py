@@ -67,7 +67,7 @@ def test_levels_are_low_passed_versions_of_the_finer_level(world, level):
 
 
 def test_texture_for_features_almost_everywhere(world):
-    """ORB finds plenty of corners in nearly every 640x480 patch at the 15-40 m scales."""
+    """ORB finds plenty of corners in nearly every 480x360 patch at the 15-40 m scales."""
     orb = cv2.ORB_create(1000)
     rng = np.random.default_rng(0)
     counts = []
@@ -75,11 +75,11 @@ def test_texture_for_features_almost_everywhere(world):
         n, e = rng.uniform(-2000, 2000, 2)
         L = k % 2
         s = world.mpp * 2 ** L
-        img = world.level_image(L, (n - 240 * s, n + 240 * s), (e - 320 * s, e + 320 * s))
+        img = world.level_image(L, (n - 180 * s, n + 180 * s), (e - 240 * s, e + 240 * s))
         img = np.clip(img, 0, 255).astype(np.uint8)
         counts.append(len(orb.detect(img, None)))
     counts = np.array(counts)
-    assert np.mean(counts >= 300) >= 0.75, counts
+    assert np.mean(counts >= 250) >= 0.75, counts
 
 
 def test_relief_is_smooth_and_bounded():
