@@ -542,6 +542,7 @@ class Rectifier:
         self._border_und = self._border()
         self._r2max = self._radius2_limit() if camera.distorted else float("inf")
         self._kernel = np.ones((3, 3), np.uint8)
+        self._bufs: dict = {}
 
     @classmethod
     def from_config(cls, cfg) -> "Rectifier":
@@ -653,9 +654,14 @@ class Rectifier:
         off = (step - 1) / 2.0 - step
         nx = int(math.ceil((v.width - 1 - off) / step)) + 1
         ny = int(math.ceil((v.height - 1 - off) / step)) + 1
-        coarse = np.empty((ny, nx, 2), np.float32)
+        # buffers reused from miss to miss (only the cache entry refers to the map)
+        bufs = self._bufs.get(step)
+        if bufs is None:
+            bufs = self._bufs[step] = (np.empty((ny, nx, 2), np.float32),
+                                       np.empty((ny * step, nx * step, 2), np.float32))
+        coarse, fine = bufs
         _build_map(Hinv, c.fx, c.fy, c.cx, c.cy, k1, k2, p1, p2, k3, self._r2max, float(step), off, coarse)
-        fine = cv2.resize(coarse, (nx * step, ny * step), interpolation=cv2.INTER_LINEAR)
+        cv2.resize(coarse, (nx * step, ny * step), dst=fine, interpolation=cv2.INTER_LINEAR)
         return fine[step:step + v.height, step:step + v.width]   # row-strided view; cv2 accepts it
 
     def maps(self, attitude, step: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -668,7 +674,9 @@ class Rectifier:
         H = rectifying_homography(c, key[0], key[1], key[2] if self.derotate_yaw else None, v, self.method)
         m = self._map(H, self.map_step if step is None else int(step))
         mask = _mask_from_map(m, c.width, c.height)
-        return m[..., 0].copy(), m[..., 1].copy(), mask
+        out = m[..., 0].copy(), m[..., 1].copy(), mask
+        self._key = None                     # the shared map buffer was overwritten: drop the cache
+        return out
 
     def rectify(self, image: np.ndarray, attitude, post: np.ndarray | None = None) -> RectifiedFrame:
         """Draw ``image`` (uint8 (h, w), the raw frame of ``camera``) with the virtual nadir camera,
