@@ -311,6 +311,39 @@ def plot(results: list[dict], path: str) -> None:
     plt.close(fig)
 
 
+def examples(renderer, path: str, t: float = 1.95) -> None:
+    """A figure: tilted frame (with lens), exact rectification, paper rectification, exact nadir
+    view, for one frame of the +-15 deg swing; valid-mask border in red."""
+    import cv2
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    sw = Swing()
+    a, p = sw.attitude(t), sw.position(t)
+    cam, virt = cameras(True, 0.7)
+    raw = renderer.render(cam, p, a)
+    panels = [(raw, None, f"raw frame (lens), roll {math.degrees(a.roll):.1f}°, pitch {math.degrees(a.pitch):.1f}°")]
+    for method in ("exact", "paper"):
+        out = Rectifier(cam, virt, method=method).rectify(raw, a)
+        panels.append((out.image, out.mask, f"rectified, {method}"))
+    panels.append((renderer.render_nadir(virt, p, a.yaw), None, "exact nadir view (truth)"))
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.4))
+    for ax, (img, mask, title) in zip(axes, panels):
+        rgb = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+        if mask is not None:
+            edge = cv2.morphologyEx(mask, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
+            rgb[edge] = (255, 0, 0)
+        ax.imshow(rgb)
+        if img.shape == (virt.height, virt.width):
+            ax.plot([virt.cx], [virt.cy], "c+", ms=12)
+        ax.set_title(title, fontsize=9)
+        ax.axis("off")
+    fig.suptitle("15 m, 640×480, f = 500 px; virtual canvas f = 350 px; + = point below the camera", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m sim.eval_rectify", description=__doc__.split("\n\n")[0])
     p.add_argument("--frames", type=int, default=300, help="frames per case (default 300 = 10 s at 30 fps)")
@@ -321,6 +354,8 @@ def main(argv=None) -> int:
     p.add_argument("--cases", default="", help="comma-separated case names to run (default all)")
     p.add_argument("--json", metavar="FILE", help="write the results as JSON")
     p.add_argument("--plot", metavar="PNG", help="write the per-frame error figure")
+    p.add_argument("--examples", metavar="PNG", help="write a figure of one frame: raw, rectified (exact, "
+                   "paper), nadir truth (needs the renderer)")
     args = p.parse_args(argv)
     if args.frames < 1 or args.fps <= 0:
         p.error(f"--frames ({args.frames}) must be >= 1 and --fps ({args.fps}) > 0")
@@ -349,6 +384,8 @@ def main(argv=None) -> int:
             json.dump({"renderer": desc, "frames": args.frames, "fps": args.fps, "results": results}, f, indent=1)
     if args.plot:
         plot(results, args.plot)
+    if args.examples:
+        examples(renderer if renderer is not None else make_renderer(args.seed)[0], args.examples)
     return 0
 
 
