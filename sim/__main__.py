@@ -27,6 +27,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=float, default=300.0, help="sim time limit, s")
     p.add_argument("--mavlink-port", type=int, default=14560, help="UDP port the autopilot stand-in "
                    "listens on (127.0.0.1)")
+    p.add_argument("--mavlink-listen", metavar="HOST", default="127.0.0.1", help="address the "
+                   "stand-in listens on (default 127.0.0.1; for hardware-in-the-loop give this "
+                   "machine's address on the Pi's network -- never 0.0.0.0)")
     p.add_argument("--zenoh-port", type=int, default=7447, help="Zenoh TCP port the frame bus listens on")
     p.add_argument("--zenoh-listen", metavar="ENDPOINT", help="Zenoh listen endpoint instead of "
                    "tcp/127.0.0.1:PORT (e.g. tcp/192.168.1.10:7447 for a companion on a real Pi)")
@@ -62,7 +65,7 @@ def main(argv=None) -> int:
                            nav="truth" if args.open_loop else "ekf", autopilot=args.autopilot,
                            vision_floor_m=args.vision_floor, cov_mode=args.cov_mode)
     listen = args.zenoh_listen or f"tcp/127.0.0.1:{args.zenoh_port}"
-    opts = RunOptions(mavlink_port=args.mavlink_port, zenoh_listen=(listen,), vehicle=args.vehicle,
+    opts = RunOptions(mavlink_port=args.mavlink_port, mavlink_host=args.mavlink_listen, zenoh_listen=(listen,), vehicle=args.vehicle,
                       lockstep=not args.realtime, connect_timeout_s=args.connect_timeout,
                       wait_companion=not args.no_wait, jpeg_quality=args.jpeg)
     try:

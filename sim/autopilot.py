@@ -69,13 +69,17 @@ class AutopilotLink:
     boot); it stamps every message and answers TIMESYNC."""
 
     def __init__(self, port: int, clock, flavour: str = "ardupilot", system_id: int = 1,
-                 host: str = "127.0.0.1"):
+                 host: str = "127.0.0.1", timesync_clock=None):
         if flavour not in MAV_AUTOPILOT:
             raise ValueError(f"autopilot flavour {flavour!r}: choose 'ardupilot' or 'px4'")
-        if host != "127.0.0.1":
-            raise ValueError(f"autopilot stand-in binds loopback only, got host {host!r}")
+        if host in ("", "0.0.0.0", "::"):
+            raise ValueError(f"autopilot stand-in: refusing to listen on every interface ({host!r}); "
+                             "give 127.0.0.1 or the one address a hardware-in-the-loop Pi reaches")
+        self.host = host
         self.port = int(port)
         self.clock = clock
+        # TIMESYNC answers: sim time by default; lockstep passes a wall-rate clock (see world.py)
+        self.timesync_clock = timesync_clock or clock
         self.flavour = flavour
         self.system_id = system_id
         self.vision: asyncio.Queue = asyncio.Queue()
@@ -107,7 +111,7 @@ class AutopilotLink:
         except (AttributeError, TypeError):
             pass
         self._mavsdk = Mavsdk(cfg)
-        url = f"udpin://127.0.0.1:{self.port}"
+        url = f"udpin://{self.host}:{self.port}"
         try:
             await self._mavsdk.add_any_connection(url)
         except MavsdkConnectionError as e:
@@ -226,7 +230,7 @@ class AutopilotLink:
             return
         if name == "TIMESYNC":
             if int(f.get("tc1", 0)) == 0:                    # a request: answer with our clock (ns)
-                self._send("TIMESYNC", dict(tc1=int(self.clock() * 1e9), ts1=int(f.get("ts1", 0)),
+                self._send("TIMESYNC", dict(tc1=int(self.timesync_clock() * 1e9), ts1=int(f.get("ts1", 0)),
                                             target_system=m.system_id, target_component=m.component_id))
                 self.stats["timesync_answered"] += 1
             return

@@ -252,7 +252,7 @@ def run_demo(args) -> int:
             time.sleep(0.25)
             if bar is not None and "t" in last:
                 bar.n = min(float(last["t"]), bar.total)
-                bar.set_postfix_str(f"{last.get('phase', '')} wp {last.get('wp', 0)}/{last.get('n_wp', 0)} "
+                bar.set_postfix_str(f"{last.get('phase', '')}: waypoint {last.get('wp', 0)}/{last.get('n_wp', 0)} "
                                     f"frames {last.get('answered', 0)} err {last.get('est_err', 0):.2f} m",
                                     refresh=False)
                 bar.refresh()
@@ -331,3 +331,79 @@ def format_table(m: dict) -> str:
     ]
     w = max(len(r[0]) for r in rows)
     return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+
+# ------------------------------------------------------------------------------------------------
+# Side by side: the same mission with different companion settings (python -m sim.demo --compare)
+# ------------------------------------------------------------------------------------------------
+
+VARIANTS = {
+    "attitude": ("companion de-tilts with ATTITUDE (default)", []),
+    "ahrs2": ("companion de-tilts with AHRS2 (stand-in's DCM-like filter)", ["--attitude-source", "AHRS2", "--realtime"]),
+    "imu": ("companion's own IMU filter (SCALED_IMU)", ["--attitude-source", "IMU"]),
+    "orb": ("ORB features in place of SURF (odometry.detector=orb)", ["--set", "odometry.detector=orb"]),
+    "nan-cov": ("covariance ignored by the stand-in: VISO_POS_M_NSE floor only", ["--vision-floor", "0.2", "--set", "attitude.sigma_deg=0.0"]),
+    "open-loop": ("open loop: fly on truth, log the VO", ["--open-loop"]),
+}
+
+
+def compare(mission: str, variants: list[str], out_root: Path, extra: list[str]) -> list[dict]:
+    import argparse
+    rows = []
+    for v in variants:
+        desc, flags = VARIANTS[v]
+        p = argparse.ArgumentParser()
+        add_demo_arguments(p)
+        args = p.parse_args(["--mission", mission, "--out", str(out_root / v), "--json", *flags, *extra])
+        print(f"--- {v}: {desc}", file=sys.stderr, flush=True)
+        rc = run_demo(args)
+        mp = out_root / v / "metrics.json"
+        m = json.loads(mp.read_text()) if mp.exists() else {}
+        m["variant"], m["description"], m["rc"] = v, desc, rc
+        rows.append(m)
+    return rows
+
+
+def markdown_table(rows: list[dict]) -> str:
+    def g(d, *ks):
+        for k in ks:
+            if not isinstance(d, dict) or d.get(k) is None:
+                return "-"
+            d = d[k]
+        return d
+    out = ["| variant | waypoints | EKF err mean / max, m | VO err mean / max, m | EKF tilt rms / max, deg | landing, m | fused / resets | frames | wall, s |",
+           "|---|---|---|---|---|---|---|---|---|"]
+    for m in rows:
+        out.append(f"| {m['variant']}: {m['description']} | {g(m, 'waypoints_reached')}/{g(m, 'waypoints_total')} | "
+                   f"{g(m, 'estimator_error_m', 'mean')} / {g(m, 'estimator_error_m', 'max')} | "
+                   f"{g(m, 'vision', 'error_mean_m')} / {g(m, 'vision', 'error_max_m')} | "
+                   f"{g(m, 'attitude_error_deg', 'ekf_tilt_rms')} / {g(m, 'attitude_error_deg', 'ekf_tilt_max')} | "
+                   f"{g(m, 'landing_error_m')} | {g(m, 'vision', 'fused')} / {g(m, 'vision', 'resets')} | "
+                   f"{g(m, 'frames', 'answered')} | {g(m, 'demo_wall_s')} |")
+    return "\n".join(out)
+
+
+def main(argv=None) -> int:
+    import argparse
+    p = argparse.ArgumentParser(prog="python -m sim.demo", description="closed-loop SITL demo; "
+                                "--compare runs several companion settings side by side")
+    p.add_argument("--compare", nargs="+", choices=sorted(VARIANTS), metavar="VARIANT",
+                   help=f"variants: {', '.join(VARIANTS)}")
+    p.add_argument("--mission", default="square")
+    p.add_argument("--out", default="out/compare")
+    args, extra = p.parse_known_args(argv)
+    if not args.compare:
+        q = argparse.ArgumentParser(prog="python -m sim.demo")
+        add_demo_arguments(q)
+        return run_demo(q.parse_args(argv))
+    rows = compare(args.mission, args.compare, Path(args.out), extra)
+    table = markdown_table(rows)
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    (Path(args.out) / "compare.md").write_text(table + "\n")
+    (Path(args.out) / "compare.json").write_text(json.dumps(rows, indent=1, default=str))
+    print(table)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -23,7 +23,9 @@ loop that made a real ArduCopter diverge (issue 6), reproduced here. Vision is f
 capture time against the buffered past position (the error is assumed constant over the delay:
 a simplification of EKF3's delayed-horizon fusion). Innovations beyond ``gate`` sigma are
 rejected; after ``reset_after_s`` of continuous vision rejections the position is reset to the
-measurement, and a reset_counter change resets it too (both like EKF3).
+measurement (like EKF3). A reset_counter change re-aligns the vision frame to the current
+estimate (an offset added to later vision positions), as ArduPilot's AP_VisualOdom and PX4's
+external-vision reset handling do: the estimate does not jump.
 
 Simplifications (said here, in docs/sitl.md): no Earth rotation, no IMU scale factors, yaw
 Jacobian of the compass update taken at level, flat ground for the rangefinder.
@@ -118,6 +120,7 @@ class InsEkf:
         self.last_gyro = np.zeros(3)
         self._fake_pos = np.zeros(3)
         self._fake_t = -1e9
+        self.vision_offset = np.zeros(3)   # added to vision positions (re-alignment after a reset)
 
     # ------------------------------------------------------------------------------------------
     def align(self, t: float, accel: np.ndarray, yaw: float, pos: np.ndarray | None = None) -> None:
@@ -217,9 +220,15 @@ class InsEkf:
             return "rejected"
         sigma = vision_sigma(cov21, self.p.pos_noise_floor, self.p.cov_mode)
         if self._reset_counter is not None and reset_counter != self._reset_counter:
+            # The vision frame jumped (the sender says so): like ArduPilot's AP_VisualOdom and
+            # PX4's EV reset handling, re-align the new vision frame to the current estimate
+            # instead of moving the estimate.
             self._reset_counter = reset_counter
-            return self._reset_pos(pos, sigma)
+            self.vision_offset = self._pos_at(t_meas) - pos
+            self.stats["vision_resets"] += 1
+            return "reset"
         self._reset_counter = reset_counter
+        pos = pos + self.vision_offset
         innov = pos - self._pos_at(t_meas)
         ok = self._fuse(innov, np.eye(3, 15), sigma, self.p.gate)
         self.last_aid_t = self.t
@@ -237,6 +246,7 @@ class InsEkf:
         return "rejected"
 
     def _reset_pos(self, pos: np.ndarray, sigma: np.ndarray) -> str:
+        """Innovations failed for too long: jump the position to the vision (EKF3 does this)."""
         self.pos = pos.copy()
         self.P[0:3, :] = 0.0
         self.P[:, 0:3] = 0.0

@@ -257,6 +257,7 @@ class WorldError(RuntimeError):
 @dataclass
 class RunOptions:
     mavlink_port: int = 14560
+    mavlink_host: str = "127.0.0.1"    # another address only for hardware-in-the-loop, explicitly
     zenoh_listen: tuple = ("tcp/127.0.0.1:7447",)
     zenoh_connect: tuple = ()
     vehicle: str = "uav1"
@@ -269,8 +270,9 @@ class RunOptions:
     max_latency_ms: float = 200.0      # an estimate's usec must be within this of its capture
     max_speed: float = 1.0             # lockstep: sim time at most this x wall time (0 = no limit).
     # 1.0 because the companion maps autopilot time to its own clock with a TIMESYNC filter that
-    # assumes the two clocks run at the same rate (+-200 ppm): a sim running faster than the wall
-    # clock makes that mapping step backwards and the VO drops the frames as BAD_TIME.
+    # assumes the two clocks run at the same rate (+-200 ppm); a sim running ahead of the wall
+    # clock made that mapping step (frames dropped as bad_time before the service took the VO
+    # time from the frame's own clock; AHRS2 stamping still depends on it).
     render: bool = True
 
 
@@ -318,7 +320,14 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
     def clock() -> float:
         return core.t
 
-    link = AutopilotLink(opts.mavlink_port, clock, flavour=settings.autopilot)
+    # TIMESYNC is answered with sim time, like every time_boot_ms: the autopilot's clock. In
+    # lockstep that clock runs at whatever rate rendering + VO allow, which a companion's clock
+    # filter (made for two crystals within +-200 ppm) follows only approximately; the pacing
+    # below (sim time <= wall time) keeps the two close. AHRS2, which has no timestamp and is
+    # stamped by arrival through that mapping, is therefore only exact in --realtime.
+    ts_clock = None
+    link = AutopilotLink(opts.mavlink_port, clock, flavour=settings.autopilot, host=opts.mavlink_host,
+                         timesync_clock=ts_clock)
     try:
         await link.start()
     except RuntimeError as e:
