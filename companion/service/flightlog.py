@@ -15,7 +15,9 @@ Every line has ``k`` (kind) and ``wall`` (UNIX time, s). Kinds:
   boot s, null if unknown), ``status``, ``x y z`` NED m, ``roll pitch yaw`` rad (attitude used +
   VO yaw), ``var`` [var_x, var_y, var_z] m^2 as sent, ``features``, ``threshold``, ``inliers``,
   ``keyframe``, ``reset`` (reset_counter sent), ``sent`` (what went out: "vpe", "inflated" or
-  null), ``altitude`` m, ``vo_ms``, ``latency_ms`` (capture -> on the wire)
+  null), ``altitude`` m, ``vo_ms``, ``latency_ms`` (capture -> on the wire; for frames stamped in
+  autopilot time, e.g. the SITL's, arrival at the service -> on the wire: ``latency_from`` says
+  which, "capture" or "read")
 * ``link``   -- link / autopilot events (connected, lost, reboot, stream requests, STATUSTEXT)
 * ``stats``  -- every few seconds: frames, drops, bad frames, link counters
 
@@ -238,13 +240,14 @@ def main(argv=None) -> int:
             print(f"wrote {n} poses to {a.tum}")
         if a.summary or not a.tum:
             counts: dict = {}
-            lat, status = [], {}
+            lat, status, frm = [], {}, "capture"
             for r in read_log(a.log):
                 counts[r.get("k")] = counts.get(r.get("k"), 0) + 1
                 if r.get("k") == "est":
                     status[r.get("status")] = status.get(r.get("status"), 0) + 1
                     if r.get("latency_ms") is not None:
                         lat.append(r["latency_ms"])
+                        frm = r.get("latency_from", "capture")
             for k, v in sorted(counts.items()):
                 print(f"{k:8s} {v}")
             if status:
@@ -252,7 +255,7 @@ def main(argv=None) -> int:
             if lat:
                 lat.sort()
                 q = lambda f: lat[min(len(lat) - 1, int(f * len(lat)))]
-                print(f"latency  capture -> on the wire: p50 {q(0.5):.1f} ms, p99 {q(0.99):.1f} ms "
+                print(f"latency  {frm} -> on the wire: p50 {q(0.5):.1f} ms, p99 {q(0.99):.1f} ms "
                       f"({len(lat)} estimates; add [frames] latency_s for VISO_DELAY_MS / EKF2_EV_DELAY)")
     except FileNotFoundError as e:
         print(e, file=sys.stderr)

@@ -637,7 +637,7 @@ class Service:
                 return
             vo_ms = (time.perf_counter() - t0) * 1e3
             self.vo_times.append((time.monotonic(), vo_ms))
-            self._on_estimate(frame, est, t_local, t_ap, att, altitude, vo_ms, why)
+            self._on_estimate(frame, est, t_local, t_ap, att, altitude, vo_ms, why, t_vo)
 
     def _process(self, frame, t_vo, att, altitude) -> Estimate:
         try:
@@ -683,7 +683,9 @@ class Service:
                 M.MAV_ESTIMATOR_TYPE_VISION, int(quality)))
         self.last_send_local = time.monotonic()
 
-    def _on_estimate(self, frame, est: Estimate, t_local, t_ap, att, altitude, vo_ms, why) -> None:
+    def _on_estimate(self, frame, est: Estimate, t_local, t_ap, att, altitude, vo_ms, why,
+                     t_vo: float | None = None) -> None:
+        t_vo = t_local if t_vo is None else t_vo
         self.stats["estimates"] += 1
         self.stats["frames_processed"] += 1
         self.last_result_local = time.monotonic()
@@ -710,7 +712,7 @@ class Service:
                                 "(%d times)", self.stats["cov_replaced"])
             g = self.last_good
             if g is not None and g["vo_reset"] == est.reset_counter:
-                dt = max(0.0, t_local - g["t_local"])
+                dt = max(0.0, t_vo - g["t_vo"])      # the frames' own clock (sim time in lockstep)
                 pred = g["pos"] + (g["vel"] if g["vel"] is not None else 0.0) * dt
                 jump = float(np.linalg.norm(pos - pred))
                 if jump > self.oc.jump_m:
@@ -731,7 +733,7 @@ class Service:
             sent = "vpe"
             var3 = sv
             self.stats["vpe_sent"] += 1
-            self.last_good = dict(pos=pos, vel=vel, cov=cov, t_local=t_local, att=att, yaw=est.yaw,
+            self.last_good = dict(pos=pos, vel=vel, cov=cov, t_local=t_local, t_vo=t_vo, att=att, yaw=est.yaw,
                                   reset=reset, vo_reset=est.reset_counter, velcov=velcov,
                                   quality=quality)
             if self.lost:
@@ -761,7 +763,11 @@ class Service:
                 self.stats["vpe_inflated"] += 1
             else:
                 self.stats["vpe_declined"] += 1
-        lat_ms = (time.monotonic() - t_local) * 1e3 if sent else None
+        # capture -> on the wire for frames stamped on our clock; for frames stamped in autopilot
+        # time (the SITL) only arrival -> on the wire is measurable here ("latency_from": "read")
+        ref = frame.t if frame.clock != CLOCK_AUTOPILOT else frame.t_read
+        lat_ms = (time.monotonic() - ref) * 1e3 if sent else None
+        lat_from = "capture" if frame.clock != CLOCK_AUTOPILOT else "read"
         if lat_ms is not None and frame.clock != CLOCK_AUTOPILOT:
             self.latencies.append(lat_ms)
         pos_out = [float(v) for v in np.asarray(est.position, dtype=float).reshape(-1)[:3]] if has_pos else [None] * 3
@@ -770,6 +776,7 @@ class Service:
                    yaw=float(est.yaw) if has_pos else None, var=var3, features=est.features,
                    threshold=est.threshold, inliers=est.inliers, keyframe=bool(est.keyframe),
                    reset=reset, sent=sent, altitude=altitude, vo_ms=vo_ms, latency_ms=lat_ms,
+                   latency_from=lat_from,
                    message=est.message or (why if not has_pos else ""))
         if self.flightlog is not None:
             self.flightlog.write("est", **rec)
@@ -783,7 +790,7 @@ class Service:
                        features=est.features, threshold=est.threshold, inliers=est.inliers,
                        keyframe=bool(est.keyframe), reset=reset, sent=sent, fps=fps,
                        dropped=self.source.slot.dropped if self.source else 0, vo_ms=vo_ms,
-                       latency_ms=lat_ms, link=self.link_up)
+                       latency_ms=lat_ms, latency_from=lat_from, link=self.link_up)
             self.telemetry.publish(time.monotonic(), doc)
 
 

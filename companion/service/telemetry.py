@@ -14,7 +14,8 @@ at most ``rate_hz`` per second. Fields (units in the names' docs, all numbers fi
 ``keyframe``    bool; ``reset`` reset_counter sent
 ``sent``        "vpe" | "inflated" | null
 ``fps``         VO results per second (last few seconds); ``dropped`` frames dropped so far
-``vo_ms``       VO time for this frame; ``latency_ms`` capture -> on the wire
+``vo_ms``       VO time for this frame; ``latency_ms`` capture -> on the wire (``latency_from``
+                "capture"; "read" for frames stamped in autopilot time: arrival -> wire)
 ``link``        autopilot link up (bool)
 ==============  ==================================================================
 
