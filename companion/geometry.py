@@ -336,7 +336,7 @@ def paper_homography(camera: Camera, roll: float, pitch: float, yaw: float | Non
     if yaw is not None:
         Rt = R_BC_DEFAULT.T @ rot_z(_angle("yaw", yaw)) @ R_BC_DEFAULT @ Rt
     H = K_v @ Rt @ np.linalg.inv(K_r)
-    return H / H[2, 2]
+    return H / abs(H[2, 2]) if abs(H[2, 2]) > 1e-12 else H
 
 
 def rectifying_homography(camera: Camera, roll: float, pitch: float, yaw: float | None = None,
@@ -350,7 +350,10 @@ def rectifying_homography(camera: Camera, roll: float, pitch: float, yaw: float 
     virtual: the virtual camera (see :func:`virtual_camera`); None = ``camera``'s own intrinsics.
     method: ``"exact"`` -- ``H = K_v @ R_vc @ inv(K)`` with ``R_vc`` from
     :func:`rotation_virtual_camera` (mount included); ``"paper"`` -- :func:`paper_homography`.
-    Normalized so that ``H[2, 2] = 1`` when possible.
+    Scaled so that ``|H[2, 2]| = 1`` when possible, keeping the sign that gives rays in front of
+    both cameras a positive third coordinate (``apply_homography`` returns NaN for the others;
+    ``H[2, 2] < 0`` happens when the real image's pixel (0, 0) looks above the horizon, i.e. at
+    very large tilts).
     """
     if not isinstance(camera, Camera):
         raise ValueError(f"camera must be a companion.geometry.Camera, got {type(camera).__name__}")
@@ -366,7 +369,7 @@ def rectifying_homography(camera: Camera, roll: float, pitch: float, yaw: float 
         raise ValueError(f"method = {method!r} is not known; use 'exact' or 'paper'")
     H = K_v @ rotation_virtual_camera(camera, roll, pitch, yaw) @ np.linalg.inv(camera.K)
     if abs(H[2, 2]) > 1e-12:
-        H = H / H[2, 2]
+        H = H / abs(H[2, 2])
     return H
 
 

@@ -269,3 +269,18 @@ def test_post_homography_composes_in_the_same_warp():
         assert np.abs(both.image.astype(int) - ref.astype(int))[m].mean() < 2.0
     with pytest.raises(ValueError, match="post"):
         rect.rectify(img, att, post=np.eye(2))
+
+
+def test_horizon_in_view_falls_back_to_per_pixel_map():
+    """Pitched 70 deg the top of the frame sees the sky: no polygon exists; the per-pixel map
+    path must still give a correct mask (no ray behind the camera is sampled)."""
+    rect = Rectifier(CAM, virtual_camera(CAM, 0.25, size=(800, 800)))
+    att = Attitude(0.0, D(70.0), 0.0)
+    img = np.full((480, 640), 200, np.uint8)
+    out = rect.rectify(img, att)
+    assert rect._entry["mode"] == "remap"
+    m = out.mask > 0
+    assert 0.01 < m.mean() < 0.9
+    assert np.all(out.image[m] == 200)
+    _, _, exact = rect.maps(att, step=1)
+    assert not np.any(m & (exact == 0))
