@@ -540,9 +540,13 @@ class Service:
                 elif now - last_change > self.cfg.frames.timeout_s and not frame_stall_reported \
                         and not (src.finished and not src.last_error):
                     frame_stall_reported = True
-                    self._event(f"no frame from {src.describe()} for {now - last_change:.1f} s "
-                                f"{src.last_error}", level=logging.WARNING)
-                    self.statustext(M.MAV_SEVERITY_WARNING, "companion: camera stalled")
+                    if n <= 0:      # nothing yet: the camera/publisher may still be starting
+                        self._event(f"no frame yet from {src.describe()} after "
+                                    f"{now - last_change:.1f} s {src.last_error}", level=logging.WARNING)
+                    else:
+                        self._event(f"no frame from {src.describe()} for {now - last_change:.1f} s "
+                                    f"{src.last_error}", level=logging.WARNING)
+                        self.statustext(M.MAV_SEVERITY_WARNING, "companion: camera stalled")
             if self.flightlog is not None and int(now) % 5 == 0:
                 self.flightlog.write("stats", stats=self.stats, link=self.link.stats,
                                      frames=dict(src.stats, dropped=src.slot.dropped) if src else None)
