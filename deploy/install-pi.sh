@@ -70,7 +70,7 @@ if [ ! -x "$VENV/bin/python" ]; then
   python3 -m venv --system-site-packages "$VENV"
 fi
 "$VENV/bin/python" -m pip install -q --upgrade pip
-"$VENV/bin/python" -m pip install -q --upgrade "$SRC" pyserial
+"$VENV/bin/python" -m pip install -q --upgrade "$SRC[pi]"
 
 echo "== 4/6 config, numba cache, flight log"
 install -d -m 0755 "$ETC"

@@ -120,3 +120,44 @@ def test_signed_link_refuses_unsigned_and_badly_signed():
     assert len(got) == 1                                 # only the well-signed one
     assert link.stats["rx_rejected_signing"] == 2
     assert data[0] == 0xFD and data[2] & 0x01            # what we send is signed (IFLAG_SIGNED)
+
+
+def test_serial_link_over_a_pseudo_terminal():
+    """serial:DEVICE:BAUD through pyserial on a pty (no UART on this machine: the pty stands in
+    for the wire; baud rate and flow control are not exercised)."""
+    pytest.importorskip("serial")
+    import os
+
+    async def main():
+        master, slave = os.openpty()
+        dev = os.ttyname(slave)
+        got, events = [], []
+        link = MavlinkLink(f"serial:{dev}:921600", on_message=lambda m, t: got.append(m),
+                           on_event=events.append, reconnect_min_s=0.05, reconnect_max_s=0.2)
+        await link.start()
+        for _ in range(100):
+            if link.connected:
+                break
+            await asyncio.sleep(0.01)
+        assert link.connected
+        pm = M.MAVLink(None, 1, 1)
+        os.write(master, b"\x00garbage" + M.MAVLink_heartbeat_message(2, 3, 0, 0, 4, 3).pack(pm))
+        await asyncio.sleep(0.2)
+        assert link.send(M.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3))
+        await asyncio.sleep(0.1)
+        data = os.read(master, 4096)
+        msgs = pm.parse_buffer(data) or []
+        os.close(slave)
+        os.close(master)                      # the device goes away (USB unplugged)
+        for _ in range(100):
+            if any(e.startswith("disconnected") for e in events):
+                break
+            await asyncio.sleep(0.01)
+        await asyncio.sleep(0.3)              # it keeps retrying (the device does not come back)
+        await link.close()
+        return got, events, msgs, link.stats["reconnects"]
+    got, events, msgs, retries = asyncio.run(main())
+    assert [m.get_type() for m in got] == ["HEARTBEAT"]
+    assert msgs and msgs[0].get_srcComponent() == 197
+    assert events[0] == "connected" and events[1].startswith("disconnected")
+    assert retries >= 1

@@ -9,8 +9,8 @@ URLs (``parse_url``):
   so an autopilot or router in udpin mode learns our address.
 * ``tcp:HOST:PORT``    -- TCP client; reconnects with exponential backoff.
 * ``serial:DEVICE:BAUD`` -- e.g. ``serial:/dev/serial0:921600``; needs pyserial; reopened when
-  the device goes away. Not testable on the development machine (no serial port): only the URL
-  parsing and the error path are tested.
+  the device goes away. Tested over a pseudo-terminal (pty) standing in for the UART; a real
+  UART / USB adapter (baud rate, flow control) is not testable on the development machine.
 
 pymavlink's ``mavutil`` is not used for transport (its udpout binds 0.0.0.0 and it blocks); its
 generated ``MAVLink`` class encodes, decodes, checks CRCs and signs. Garbage bytes become
@@ -276,7 +276,7 @@ class MavlinkLink:
             if not self._closing:
                 delay = await self._backoff(delay)
 
-    async def _serial_loop(self) -> None:  # pragma: no cover - no serial port here
+    async def _serial_loop(self) -> None:
         import serial
         u = self.url
         loop = asyncio.get_running_loop()
