@@ -298,6 +298,23 @@ def _atan2_deg(y, x):
     return a
 
 
+@njit(fastmath=True, inline="always", **_NB)
+def _atan2_deg_nb(y, x):
+    """:func:`_atan2_deg` written with selects only (vectorisable); atan2(0, 0) = 0."""
+    ax = abs(x)
+    ay = abs(y)
+    mx = max(max(ax, ay), 1e-300)
+    z = min(ax, ay) / mx
+    z2 = z * z
+    a = z * (0.99997726 + z2 * (-0.33262347 + z2 * (0.19354346 + z2 * (-0.11643287
+             + z2 * (0.05265332 + z2 * (-0.01172120))))))
+    a *= 180.0 / math.pi
+    a = a + (ay > ax) * (90.0 - 2.0 * a)
+    a = a + (x < 0) * (180.0 - 2.0 * a)
+    a = a + (y < 0) * (360.0 - 2.0 * a)
+    return a
+
+
 @njit(fastmath=True, **_NB)
 def orientation(S, xs, ys, sizes, apt, aptw, angles, valid):
     """Dominant orientation per keypoint, as OpenCV: Haar wavelets of size 4s on the grid points
@@ -359,12 +376,11 @@ def orientation(S, xs, ys, sizes, apt, aptw, angles, valid):
             vy = float((s00 + 2 * shg + sg0) - (2 * sh0 + s0g + sgg)) * w * aptw[q]
             X[na] = vx
             Y[na] = vy
-            a = _atan2_deg(vy, vx)
-            ia = int(a + 0.5)
-            if ia >= 360:
-                ia -= 360
-            A[na] = ia
             na += 1
+        # angles of all samples in one branch-free (vectorisable) loop, whole degrees
+        for q in range(na):
+            ia = int(_atan2_deg_nb(Y[q], X[q]) + 0.5)
+            A[q] = ia - 360 * (ia >= 360)
         if na == 0:
             valid[k] = False
             continue
@@ -831,12 +847,17 @@ def describe_levels_kernel(L, S, xs, ys, sizes, angles, upright, extended, DW, o
                 sin_d = -math.sin(d)
                 cos_d = math.cos(d)
             blo = min(int(math.sqrt(t)), nb)
-            if blo >= nb or blo * blo == t:
+            wlo = 1.0
+            if blo < nb:
+                wlo = ((blo + 1) * (blo + 1) - t) / (2 * blo + 1)
+            # mostly one level dominates: snap (second moment off by < 0.3 of a level step,
+            # median descriptor change ~0.002) and sample once; else blend the two
+            if wlo >= 0.7:
                 _patch_level(L, blo, x0, y0, sin_d, cos_d, c, 1.0, patch, False)
+            elif wlo <= 0.3:
+                _patch_level(L, blo + 1, x0, y0, sin_d, cos_d, c, 1.0, patch, False)
             else:
-                bhi = blo + 1
-                wlo = (bhi * bhi - t) / (bhi * bhi - blo * blo)
-                _patch_level2(L, blo, bhi, wlo, x0, y0, sin_d, cos_d, c, patch)
+                _patch_level2(L, blo, blo + 1, wlo, x0, y0, sin_d, cos_d, c, patch)
         _gradients(patch, DW, DXa, DYa)
         _accumulate(DXa, DYa, extended, out, k)
 
@@ -848,21 +869,42 @@ def _accumulate(DXa, DYa, extended, out, k):
     dsize = out.shape[1]
     sq = 0.0
     o = 0
-    for i in range(4):
-        for j in range(4):
-            v0 = 0.0
-            v1 = 0.0
-            v2 = 0.0
-            v3 = 0.0
-            v4 = 0.0
-            v5 = 0.0
-            v6 = 0.0
-            v7 = 0.0
-            for y in range(i * 5, i * 5 + 5):
-                for x in range(j * 5, j * 5 + 5):
-                    tx = DXa[y, x]
-                    ty = DYa[y, x]
-                    if extended:
+    if not extended:
+        for i in range(4):
+            for j in range(4):
+                v0 = np.float32(0.0)
+                v1 = np.float32(0.0)
+                v2 = np.float32(0.0)
+                v3 = np.float32(0.0)
+                for y in range(i * 5, i * 5 + 5):
+                    for x in range(j * 5, j * 5 + 5):
+                        tx = DXa[y, x]
+                        ty = DYa[y, x]
+                        v0 += tx
+                        v1 += ty
+                        v2 += abs(tx)
+                        v3 += abs(ty)
+                out[k, o] = v0
+                out[k, o + 1] = v1
+                out[k, o + 2] = v2
+                out[k, o + 3] = v3
+                sq += v0 * v0 + v1 * v1 + v2 * v2 + v3 * v3
+                o += 4
+    else:
+        for i in range(4):
+            for j in range(4):
+                v0 = 0.0
+                v1 = 0.0
+                v2 = 0.0
+                v3 = 0.0
+                v4 = 0.0
+                v5 = 0.0
+                v6 = 0.0
+                v7 = 0.0
+                for y in range(i * 5, i * 5 + 5):
+                    for x in range(j * 5, j * 5 + 5):
+                        tx = DXa[y, x]
+                        ty = DYa[y, x]
                         if ty >= 0:
                             v0 += tx
                             v1 += abs(tx)
@@ -875,24 +917,17 @@ def _accumulate(DXa, DYa, extended, out, k):
                         else:
                             v6 += ty
                             v7 += abs(ty)
-                    else:
-                        v0 += tx
-                        v1 += ty
-                        v2 += abs(tx)
-                        v3 += abs(ty)
-            out[k, o] = v0
-            out[k, o + 1] = v1
-            out[k, o + 2] = v2
-            out[k, o + 3] = v3
-            sq += v0 * v0 + v1 * v1 + v2 * v2 + v3 * v3
-            o += 4
-            if extended:
-                out[k, o] = v4
-                out[k, o + 1] = v5
-                out[k, o + 2] = v6
-                out[k, o + 3] = v7
-                sq += v4 * v4 + v5 * v5 + v6 * v6 + v7 * v7
-                o += 4
+                out[k, o] = v0
+                out[k, o + 1] = v1
+                out[k, o + 2] = v2
+                out[k, o + 3] = v3
+                out[k, o + 4] = v4
+                out[k, o + 5] = v5
+                out[k, o + 6] = v6
+                out[k, o + 7] = v7
+                sq += (v0 * v0 + v1 * v1 + v2 * v2 + v3 * v3 + v4 * v4 + v5 * v5 + v6 * v6
+                       + v7 * v7)
+                o += 8
     sc = 1.0 / (math.sqrt(sq) + 1.1920929e-07)
     for q in range(dsize):
         out[k, q] *= sc
