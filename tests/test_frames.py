@@ -174,3 +174,29 @@ def test_text_file_and_empty_folder_refused(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(FrameSourceError, match="no images"):
         open_source(str(tmp_path / "empty"), CFG)
+
+
+def test_camera_source_loop_stall_and_reopen_on_a_video_file(tmp_path):
+    """CameraSource's grab/retrieve loop, stall detection and reopen, with a short video file
+    standing in for /dev/video0 (no camera here; V4L2 controls are not exercised)."""
+    from companion.service.frames import CameraSource
+    p = tmp_path / "cam.avi"
+    vw = cv2.VideoWriter(str(p), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (64, 48))
+    for i in range(5):
+        vw.write(np.full((48, 64, 3), 40 * i, np.uint8))
+    vw.release()
+    src = CameraSource(str(p), 64, 48, fps=30.0, latency_s=0.02, reopen_s=0.2)
+    src.start()
+    frames = []
+    t_end = time.monotonic() + 3.0
+    while time.monotonic() < t_end and src.stats["reopens"] < 2:
+        f = src.slot.take()
+        if f is not None:
+            frames.append(f)
+        time.sleep(0.002)
+    src.stop()
+    assert src.stats["stalls"] >= 1 and src.stats["reopens"] >= 2     # "camera" ended -> reopened
+    assert src.stats["frames"] >= 10                  # two rounds of 5 frames: it came back
+    assert frames and frames[0].clock == CLOCK_LOCAL
+    assert src.slot.dropped >= 1                      # read faster than taken: latest frame wins
+    assert all(f.t_read - f.t == pytest.approx(0.02, abs=1e-6) for f in frames)  # latency_s applied

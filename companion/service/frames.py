@@ -215,7 +215,7 @@ class CameraSource(FrameSource):
             cap.set(cv2.CAP_PROP_EXPOSURE, self.exposure)
         return cap
 
-    def _run(self, stop):  # pragma: no cover - needs camera hardware
+    def _run(self, stop):
         while not stop.is_set():
             cap = self._open()
             if cap is None:
