@@ -94,6 +94,7 @@ class Case:
     stream_hz: float = 50.0
     distorted: bool = False
     scale: float = 1.0               # virtual canvas focal scale (0.5 keeps a +-30 deg view on it)
+    noisy: bool = False              # (b): raw frames with 2 DN read + shot noise and JPEG 85
 
 
 CASES = [
@@ -107,6 +108,7 @@ CASES = [
     Case("paper30", method="paper", amp_deg=30.0, scale=0.5),
     Case("lens", distorted=True),                    # lens distortion folded into the remap
     Case("lens30", distorted=True, amp_deg=30.0, scale=0.5),
+    Case("lens_noisy", distorted=True, noisy=True),  # lens + sensor noise + JPEG in the raw frames
 ]
 
 
@@ -249,6 +251,11 @@ def run_case(case: Case, frames: int, fps: float, register_every: int, renderer,
     times = np.arange(frames) / fps + 0.25
     est = estimated_attitudes(case, swing, times, seed)
     rect = Rectifier(cam, virt, method=case.method)
+    frame_renderer = renderer
+    if renderer is not None and case.noisy:
+        from sim.render import Renderer, RenderOptions
+        frame_renderer = Renderer(renderer.terrain, RenderOptions(noise_sigma=2.0, shot_noise=0.02,
+                                                                  jpeg_quality=85, seed=seed))
     per_frame_mean, per_frame_max, all_err, centre, att_err = [], [], [], [], []
     failures = 0
     for k, t in enumerate(times):
@@ -260,7 +267,7 @@ def run_case(case: Case, frames: int, fps: float, register_every: int, renderer,
         per_frame_max.append(float(e.max()) if e.size else float("nan"))
         att_err.append(math.degrees(math.hypot(est[k].roll - true.roll, est[k].pitch - true.pitch)))
         if renderer is not None and register_every > 0 and k % register_every == 0:
-            img = renderer.render(cam, pos, true)
+            img = frame_renderer.render(cam, pos, true, frame_index=k)
             nadir = renderer.render_nadir(virt, pos, true.yaw)
             out = rect.rectify(img, est[k])
             err, ok = register_centre(out.image, out.mask, nadir, virt)
