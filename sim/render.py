@@ -147,11 +147,12 @@ def _maps_kernel(xy, poses, hgrid, lamg, gstep, use_h, K, inv, ox, oy, n0, e0, m
     xy (H, W, 2) undistorted normalised rays; poses (H, nsub, 12) rows [R_nc row-major, p];
     hgrid: ground height at the grid nodes (relief; bilinear between nodes); K: samples along the
     exposure (ground points interpolated between the start and end poses); inv/ox/oy (nL,):
-    pixels per metre and mosaic origin (level pixels, incl. the -0.5 of pixel centres) of each
-    active level. The result goes straight into cv2.remap's fixed-point map format (what
-    cv2.convertMaps makes): map1 (K, nL, H, W, 2) int16 = integer mosaic (x, y), map2
-    (K, nL, H, W) uint16 = 32 * (y fraction in 1/32) + (x fraction in 1/32); rays that find no
-    ground (sky, or farther than maxdist) get x = y = -30000 (border = haze).
+    pixels per metre and mosaic origin (level pixels) of each active level. The result goes
+    straight into cv2.remap's fixed-point map format (what cv2.convertMaps makes): map1
+    (K, nL, H, W, 2) int16 = integer mosaic (x, y), map2 (K, nL, H, W) uint16 = 32 * (y fraction
+    in 1/32) + (x fraction in 1/32); rays that find no ground (sky, or farther than maxdist) get
+    x = y = -30000 (border = haze). One pass per (sample, level): the ground point is cheap to
+    recompute, and streaming into one map at a time is much faster than scattering into all.
     """
     H = xy.shape[0]
     W = xy.shape[1]
@@ -159,72 +160,79 @@ def _maps_kernel(xy, poses, hgrid, lamg, gstep, use_h, K, inv, ox, oy, n0, e0, m
     nL = inv.shape[0]
     gh = lamg.shape[0]
     gw = lamg.shape[1]
-    f1 = map1.reshape(K * nL, H * W * 2)
-    f2 = map2.reshape(K * nL, H * W)
     md2 = maxdist * maxdist
-    for r in range(H):
-        gy = r / gstep
-        iy = min(int(gy), gh - 2)
-        ay = gy - iy
-        Pa = poses[r, 0]
-        a0, a1, a2, a3, a4, a5, a6, a7, a8 = Pa[0], Pa[1], Pa[2], Pa[3], Pa[4], Pa[5], Pa[6], Pa[7], Pa[8]
-        a9, a10, a11 = Pa[9], Pa[10], Pa[11]
-        Pb = poses[r, nsub - 1]
-        b0, b1, b2, b3, b4, b5, b6, b7, b8 = Pb[0], Pb[1], Pb[2], Pb[3], Pb[4], Pb[5], Pb[6], Pb[7], Pb[8]
-        b9, b10, b11 = Pb[9], Pb[10], Pb[11]
-        for c in range(W):
-            gx = c / gstep
-            ix = min(int(gx), gw - 2)
-            ax = gx - ix
-            w00 = (1.0 - ax) * (1.0 - ay)
-            w01 = ax * (1.0 - ay)
-            w10 = (1.0 - ax) * ay
-            w11 = ax * ay
-            lam_out[r, c] = lamg[iy, ix] * w00 + lamg[iy, ix + 1] * w01 + lamg[iy + 1, ix] * w10 + \
-                lamg[iy + 1, ix + 1] * w11
-            h = 0.0
-            if use_h:
-                h = hgrid[iy, ix] * w00 + hgrid[iy, ix + 1] * w01 + hgrid[iy + 1, ix] * w10 + \
-                    hgrid[iy + 1, ix + 1] * w11
-            x = xy[r, c, 0]
-            y = xy[r, c, 1]
-            dx = a0 * x + a1 * y + a2
-            dy = a3 * x + a4 * y + a5
-            dz = a6 * x + a7 * y + a8
-            t = (-a11 - h) / dz
-            ok = dz > 1e-9 and t > 0.0 and t * t * (dx * dx + dy * dy) <= md2
-            na = a9 + t * dx
-            ea = a10 + t * dy
-            nb = na
-            eb = ea
-            if nsub > 1:
-                dx = b0 * x + b1 * y + b2
-                dy = b3 * x + b4 * y + b5
-                dz = b6 * x + b7 * y + b8
-                t = (-b11 - h) / dz
-                if dz > 1e-9 and t > 0.0:
-                    nb = b9 + t * dx
-                    eb = b10 + t * dy
-            pix = r * W + c
-            for k in range(K):
-                f = (k + 0.5) / K
-                n = na + f * (nb - na) - n0
-                e = ea + f * (eb - ea) - e0
-                for l in range(nL):
-                    row = k * nL + l
-                    if ok:
-                        # absolute level coordinate in 1/32 px (rounded like cv2.convertMaps), then
-                        # relative to the mosaic: the result does not depend on the mosaic origin
-                        # (determinism whatever the cache history)
-                        qx = int(math.floor((e * inv[l] - 0.5) * 32.0 + 0.5)) - ox[l] * 32
-                        qy = int(math.floor((n * inv[l] - 0.5) * 32.0 + 0.5)) - oy[l] * 32
-                        f1[row, 2 * pix] = qx >> 5
-                        f1[row, 2 * pix + 1] = qy >> 5
-                        f2[row, pix] = (qy & 31) * 32 + (qx & 31)
-                    else:
-                        f1[row, 2 * pix] = -30000
-                        f1[row, 2 * pix + 1] = -30000
-                        f2[row, pix] = 0
+    for kl in range(K * nL):
+        k = kl // nL
+        l = kl % nL
+        f = (k + 0.5) / K
+        sc = inv[l] * 32.0
+        bx = ox[l] * 32
+        by = oy[l] * 32
+        m1 = map1[k, l]
+        m2 = map2[k, l]
+        for r in range(H):
+            gy = r / gstep
+            iy = min(int(gy), gh - 2)
+            ay = gy - iy
+            Pa = poses[r, 0]
+            a0, a1, a2, a3, a4, a5, a6, a7, a8 = Pa[0], Pa[1], Pa[2], Pa[3], Pa[4], Pa[5], Pa[6], Pa[7], Pa[8]
+            a9, a10, a11 = Pa[9], Pa[10], Pa[11]
+            Pb = poses[r, nsub - 1]
+            b0, b1, b2, b3, b4, b5, b6, b7, b8 = Pb[0], Pb[1], Pb[2], Pb[3], Pb[4], Pb[5], Pb[6], Pb[7], Pb[8]
+            b9, b10, b11 = Pb[9], Pb[10], Pb[11]
+            for c in range(W):
+                gx = c / gstep
+                ix = min(int(gx), gw - 2)
+                ax = gx - ix
+                w00 = (1.0 - ax) * (1.0 - ay)
+                w01 = ax * (1.0 - ay)
+                w10 = (1.0 - ax) * ay
+                w11 = ax * ay
+                if kl == 0:
+                    lam_out[r, c] = lamg[iy, ix] * w00 + lamg[iy, ix + 1] * w01 + \
+                        lamg[iy + 1, ix] * w10 + lamg[iy + 1, ix + 1] * w11
+                h = 0.0
+                if use_h:
+                    h = hgrid[iy, ix] * w00 + hgrid[iy, ix + 1] * w01 + hgrid[iy + 1, ix] * w10 + \
+                        hgrid[iy + 1, ix + 1] * w11
+                x = xy[r, c, 0]
+                y = xy[r, c, 1]
+                dx = a0 * x + a1 * y + a2
+                dy = a3 * x + a4 * y + a5
+                dz = a6 * x + a7 * y + a8
+                t = (-a11 - h) / dz
+                ok = dz > 1e-9 and t > 0.0 and t * t * (dx * dx + dy * dy) <= md2
+                n = a9 + t * dx
+                e = a10 + t * dy
+                if nsub > 1 and K > 1:
+                    dx = b0 * x + b1 * y + b2
+                    dy = b3 * x + b4 * y + b5
+                    dz = b6 * x + b7 * y + b8
+                    t = (-b11 - h) / dz
+                    if dz > 1e-9 and t > 0.0:
+                        n += f * (b9 + t * dx - n)
+                        e += f * (b10 + t * dy - e)
+                elif nsub > 1:
+                    dx = b0 * x + b1 * y + b2
+                    dy = b3 * x + b4 * y + b5
+                    dz = b6 * x + b7 * y + b8
+                    t = (-b11 - h) / dz
+                    if dz > 1e-9 and t > 0.0:
+                        n = 0.5 * (n + b9 + t * dx)
+                        e = 0.5 * (e + b10 + t * dy)
+                if ok:
+                    # absolute level coordinate in 1/32 px (rounded like cv2.convertMaps), then
+                    # relative to the mosaic: the result does not depend on the mosaic origin
+                    # (determinism whatever the cache history)
+                    qx = int(math.floor((e - e0) * sc + 0.5 - 16.0)) - bx
+                    qy = int(math.floor((n - n0) * sc + 0.5 - 16.0)) - by
+                    m1[r, c, 0] = qx >> 5
+                    m1[r, c, 1] = qy >> 5
+                    m2[r, c] = (qy & 31) * 32 + (qx & 31)
+                else:
+                    m1[r, c, 0] = -30000
+                    m1[r, c, 1] = -30000
+                    m2[r, c] = 0
 
 
 @njit(cache=True, nogil=True)
@@ -674,50 +682,123 @@ def _bench(frames: int = 60, seed: int = 0) -> dict:
             for i in range(frames):          # warm: tiles of the route, numba compiled
                 p, a, v, w = flight(i, alt)
                 rnd.render(cam, p, a, v, w, i)
-            ts = []
+            ts, cs = [], []
             for i in range(frames):
                 p, a, v, w = flight(i, alt)
                 t0 = time.perf_counter()
+                c0 = time.process_time()
                 rnd.render(cam, p, a, v, w, i)
+                cs.append((time.process_time() - c0) * 1e3)
                 ts.append((time.perf_counter() - t0) * 1e3)
             ts.sort()
-            results[f"{name} @ {alt:.0f} m"] = dict(median_ms=ts[len(ts) // 2], p90_ms=ts[(9 * len(ts)) // 10])
+            cs.sort()
+            results[f"{name} @ {alt:.0f} m"] = dict(median_ms=ts[len(ts) // 2], p90_ms=ts[(9 * len(ts)) // 10],
+                                                   cpu_ms=cs[len(cs) // 2], info=dict(rnd.last_info))
     # baseline: one warpPerspective of a prebuilt level-0 float mosaic (no AA, no tiles)
     mosaic = terr.level_image(0, (-40, 40), (-40, 40))
     Hm = np.array([[0.9, 0.1, 200], [-0.1, 0.9, 300], [1e-5, 2e-5, 1]])
-    ts = []
+    ts, cs = [], []
     for _ in range(frames):
         t0 = time.perf_counter()
+        c0 = time.process_time()
         cv2.warpPerspective(mosaic, Hm, (640, 480), flags=cv2.INTER_LINEAR).astype(np.uint8)
+        cs.append((time.process_time() - c0) * 1e3)
         ts.append((time.perf_counter() - t0) * 1e3)
     ts.sort()
-    results["baseline warpPerspective"] = dict(median_ms=ts[len(ts) // 2], p90_ms=ts[(9 * len(ts)) // 10])
+    cs.sort()
+    results["baseline warpPerspective"] = dict(median_ms=ts[len(ts) // 2], p90_ms=ts[(9 * len(ts)) // 10],
+                                               cpu_ms=cs[len(cs) // 2])
+    # a second reference: one cv2.remap of a 640x480 float32 frame with a rotated/scaled map
+    yy, xx = np.mgrid[0:480, 0:640].astype(np.float32)
+    big = terr.level_image(0, (-60, 60), (-60, 60))
+    rmap = np.stack([600 + 1.3 * xx - 0.5 * yy, 600 + 0.5 * xx + 1.3 * yy], -1).astype(np.float32)
+    ts, cs = [], []
+    for _ in range(frames):
+        t0 = time.perf_counter()
+        c0 = time.process_time()
+        cv2.remap(big, rmap, None, cv2.INTER_LINEAR)
+        cs.append((time.process_time() - c0) * 1e3)
+        ts.append((time.perf_counter() - t0) * 1e3)
+    ts.sort()
+    cs.sort()
+    results["one cv2.remap (reference)"] = dict(median_ms=ts[len(ts) // 2], p90_ms=ts[(9 * len(ts)) // 10],
+                                                cpu_ms=cs[len(cs) // 2])
     t0 = time.perf_counter()
+    c0 = time.process_time()
     for k in range(10):
         terr._make_tile(0, 1000 + k, 1000)
-    results["procedural tile 256x256 (ms)"] = dict(median_ms=(time.perf_counter() - t0) * 100, p90_ms=float("nan"))
+    results["procedural tile 256x256"] = dict(median_ms=(time.perf_counter() - t0) * 100, p90_ms=float("nan"),
+                                              cpu_ms=(time.process_time() - c0) * 100)
     return results
+
+
+def _pictures(out_dir: str) -> list[str]:
+    """The pictures of docs/renderer.md (procedural terrain at two levels, clean vs hard)."""
+    from pathlib import Path
+
+    import cv2
+
+    from sim.terrain import ProceduralTerrain
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    terr = ProceduralTerrain(seed=0)
+    files = []
+    # 1) the same 400 x 400 m around (300, 200) at level 3 (0.4 m/px), and a 25.6 m detail of it
+    #    at level 0 (5 cm/px)
+    c = (300.0, 200.0)
+    a = terr.level_image(3, (c[0] - 200, c[0] + 200), (c[1] - 200, c[1] + 200))
+    a = cv2.resize(a, (480, 480), interpolation=cv2.INTER_AREA)
+    d = (c[0] + 26.0, c[1] - 60.0)
+    b = terr.level_image(0, (d[0] - 12.8, d[0] + 12.8), (d[1] - 12.8, d[1] + 12.8))
+    b = cv2.resize(b, (480, 480), interpolation=cv2.INTER_AREA)
+    pic = np.clip(np.concatenate([a, np.full((480, 8), 255.0), b], 1), 0, 255).astype(np.uint8)
+    files.append(str(out / "terrain_levels.png"))
+    cv2.imwrite(files[-1], pic)
+    # 2) one pose, clean vs hard (relief, blur, AE, vignetting, noise, JPEG)
+    cam = Camera(640, 480, 500.0, 500.0, 319.5, 239.5)
+    p = np.array([c[0] + 30.0, c[1] - 40.0, -35.0])
+    att = Attitude(math.radians(8), math.radians(-12), 0.6)
+    v = np.array([12.0, 3.0, 0.0])
+    w = np.array([0.6, -0.4, 0.8])
+    clean = Renderer(terr).render(cam, p, att, v, w, 0)
+    hard = Renderer(terr, RenderOptions.hard(0)).render(cam, p, att, v, w, 95)
+    pic = np.concatenate([clean, np.full((480, 8), 255, np.uint8), hard], 1)
+    pic = cv2.resize(pic, (pic.shape[1] * 3 // 4, 360), interpolation=cv2.INTER_AREA)
+    files.append(str(out / "clean_vs_hard.png"))
+    cv2.imwrite(files[-1], pic, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    return files
 
 
 def main(argv=None) -> int:
     import argparse
     import json
+    import os
     ap = argparse.ArgumentParser(prog="python -m sim.render", description=__doc__.split("\n")[0])
     ap.add_argument("--bench", action="store_true", help="time clean and hard 640x480 frames")
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--pictures", metavar="DIR", help="write the pictures of docs/renderer.md to DIR")
     a = ap.parse_args(argv)
+    if a.pictures:
+        for f in _pictures(a.pictures):
+            print("wrote", f)
+        return 0
     if not a.bench:
         ap.print_help()
         return 0
     res = _bench(a.frames)
-    base = res["baseline warpPerspective"]["median_ms"]
     if a.json:
         print(json.dumps(res, indent=2))
     else:
-        print(f"{'case':34s} {'median ms':>10s} {'p90 ms':>8s} {'x baseline':>10s}")
+        cbase = res["one cv2.remap (reference)"]["cpu_ms"]
+        print(f"{'case':30s} {'wall ms':>8s} {'p90 ms':>8s} {'cpu ms':>8s} {'x remap (cpu)':>13s}  levels/samples")
         for k, r in res.items():
-            print(f"{k:34s} {r['median_ms']:10.2f} {r['p90_ms']:8.2f} {r['median_ms'] / base:10.1f}")
+            inf = r.get("info", {})
+            print(f"{k:30s} {r['median_ms']:8.2f} {r['p90_ms']:8.2f} {r['cpu_ms']:8.2f} "
+                  f"{r['cpu_ms'] / max(cbase, 1e-6):13.1f}  {inf.get('levels', '')} {inf.get('samples', '')}")
+        print(f"(baselines: one cv2.warpPerspective / one cv2.remap of a float32 mosaic to 640x480, no "
+              f"anti-aliasing, same run; load average "
+              f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cpus)")
     return 0
 
 
