@@ -161,7 +161,8 @@ class AdaptiveConfig:
 @dataclass(frozen=True)
 class OdometryConfig:
     """Keyframe visual odometry."""
-    tracker: str = param("klt", "features between keyframes: 'surf' (paper) or 'klt'",
+    tracker: str = param("surf", "features between keyframes: 'surf' (paper; the default: more "
+                         "accurate on the hard flights, docs/results.md) or 'klt' (faster)",
                          choices=("surf", "klt"))
     estimator: str = param("clustered", "robust 2-D fit: 'clustered' RANSAC, 'ransac' "
                            "(cv2.estimateAffinePartial2D), 'magsac' (USAC_MAGSAC)",
@@ -172,9 +173,9 @@ class OdometryConfig:
                                  choices=("overlap", "fixed"))
     fixed_step: int = param(1, "fixed-step policy: frames between keyframes", "frames", min=1)
     ratio: float = param(0.8, "Lowe ratio test", "", min=0.0, max=1.0, min_open=True)
-    inlier_px: float = param(2.0, "inlier threshold on the rectified image", "px", min=0.0, min_open=True)
+    inlier_px: float = param(3.0, "inlier threshold on the rectified image", "px", min=0.0, min_open=True)
     min_inliers: int = param(25, "fewer inliers than this is a lost frame", "", min=3)
-    keyframe_min_inliers: int = param(80, "new keyframe when inliers fall below this", "", min=3)
+    keyframe_min_inliers: int = param(40, "new keyframe when inliers fall below this", "", min=3)
     keyframe_max_shift: float = param(0.3, "new keyframe when the view moved more than this "
                                       "fraction of the image width", "", min=0.0, max=1.0)
     keyframe_max_scale: float = param(0.45, "new keyframe when |log altitude ratio| exceeds this", "",
@@ -197,6 +198,9 @@ class OdometryConfig:
                                  min=0.0)
     klt_max_points: int = param(300, "KLT: keyframe points tracked at most (spread on a grid)", "",
                                 min=8)
+    klt_points: str = param("shi-tomasi", "KLT mode: keyframe points from 'shi-tomasi' corners "
+                            "(min-eigenvalue, well conditioned for LK) or the keyframe's 'surf' "
+                            "keypoints", choices=("shi-tomasi", "surf"))
     klt_window: int = param(21, "KLT window side", "px", min=5)
     klt_levels: int = param(3, "KLT pyramid levels above the base", "", min=0, max=6)
     klt_fb_px: float = param(0.5, "KLT forward-backward error limit", "px", min=0.0, min_open=True)
@@ -322,8 +326,8 @@ class OutputConfig:
     fallback_sigma_m: float = param(2.0, "position 1-sigma used when the VO covariance is missing "
                                     "or not finite (plus altitude x [attitude] sigma_deg)", "m",
                                     min=0.01)
-    fill: str = param("extrapolate", "between VO results (frames skipped/dropped): 'extrapolate' "
-                      "the last good estimate at rate_hz, or 'none'", choices=("extrapolate", "none"))
+    fill: str = param("none", "between VO results (frames dropped, slow camera): 'extrapolate' "
+                      "the last good estimate to keep rate_hz, or 'none'", choices=("extrapolate", "none"))
     hold_s: float = param(0.3, "'extrapolate' at most this long after the last VO result", "s",
                           min=0.0)
     jump_m: float = param(5.0, "a position jump larger than this without a VO reset is sent with "

@@ -136,6 +136,7 @@ class Service:
         self.ever_tracked = False
         self.last_good: dict | None = None
         self.last_send_local = -1e9
+        self.last_usec_sent = -1
         self.last_result_local = -1e9
         self._status_pending: tuple[int, str] | None = None
         self._status_last = -1e9
@@ -145,7 +146,7 @@ class Service:
         self.stats = dict(estimates=0, vpe_sent=0, vpe_inflated=0, vpe_fill=0, vpe_declined=0,
                           cov_replaced=0, jump_resets=0, other_systems=0, att_rejected=0,
                           reboots=0, stream_requests=0, origin_sent=0, statustext=0,
-                          frames_processed=0, link_lost=0, vo_errors=0)
+                          frames_processed=0, link_lost=0, vo_errors=0, out_of_order=0)
         self.flightlog = None
         self.telemetry = None
         self.notifier = Notifier()
@@ -417,6 +418,7 @@ class Service:
         self._ts_fast_until = time.monotonic() + 2.0
         self.reset_offset += 1
         self.last_good = None
+        self.last_usec_sent = -1            # the autopilot's clock restarted
 
     # ------------------------------------------------------------------ periodic tasks
     async def _heartbeat_loop(self) -> None:
@@ -554,8 +556,12 @@ class Service:
                                  f"{self.stats['vpe_sent']} estimates sent")
 
     async def _fill_loop(self) -> None:
-        """Keep [output] rate_hz while VO results are late (frames skipped or dropped): send the
-        last good estimate extrapolated with its velocity, for at most hold_s."""
+        """Keep [output] rate_hz while VO results are late (frames dropped while the VO was busy, a
+        slow camera): send the last good estimate extrapolated with its velocity, for at most
+        hold_s. Each fill is stamped like a frame captured now - L (L = the recent median
+        capture -> wire latency of real estimates), so the next real estimate is normally later;
+        one that is not (usec not after the last sent) is not sent (counted ``out_of_order``):
+        timestamps on the wire never go back."""
         period = 1.0 / self.oc.rate_hz
         if self.oc.fill == "none" or self.lockstep:
             return
@@ -565,8 +571,11 @@ class Service:
             g = self.last_good
             if g is None or self.lost or now - self.last_send_local < 1.05 * period:
                 continue
-            dt = now - g["t_local"]
-            if dt > self.oc.hold_s or dt <= 0:
+            recent = list(self.latencies)[-30:]
+            lat = float(np.median(recent)) / 1e3 if recent else 0.03
+            t_v = now - lat
+            dt = t_v - g["t_local"]
+            if dt > self.oc.hold_s or dt < 0.5 * period:
                 continue
             vel = g["vel"] if g["vel"] is not None else np.zeros(3)
             pos = g["pos"] + vel * dt
@@ -574,11 +583,11 @@ class Service:
             grow = (0.5 * float(np.linalg.norm(vel)) * dt + 0.1 * dt) ** 2
             for i in (0, 6, 11):
                 cov[i] += grow
-            usec = self._usec(g["t_local"] + dt, None)
+            usec = self._usec(t_v, None)
             if usec is None:
                 continue
-            self._send_vpe(usec, pos, g["att"], g["yaw"], cov, g["reset"], vel, g["velcov"], g["quality"])
-            self.stats["vpe_fill"] += 1
+            if self._send_vpe(usec, pos, g["att"], g["yaw"], cov, g["reset"], vel, g["velcov"], g["quality"]):
+                self.stats["vpe_fill"] += 1
 
     # ------------------------------------------------------------------ frames -> VO
     def _frame_times(self, frame) -> tuple[float, float | None]:
@@ -665,7 +674,11 @@ class Service:
                 return None
         return int(round(t_ap * 1e6)) if t_ap >= 0 else None
 
-    def _send_vpe(self, usec, pos, att: Attitude | None, yaw, cov, reset, vel, velcov, quality) -> None:
+    def _send_vpe(self, usec, pos, att: Attitude | None, yaw, cov, reset, vel, velcov, quality) -> bool:
+        if usec <= self.last_usec_sent:
+            self.stats["out_of_order"] += 1
+            return False
+        self.last_usec_sent = usec
         roll = att.roll if att is not None else 0.0
         pitch = att.pitch if att is not None else 0.0
         x, y, z = (float(v) for v in pos)
@@ -686,6 +699,7 @@ class Service:
                 *map(float, v), float("nan"), float("nan"), float("nan"), cov, vc, reset,
                 M.MAV_ESTIMATOR_TYPE_VISION, int(quality)))
         self.last_send_local = time.monotonic()
+        return True
 
     def _on_estimate(self, frame, est: Estimate, t_local, t_ap, att, altitude, vo_ms, why,
                      t_vo: float | None = None) -> None:
@@ -733,10 +747,10 @@ class Service:
                 vv = 2.0 * max(sv[0], sv[1], sv[2])
                 velcov = [vv, 0, 0, 0, vv, 0, 0, 0, vv]
             quality = int(max(0, min(100, 100 * est.inlier_ratio))) if math.isfinite(est.inlier_ratio) else 0
-            self._send_vpe(usec, pos, att, est.yaw, cov, reset, vel, velcov, quality)
-            sent = "vpe"
-            var3 = sv
-            self.stats["vpe_sent"] += 1
+            if self._send_vpe(usec, pos, att, est.yaw, cov, reset, vel, velcov, quality):
+                sent = "vpe"
+                var3 = sv
+                self.stats["vpe_sent"] += 1
             self.last_good = dict(pos=pos, vel=vel, cov=cov, t_local=t_local, t_vo=t_vo, att=att, yaw=est.yaw,
                                   reset=reset, vo_reset=est.reset_counter, velcov=velcov,
                                   quality=quality)
@@ -760,11 +774,11 @@ class Service:
                     cov[i] = big
                 for i in (1, 2, 3, 4, 5, 7, 8, 9, 10, 12, 13, 14):
                     cov[i] = 0.0
-                self._send_vpe(usec, g["pos"], att or g["att"], g["yaw"], cov, g["reset"], None,
-                               [float("nan")] * 9, 0)
-                sent = "inflated"
-                var3 = [big] * 3
-                self.stats["vpe_inflated"] += 1
+                if self._send_vpe(usec, g["pos"], att or g["att"], g["yaw"], cov, g["reset"], None,
+                                  [float("nan")] * 9, 0):
+                    sent = "inflated"
+                    var3 = [big] * 3
+                    self.stats["vpe_inflated"] += 1
             else:
                 self.stats["vpe_declined"] += 1
         # capture -> on the wire for frames stamped on our clock; for frames stamped in autopilot
