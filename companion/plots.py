@@ -66,6 +66,7 @@ def plot_trajectory(path, runs, groundtruth=None, title: str = "") -> Path:
         ax_top.plot(Pm[:, 1], Pm[:, 0], color=c, lw=1.2, label=f"{label}{extra}")
         kf = res.keyframes & ok
         ax_top.plot(P[kf, 1], P[kf, 0], ".", color=c, ms=3, alpha=0.6)
+    ax_top.ticklabel_format(useOffset=False, style="plain")
     ax_top.set_xlabel("east [m]")
     ax_top.set_ylabel("north [m]")
     ax_top.set_aspect("equal", adjustable="datalim")
