@@ -16,6 +16,7 @@ Images: ../shared/surf-reference/images if present (else a synthetic texture); s
 from __future__ import annotations
 
 import math
+import os
 import statistics
 import time
 from pathlib import Path
@@ -34,6 +35,8 @@ def add_arguments(p):
     p.add_argument("--repeat", type=int, default=15, help="timed rounds per measurement (default 15)")
     p.add_argument("--frames", type=int, default=30, help="frames of the mode sequence (default 30)")
     p.add_argument("--quick", action="store_true", help="fewer rounds/frames (smoke run)")
+    p.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                   help="wall time, or this thread's CPU time (use on a shared, loaded machine)")
 
 
 def _images(paths) -> list[tuple[str, np.ndarray]]:
@@ -73,17 +76,26 @@ def sequence(n_frames: int, fallback: np.ndarray) -> list[tuple[np.ndarray, np.n
     return out
 
 
+CLOCK = {"name": "wall"}       # "wall" (perf_counter) or "cpu" (this thread's CPU time)
+
+
+def _now() -> float:
+    return time.thread_time() if CLOCK["name"] == "cpu" else time.perf_counter()
+
+
 def _interleaved(fns: dict, repeat: int) -> dict:
-    """Median ms of each function, timed round-robin (one call each per round), 2 warm-up rounds."""
+    """Median ms of each function, timed round-robin (one call each per round), 2 warm-up rounds.
+    Clock: wall time, or with --clock cpu this thread's CPU time (robust when other processes
+    share the cores: it does not count time spent waiting for a core)."""
     for _ in range(2):
         for f in fns.values():
             f()
     ts = {k: [] for k in fns}
     for _ in range(repeat):
         for k, f in fns.items():
-            t0 = time.perf_counter()
+            t0 = _now()
             f()
-            ts[k].append((time.perf_counter() - t0) * 1e3)
+            ts[k].append((_now() - t0) * 1e3)
     return {k: statistics.median(v) for k, v in ts.items()}
 
 
@@ -95,6 +107,7 @@ def run(args) -> dict:
     from companion.surf.detect import _APT, _APTW
 
     common.single_thread()
+    CLOCK["name"] = args.clock
     repeat = 5 if args.quick else args.repeat
     n_frames = 10 if args.quick else args.frames
     images = _images(args.images)
@@ -148,7 +161,8 @@ def run(args) -> dict:
     print(common.table(rows, ["image", "threshold", "keypoints", "orb1000_ms", "detect_ms",
                               "describe_ms", "total_ms", "ratio_to_orb", "pyramid_ms", "nms_ms",
                               "orientation_ms", "describe_exact_ms"],
-                       "SURF vs ORB(1000), one thread, ms (median, interleaved rounds)"))
+                       f"SURF vs ORB(1000), one thread, ms ({args.clock} clock, median of "
+                       f"interleaved rounds)"))
 
     # in-frame loop cost over one detection
     name, img = images[0]
@@ -187,9 +201,9 @@ def run(args) -> dict:
         det = SurfDetector(SurfConfig(), AdaptiveConfig(**kw))
         ns, ps, ts = [], [], []
         for img, valid in seq:
-            t0 = time.perf_counter()
+            t0 = _now()
             res = det.detect_and_describe(img, valid)
-            ts.append((time.perf_counter() - t0) * 1e3)
+            ts.append((_now() - t0) * 1e3)
             ns.append(res.n)
             ps.append(res.passes)
         tail = np.array(ns[3:])
@@ -210,6 +224,9 @@ def run(args) -> dict:
     mem = {"peak_rss_MiB": common.rss_mb()}
     print(f"\npeak RSS {mem['peak_rss_MiB']:.0f} MiB; pyramid of a 640x480 frame "
           f"{rows[0]['pyramid_MiB']:.1f} MiB")
-    return {"environment": common.environment(), "target_keypoints": args.target, "images": rows,
+    env = common.environment()
+    env["load_average"] = list(os.getloadavg())
+    env["clock"] = args.clock
+    return {"environment": env, "target_keypoints": args.target, "images": rows,
             "in_frame_loop": loop, "modes": mrows, "orb1000_sequence_ms": orb_seq, "memory": mem,
             "summary": {"median_ratio_to_orb": statistics.median(r["ratio_to_orb"] for r in rows)}}

@@ -59,8 +59,8 @@ def hessian_layer(P, H1, W1, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_
     ``P`` = :func:`phase_split` of the (H1, W1) integral image for this ``step``.
     Dxx = (whole 3-lobe box - 3 x middle lobe) / lobe area (the 1,-2,1 weights normalised by
     area as OpenCV does); Dyy likewise transposed; Dxy = 4 boxes +1,-1,-1,+1 / box area.
-    The inner loop runs along a row over shifted contiguous views and keeps the box sums in
-    int32 (exact: a box sum is < 2**31) so LLVM vectorises it.
+    The inner loop runs along a row with flat unsigned offsets (contiguous per column phase)
+    and keeps the box sums in int32 (exact: a box sum is < 2**31) so LLVM vectorises it.
     """
     R, C = out.shape
     if size > H1 - 1 or size > W1 - 1:
@@ -75,19 +75,57 @@ def hessian_layer(P, H1, W1, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_
     out[:, m + nj:] = 0.0
     fxx = np.float32(inv_xx)
     fxy = np.float32(inv_xy)
+    k081 = np.float32(0.81)
     t2 = 2 * t
+    Pf = P.ravel()
+    plane = P.shape[1] * P.shape[2]
+    wp = P.shape[2]
+    # flat unsigned offsets of the 32 box corners (row dr, col dc: column phase dc % step,
+    # shifted by dc // step); unsigned indices need no negative-index handling -> vectorises
+    c0 = np.uint64((0 % step) * plane + (y0) * wp + (0 // step))
+    c1 = np.uint64((size % step) * plane + (y1) * wp + (size // step))
+    c2 = np.uint64((0 % step) * plane + (y1) * wp + (0 // step))
+    c3 = np.uint64((size % step) * plane + (y0) * wp + (size // step))
+    c4 = np.uint64((t % step) * plane + (y0) * wp + (t // step))
+    c5 = np.uint64((t2 % step) * plane + (y1) * wp + (t2 // step))
+    c6 = np.uint64((t % step) * plane + (y1) * wp + (t // step))
+    c7 = np.uint64((t2 % step) * plane + (y0) * wp + (t2 // step))
+    c8 = np.uint64((y0 % step) * plane + (0) * wp + (y0 // step))
+    c9 = np.uint64((y1 % step) * plane + (size) * wp + (y1 // step))
+    c10 = np.uint64((y0 % step) * plane + (size) * wp + (y0 // step))
+    c11 = np.uint64((y1 % step) * plane + (0) * wp + (y1 // step))
+    c12 = np.uint64((y0 % step) * plane + (t) * wp + (y0 // step))
+    c13 = np.uint64((y1 % step) * plane + (t2) * wp + (y1 // step))
+    c14 = np.uint64((y0 % step) * plane + (t2) * wp + (y0 // step))
+    c15 = np.uint64((y1 % step) * plane + (t) * wp + (y1 // step))
+    c16 = np.uint64((a1 % step) * plane + (a1) * wp + (a1 // step))
+    c17 = np.uint64((a4 % step) * plane + (a4) * wp + (a4 // step))
+    c18 = np.uint64((a1 % step) * plane + (a4) * wp + (a1 // step))
+    c19 = np.uint64((a4 % step) * plane + (a1) * wp + (a4 // step))
+    c20 = np.uint64((a5 % step) * plane + (a1) * wp + (a5 // step))
+    c21 = np.uint64((a8 % step) * plane + (a4) * wp + (a8 // step))
+    c22 = np.uint64((a5 % step) * plane + (a4) * wp + (a5 // step))
+    c23 = np.uint64((a8 % step) * plane + (a1) * wp + (a8 // step))
+    c24 = np.uint64((a1 % step) * plane + (a5) * wp + (a1 // step))
+    c25 = np.uint64((a4 % step) * plane + (a8) * wp + (a4 // step))
+    c26 = np.uint64((a1 % step) * plane + (a8) * wp + (a1 // step))
+    c27 = np.uint64((a4 % step) * plane + (a5) * wp + (a4 // step))
+    c28 = np.uint64((a5 % step) * plane + (a5) * wp + (a5 // step))
+    c29 = np.uint64((a8 % step) * plane + (a8) * wp + (a8 // step))
+    c30 = np.uint64((a5 % step) * plane + (a8) * wp + (a5 // step))
+    c31 = np.uint64((a8 % step) * plane + (a5) * wp + (a8 // step))
+    nju = np.uint64(nj)
     for i in range(ni):
-        r0 = i * step
-        orow = out[i + m, m:]
-        _hrow(_cv(P, r0 + y0, 0, step), _cv(P, r0 + y1, size, step), _cv(P, r0 + y1, 0, step), _cv(P, r0 + y0, size, step),
-              _cv(P, r0 + y0, t, step), _cv(P, r0 + y1, t2, step), _cv(P, r0 + y1, t, step), _cv(P, r0 + y0, t2, step),
-              _cv(P, r0, y0, step), _cv(P, r0 + size, y1, step), _cv(P, r0 + size, y0, step), _cv(P, r0, y1, step),
-              _cv(P, r0 + t, y0, step), _cv(P, r0 + t2, y1, step), _cv(P, r0 + t2, y0, step), _cv(P, r0 + t, y1, step),
-              _cv(P, r0 + a1, a1, step), _cv(P, r0 + a4, a4, step), _cv(P, r0 + a4, a1, step), _cv(P, r0 + a1, a4, step),
-              _cv(P, r0 + a1, a5, step), _cv(P, r0 + a4, a8, step), _cv(P, r0 + a4, a5, step), _cv(P, r0 + a1, a8, step),
-              _cv(P, r0 + a5, a1, step), _cv(P, r0 + a8, a4, step), _cv(P, r0 + a8, a1, step), _cv(P, r0 + a5, a4, step),
-              _cv(P, r0 + a5, a5, step), _cv(P, r0 + a8, a8, step), _cv(P, r0 + a8, a5, step), _cv(P, r0 + a5, a8, step),
-              nj, fxx, fxy, orow)
+        base = np.uint64(i * step * wp)
+        orow = out[i + m]
+        mo = np.uint64(m)
+        for j in range(nju):
+            q = base + j
+            dxx = np.float32(_narrow(Pf[q + c0] + Pf[q + c1] - Pf[q + c2] - Pf[q + c3], Pf) - 3 * _narrow(Pf[q + c4] + Pf[q + c5] - Pf[q + c6] - Pf[q + c7], Pf)) * fxx
+            dyy = np.float32(_narrow(Pf[q + c8] + Pf[q + c9] - Pf[q + c10] - Pf[q + c11], Pf) - 3 * _narrow(Pf[q + c12] + Pf[q + c13] - Pf[q + c14] - Pf[q + c15], Pf)) * fxx
+            dxy = np.float32(_narrow(Pf[q + c16] + Pf[q + c17] - Pf[q + c18] - Pf[q + c19], Pf) - _narrow(Pf[q + c20] + Pf[q + c21] - Pf[q + c22] - Pf[q + c23], Pf)
+                             - _narrow(Pf[q + c24] + Pf[q + c25] - Pf[q + c26] - Pf[q + c27], Pf) + _narrow(Pf[q + c28] + Pf[q + c29] - Pf[q + c30] - Pf[q + c31], Pf)) * fxy
+            orow[j + mo] = dxx * dyy - k081 * dxy * dxy
 
 
 @njit(inline="always", **_NB)
