@@ -207,3 +207,24 @@ def test_end_to_end_rendered_flight_real_vo(tmp_path, capsys):
     mb = json.loads(capsys.readouterr().out)
     assert mb["vo"] == "baseline" and mb["frames"] == 81 and math.isfinite(mb["ate_rmse_m"])
     assert (flight / "replay-baseline" / "estimate.tum").is_file()
+
+
+def test_scripted_demo_small(tmp_path, capsys):
+    """companion demo (scripted) end to end, small: both VOs, the table, the outputs, the cache."""
+    from companion.cli import main
+    args = ["demo", "--route", "fig3", "--seconds", "4", "--fps", "10", "--width", "240", "--height",
+            "180", "--out", str(tmp_path / "demo"), "--no-progress"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    lines = [l for l in out.splitlines() if l.startswith(("vo ", "baseline "))]
+    assert len(lines) == 2, out
+    doc = json.loads((tmp_path / "demo" / "metrics.json").read_text())
+    assert set(doc) == {"vo", "baseline"}
+    assert doc["vo"]["frames"] == 41 and doc["vo"]["ate_rmse_m"] < 0.5
+    for name in ("trajectory.png", "estimate-vo.tum", "estimate-baseline.tum"):
+        assert (tmp_path / "demo" / name).is_file()
+    assert main(args + ["--no-baseline"]) == 0                 # the flight is reused
+    out = capsys.readouterr().out
+    assert "using the flight rendered before" in out
+    single = json.loads((tmp_path / "demo" / "metrics.json").read_text())
+    assert single["vo"] == "vo" and single["frames"] == 41            # one run: a flat document
