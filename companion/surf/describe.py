@@ -23,13 +23,23 @@ _MAX_LEVEL = 8      # box levels 1..8 px; larger patch cells use the integral im
 def box_levels(img: np.ndarray, sizes: np.ndarray, upright: bool) -> np.ndarray:
     """(B, H, W) box-filtered copies of ``img`` (box side 1 .. B, cv2.blur) for the fast
     descriptor; B covers the keypoints' patch cells c ~ 1.2*size/9 up to ``_MAX_LEVEL``."""
-    c = np.float32(sizes.max()) * np.float32(1.2) / np.float32(9.0) if len(sizes) else 1.0
-    t = c * c - (2.0 if upright else 0.0)
-    nb = int(min(_MAX_LEVEL, max(1, np.ceil(np.sqrt(max(t, 1.0))))))
+    # the kernel's variance model: t = c**2 + 1 (rotated), c**2 - 2 (upright); it reads the
+    # levels floor(sqrt(t)) and the next one
+    s32 = np.asarray(sizes, np.float32) * np.float32(1.2) / np.float32(9.0)
+    c = np.maximum(np.floor(21 * s32.astype(np.float64)), 1) / 21
+    t = np.maximum(c * c + (-2.0 if upright else 1.0), 1.0)
+    lo = np.floor(np.sqrt(t)).astype(np.int64)
+    lo = lo[lo <= _MAX_LEVEL]
+    need = np.zeros(_MAX_LEVEL + 3, np.bool_)
+    for d in (-1, 0, 1, 2):        # +-1 margin against rounding differences with the kernel
+        need[np.clip(lo + d, 1, _MAX_LEVEL)] = True
+    need[_MAX_LEVEL + 1:] = False
+    nb = int(max(1, np.flatnonzero(need).max() if need.any() else 1))
     L = np.empty((nb,) + img.shape, img.dtype)
     L[0] = img
     for b in range(2, nb + 1):
-        cv2.blur(img, (b, b), dst=L[b - 1], borderType=cv2.BORDER_REPLICATE)
+        if need[b]:               # levels no keypoint reads stay unset
+            cv2.blur(img, (b, b), dst=L[b - 1], borderType=cv2.BORDER_REPLICATE)
     return L
 
 

@@ -247,10 +247,15 @@ class HessianPyramid:
         angle = np.full(len(idx), 270.0 if upright else -1.0, np.float32)
         valid = np.ones(len(idx), np.bool_)
         if not upright and len(idx):
+            # row order for cache locality in the integral image, results put back in place
+            order = np.argsort(y, kind="stable")
             a64 = np.zeros(len(idx))
-            K.orientation(self.sum, x.astype(np.float64), y.astype(np.float64),
-                          size.astype(np.float64), _APT, _APTW, a64, valid)
-            angle = a64.astype(np.float32)
+            v = np.ones(len(idx), np.bool_)
+            K.orientation(self.sum, x[order].astype(np.float64), y[order].astype(np.float64),
+                          size[order].astype(np.float64), _APT, _APTW, a64, v)
+            angle = np.empty(len(idx), np.float32)
+            angle[order] = a64
+            valid[order] = v
         elif len(idx):
             s = size * np.float32(1.2) / np.float32(9.0)
             g = 2 * np.rint(2 * s)
