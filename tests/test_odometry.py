@@ -58,7 +58,7 @@ def test_line_with_turning_yaw_reaches_accuracy(world, tracker):
 
 
 def test_hover_with_wobble_climb_and_noisy_late_attitude(world):
-    c = cfg(detector="orb")
+    c = cfg(detector="orb", tracker="klt")
     cam = Camera.from_config(c.camera)
     seq = make_flight("hover", 240, cam, world, seed=2, altitude=20.0, tilt_deg=5.0, climb_m=8.0,
                       att_noise_deg=0.25, att_lag_s=0.01, alt_noise=0.03)
@@ -67,7 +67,7 @@ def test_hover_with_wobble_climb_and_noisy_late_attitude(world):
     errs = [float(np.linalg.norm(e.position[:2] - t[:2])) for e, t in res]
     assert errs[-1] < 0.05
     # telemetry passed through would be off by ~ altitude x 0.25 deg x sqrt(2) ~ 0.1 m
-    off = VisualOdometry(cfg(detector="orb", tilt_from_image=False), cam)
+    off = VisualOdometry(cfg(detector="orb", tracker="klt", tilt_from_image=False), cam)
     res_off = run(off, seq)
     errs_off = [float(np.linalg.norm(e.position[:2] - t[:2])) for e, t in res_off]
     assert np.sqrt(np.mean(np.square(errs))) < 0.6 * np.sqrt(np.mean(np.square(errs_off)))

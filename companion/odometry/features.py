@@ -104,3 +104,16 @@ def make_detector(config):
     det = OrbDetector(n_features=config.adaptive.range_max)
     det.fallback = oc.detector == "surf"
     return det
+
+
+def shi_tomasi(image: np.ndarray, mask: np.ndarray | None, n: int, quality: float = 0.005,
+               min_distance: float = 0.0) -> Features:
+    """Up to ``n`` Shi-Tomasi corners (cv2.goodFeaturesToTrack), spread by a minimum distance of
+    ``sqrt(area / n) / 2`` unless given; threshold = the quality level used."""
+    h, w = image.shape[:2]
+    md = min_distance or max(3.0, 0.5 * (h * w / max(n, 1)) ** 0.5)
+    c = cv2.goodFeaturesToTrack(image, int(n), quality, md, mask=mask, blockSize=5)
+    if c is None:
+        return _empty(False)
+    pts = c.reshape(-1, 2).astype(np.float32)
+    return Features(pts, None, np.arange(len(pts), 0, -1, dtype=np.float32), float(quality), False)

@@ -34,7 +34,7 @@ from companion.types import Attitude, Estimate, Status
 from ._timing import Stopwatch
 from .covariance import diagonal
 from .estimators import Fit, apply, estimate, fit_homography_ls
-from .features import make_detector
+from .features import make_detector, shi_tomasi
 from .geometry2d import decompose_plane_homography, rotmat, rotvec
 from .matching import match_descriptors
 from .rectify import NadirWarper
@@ -149,6 +149,8 @@ class VisualOdometry:
         self._last_status = Status.INIT
         self._last_good_t: float | None = None
         self._since_kf = 0
+        self._s_loc = 1.0                # local scale keyframe -> last frame at its nadir
+        self._glitches = 0               # range readings rejected in a row
 
     def reset(self) -> None:
         """Forget everything; the next frame starts a new origin (counted as a reset)."""
@@ -217,7 +219,10 @@ class VisualOdometry:
         margin = oc.klt_window // 2 + 2
         mask = self.warper.mask(att, None, margin)
         klt = oc.tracker == "klt"
-        feats = self.detector.detect_and_describe(image, mask, describe=not klt)
+        if klt and oc.klt_points == "shi-tomasi":
+            feats = shi_tomasi(image, mask, oc.klt_max_points)
+        else:
+            feats = self.detector.detect_and_describe(image, mask, describe=not klt)
         if feats.n < oc.min_inliers:
             return None, feats
         if klt:
@@ -328,6 +333,7 @@ class VisualOdometry:
             self._yaw = att.yaw
             self._M = np.eye(3)
             self._vel_px = np.zeros(2)
+            self._s_loc = 1.0
             self._good = True
             self._since_kf = 0
             self._last_good_t = t
@@ -465,36 +471,41 @@ class VisualOdometry:
             rho_k_best = rho_k
         R_used = rotmat([rel[0], rel[1], rv[2]])
         D_kf = rotmat([rho_k[0], rho_k[1], kf.yaw_corr])
-        tt_used = lam * (A @ _E3) - R_used @ _E3
-        v = -(R_used.T @ tt_used)                              # keyframe camera coords, depth units
-        dC = R_BC_DEFAULT @ D_kf @ v                           # NED, in units of the depth
-        # the keyframe's own tilt (best estimate, not the frozen one) only acts through the
-        # vertical motion: a climb seen through a tilted keyframe view drifts sideways
-        d_rho = np.array([rho_k_best[0] - rho_k[0], rho_k_best[1] - rho_k[1], 0.0])
-        dC[:2] += (R_BC_DEFAULT @ np.cross(d_rho, np.array([0.0, 0.0, v[2]])))[:2]
         tilt_frac = var_rho_i / var_tel                          # telemetry variance left
-        # altitude: the keyframe depth from range readings mapped through the image depth ratio
-        ratio = 1.0 - float(dC[2])
-        sample = altitude / ratio if ratio > 0.05 else float("nan")
-        d_est = kf.depth(oc.alt_prior_weight)
+        # metric motion, robust to relief: the ground point G below the current camera is seen at
+        # the current view's nadir pixel; the fit maps it back into the keyframe view, whose ray
+        # (through the keyframe's residual tilt) meets G at the vertical depth h * s_loc (s_loc:
+        # local scale of the fit at G = depth ratio keyframe/frame there). The rangefinder reads
+        # h at G itself, so a hill under the camera gives no scale error.
+        rho_i = rho_k - rel                       # the frame's residual tilt (keyframe tilt as made)
+        D_i = rotmat([rho_i[0], rho_i[1], 0.0])
+        nd = D_i.T @ _E3
+        c_nad = self.c + self.f * nd[:2] / nd[2]
+        Hn = H / H[2, 2]
+        x_k = apply(np.linalg.inv(Hn), c_nad[None])[0]
+        wk = float(Hn[2, 0] * x_k[0] + Hn[2, 1] * x_k[1] + Hn[2, 2])
+        s_loc = math.sqrt(abs(float(np.linalg.det(Hn))) / abs(wk) ** 3)
+        # the range reading, gated against the image-predicted altitude (glitches)
+        pred = self._alt * self._s_loc / s_loc if math.isfinite(self._alt) else altitude
         glitch = False
-        if math.isfinite(sample):
-            if abs(sample / d_est - 1.0) > oc.alt_gate:
-                kf.rejects += 1
-                glitch = True
-                if kf.rejects >= oc.alt_max_rejects:      # a real step: follow the rangefinder
-                    kf.d_prior, kf.d_prior_w, kf.d_sum, kf.d_w = sample, 1.0, 0.0, 0.0
-                    kf.rejects = 0
-                    glitch = False
-            else:
-                kf.rejects = 0
-                kf.d_sum += sample
-                kf.d_w += 1.0
-        d_est = kf.depth(oc.alt_prior_weight)
+        if abs(altitude / pred - 1.0) > oc.alt_gate and self._glitches < oc.alt_max_rejects:
+            self._glitches += 1
+            glitch = True
+            h = pred
+        else:
+            self._glitches = 0
+            h = altitude
+        ray = R_BC_DEFAULT @ D_kf @ np.array([(x_k[0] - self.c[0]) / self.f,
+                                             (x_k[1] - self.c[1]) / self.f, 1.0])
+        depth_k = h * s_loc                                     # vertical drop C_kf -> G
+        pos = kf.pos + depth_k / ray[2] * ray[:2]
+        # the keyframe's rays use the tilt it was made with (= the tilt its own position assumed,
+        # so errors telescope from keyframe to keyframe)
+        d_rho = np.array([rho_k_best[0] - rho_k[0], rho_k_best[1] - rho_k[1], 0.0])
+        pos = pos + (R_BC_DEFAULT @ np.cross(d_rho, np.array([0.0, 0.0, depth_k - h])))[:2]
+        del lam
         kf.frames += 1
-        pos = kf.pos + d_est * dC[:2]
-        h = d_est * ratio
-        D_cur = D_kf @ R_used.T
+        D_cur = rotmat([rho_i[0], rho_i[1], kf.yaw_corr - rv[2]])
         R_nb = R_BC_DEFAULT @ D_cur @ R_BC_DEFAULT.T @ rotation_ned_body(att.roll, att.pitch, att.yaw)
         yaw = euler_from_rotation(R_nb)[2]
         dt = t - self._last_good_t if self._last_good_t is not None else float("nan")
@@ -503,8 +514,7 @@ class VisualOdometry:
             vel = np.array([(pos[0] - self._pos[0]) / dt, (pos[1] - self._pos[1]) / dt,
                             -(h - self._alt) / dt])
         dist = float(np.linalg.norm(pos - kf.pos))
-        kf_h = kf.depth(oc.alt_prior_weight)
-        cov, var_rel = self._covariance(h, tilt_frac, rms, n_inl, dist, h - kf_h, kf.var_chain)
+        cov, var_rel = self._covariance(h, tilt_frac, rms, n_inl, dist, h - kf.d_prior, kf.var_chain)
         sw.lap("motion")
 
         # ---------------------------------------------------------------- 6. keyframe policy
@@ -538,6 +548,9 @@ class VisualOdometry:
         if not made_kf:
             self._M = Ms
             self._vel_px = vel_px
+            self._s_loc = s_loc
+        else:
+            self._s_loc = 1.0
         self._pos, self._alt, self._yaw, self._cov = pos, h, yaw, cov
         self._last_good_t = t
         msg = "rangefinder reading rejected (glitch)" if glitch else ""
