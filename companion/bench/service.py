@@ -40,7 +40,10 @@ def add_arguments(p):
     p.add_argument("--fps", type=float, default=30.0)
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)
-    p.add_argument("--no-vo", action="store_true", help="skip the real-VO row")
+    p.add_argument("--no-vo", action="store_true", help="skip the real-VO rows")
+    p.add_argument("--trackers", default="default,klt",
+                   help="VO rows: comma-separated [odometry] tracker values ('default' = the "
+                        "config's default)")
 
 
 # ------------------------------------------------------------------------------ peer process
@@ -206,15 +209,16 @@ def _bench_raw(frames, args, tmpdir) -> dict:
     return _summary("raw pymavlink encode+send", res["latency_ms"], n, wall, cpu)
 
 
-def _bench_service(frames, args, tmpdir, estimator, name) -> dict:
+def _bench_service(frames, args, tmpdir, estimator, name, tracker=None) -> dict:
     from companion.config import Config
     from companion.service import Service
-    peer = _Peer(args.seconds + 3.0, tmpdir)
-    cfg = Config().replace(mavlink={"url": f"udpout:127.0.0.1:{peer.port}", "autopilot": "px4"},
+    cfg = Config().replace(mavlink={"url": "udpout:127.0.0.1:9", "autopilot": "px4"},
                            output={"time_base": "companion", "fill": "none"},
                            camera={"width": args.width, "height": args.height,
                                    "fx": 0.78 * args.width, "fy": 0.78 * args.width,
                                    "cx": (args.width - 1) / 2, "cy": (args.height - 1) / 2})
+    if tracker:
+        cfg = cfg.replace(odometry={"tracker": tracker})
     if estimator == "vo":
         from companion.odometry import VisualOdometry
         estimator = VisualOdometry(cfg)
@@ -223,6 +227,9 @@ def _bench_service(frames, args, tmpdir, estimator, name) -> dict:
         for i in range(3):
             estimator.process(frames[i], 0.001 * (i + 1), Attitude(0.0, 0.0, 0.0), 20.0)
         estimator = VisualOdometry(cfg)
+    # the peer starts after the warm-up (a cold numba cache can take many seconds)
+    peer = _Peer(args.seconds + 3.0, tmpdir)
+    cfg = cfg.replace(mavlink={"url": f"udpout:127.0.0.1:{peer.port}"})
     src = _camera_source(frames, args.fps, args.width, args.height)
     out = {}
 
@@ -261,9 +268,18 @@ def run(args) -> dict:
         if not args.no_vo:
             try:
                 import companion.odometry  # noqa: F401
-                rows.append(_bench_service(frames, args, tmp, "vo", "service + VO"))
             except ImportError as e:
                 print(f"(no VO row: {e})", file=sys.stderr)
+            else:
+                from companion.config import Config
+                default = Config().odometry.tracker
+                for tr in [t.strip() for t in args.trackers.split(",") if t.strip()]:
+                    tr = default if tr == "default" else tr
+                    if any(r.get("tracker") == tr for r in rows):
+                        continue
+                    row = _bench_service(frames, args, tmp, "vo", f"service + VO ({tr})", tr)
+                    row["tracker"] = tr
+                    rows.append(row)
     base = rows[0]
     for r in rows:
         r["p99_vs_raw"] = r["p99_ms"] / base["p99_ms"] if base["p99_ms"] > 0 else math.nan
