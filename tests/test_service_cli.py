@@ -123,3 +123,28 @@ def test_check_config_checks_the_machine(tmp_path):
                          str(Path(__file__).parents[1] / "deploy" / "companion.example.toml"),
                          "--no-machine"], capture_output=True, text=True, timeout=60)
     assert ok.returncode == 0, ok.stderr
+
+
+def test_folder_replay_loses_no_frame_and_exits_at_end(tmp_path):
+    pytest.importorskip("companion.odometry")
+    import cv2
+    import numpy as np
+    from companion.service.flightlog import read_log
+    rng = np.random.default_rng(0)
+    tex = cv2.GaussianBlur(rng.integers(0, 256, (120, 400), np.uint8), (0, 0), 2.0)
+    (tmp_path / "imgs").mkdir()
+    for i in range(12):
+        cv2.imwrite(str(tmp_path / "imgs" / f"f{i:03d}.png"), tex[:, 3 * i:3 * i + 160])
+    peer = Peer()
+    try:
+        p = subprocess.run(EXE + ["--mavlink", f"udpout:127.0.0.1:{peer.port}", "--frames",
+                                  str(tmp_path / "imgs"), "--exit-at-end", "--log-dir", str(tmp_path / "log"),
+                                  "--set", "camera.width=160", "--set", "camera.height=120",
+                                  "--set", "camera.cx=79.5", "--set", "camera.cy=59.5"],
+                           capture_output=True, text=True, timeout=120)
+        assert p.returncode == 0, p.stderr
+        assert "frame source ended" in p.stderr
+        est = list(read_log(tmp_path / "log", ("est",)))
+        assert len(est) == 12                              # not realtime: nothing dropped
+    finally:
+        peer.close()
