@@ -481,3 +481,29 @@ def test_real_vo_end_to_end_positions_on_the_wire():
             assert 0 < m.covariance[0] < 25 and math.isfinite(m.covariance[6])
     finally:
         peer.close()
+
+
+def test_speed_and_odometry_messages_on_the_wire():
+    peer = Peer(attitude=lambda tb: (0.02, -0.01, 0.3))
+    try:
+        run_service(make_cfg(peer, output={"speed": True, "odometry": True}), StandIn(), sleeper(2.0))
+        vpe = {m.usec: m for m in peer.msgs("VISION_POSITION_ESTIMATE")}
+        vse = peer.msgs("VISION_SPEED_ESTIMATE")
+        odo = peer.msgs("ODOMETRY")
+        assert vse and odo and len(vse) == len(odo) == len(vpe)
+        for m in vse:                                   # same time stamp as its VPE, m/s NED
+            assert m.usec in vpe and (m.x, m.y, m.z) == (1.0, 0.0, 0.0)
+            assert all(math.isfinite(c) and c > 0 for c in (m.covariance[0], m.covariance[4], m.covariance[8]))
+        for m in odo:
+            p = vpe[m.time_usec]
+            assert m.frame_id == M.MAV_FRAME_LOCAL_NED and m.child_frame_id == M.MAV_FRAME_LOCAL_NED
+            assert (m.x, m.y, m.z) == pytest.approx((p.x, p.y, p.z))
+            assert (m.vx, m.vy, m.vz) == (1.0, 0.0, 0.0)
+            q = np.array(m.q)                            # the attitude sent, as a quaternion
+            assert np.linalg.norm(q) == pytest.approx(1.0, abs=1e-5)
+            yaw = math.atan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))
+            assert yaw == pytest.approx(0.5, abs=1e-4)  # the VO's yaw
+            assert m.pose_covariance[0] == pytest.approx(0.09, rel=1e-5)
+            assert m.estimator_type == M.MAV_ESTIMATOR_TYPE_VISION and m.quality == 80
+    finally:
+        peer.close()
