@@ -140,18 +140,18 @@ def _gauss(seed, frame, idx):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _maps_kernel(xy, poses, hgrid, lamg, gstep, use_h, K, inv, ox, oy, n0, e0, maxdist,
-                 map1, map2, lam_out):
+def _maps_kernel(xy, use_xy, kinv, poses, hgrid, lamg, gstep, use_h, K, inv, ox, oy, n0, e0,
+                 maxdist, maps, lam_out):
     """Per pixel: level (bilinear in the grid ``lamg``), ground point(s), remap coordinates.
 
-    xy (H, W, 2) undistorted normalised rays; poses (H, nsub, 12) rows [R_nc row-major, p];
+    xy (H, W, 2) undistorted normalised rays (use_xy; else x = (c - cx) / fx, y = (r - cy) / fy
+    from kinv = (1/fx, cx, 1/fy, cy), saving the memory traffic); poses (H, nsub, 12) rows [R_nc row-major, p];
     hgrid: ground height at the grid nodes (relief; bilinear between nodes); K: samples along the
     exposure (ground points interpolated between the start and end poses); inv/ox/oy (nL,):
-    pixels per metre and mosaic origin (level pixels) of each active level. The result goes
-    straight into cv2.remap's fixed-point map format (what cv2.convertMaps makes): map1
-    (K, nL, H, W, 2) int16 = integer mosaic (x, y), map2 (K, nL, H, W) uint16 = 32 * (y fraction
-    in 1/32) + (x fraction in 1/32); rays that find no ground (sky, or farther than maxdist) get
-    x = y = -30000 (border = haze). One pass per (sample, level): the ground point is cheap to
+    pixels per metre and mosaic origin (level pixels) of each active level. maps (K, nL, H, W, 2)
+    float32 receives the mosaic (x, y) for cv2.remap, rounded to the 1/32 px cv2.remap resolves
+    (so its own rounding changes nothing); rays that find no ground (sky, or farther than maxdist)
+    get -30000 (border = haze). One pass per (sample, level): the ground point is cheap to
     recompute, and streaming into one map at a time is much faster than scattering into all.
     """
     H = xy.shape[0]
@@ -161,6 +161,7 @@ def _maps_kernel(xy, poses, hgrid, lamg, gstep, use_h, K, inv, ox, oy, n0, e0, m
     gh = lamg.shape[0]
     gw = lamg.shape[1]
     md2 = maxdist * maxdist
+    ig = 1.0 / gstep
     for kl in range(K * nL):
         k = kl // nL
         l = kl % nL
@@ -168,10 +169,9 @@ def _maps_kernel(xy, poses, hgrid, lamg, gstep, use_h, K, inv, ox, oy, n0, e0, m
         sc = inv[l] * 32.0
         bx = ox[l] * 32
         by = oy[l] * 32
-        m1 = map1[k, l]
-        m2 = map2[k, l]
+        m = maps[k, l]
         for r in range(H):
-            gy = r / gstep
+            gy = r * ig
             iy = min(int(gy), gh - 2)
             ay = gy - iy
             Pa = poses[r, 0]
@@ -180,8 +180,9 @@ def _maps_kernel(xy, poses, hgrid, lamg, gstep, use_h, K, inv, ox, oy, n0, e0, m
             Pb = poses[r, nsub - 1]
             b0, b1, b2, b3, b4, b5, b6, b7, b8 = Pb[0], Pb[1], Pb[2], Pb[3], Pb[4], Pb[5], Pb[6], Pb[7], Pb[8]
             b9, b10, b11 = Pb[9], Pb[10], Pb[11]
+            yr = (r - kinv[3]) * kinv[2]
             for c in range(W):
-                gx = c / gstep
+                gx = c * ig
                 ix = min(int(gx), gw - 2)
                 ax = gx - ix
                 w00 = (1.0 - ax) * (1.0 - ay)
@@ -195,8 +196,12 @@ def _maps_kernel(xy, poses, hgrid, lamg, gstep, use_h, K, inv, ox, oy, n0, e0, m
                 if use_h:
                     h = hgrid[iy, ix] * w00 + hgrid[iy, ix + 1] * w01 + hgrid[iy + 1, ix] * w10 + \
                         hgrid[iy + 1, ix + 1] * w11
-                x = xy[r, c, 0]
-                y = xy[r, c, 1]
+                if use_xy:
+                    x = xy[r, c, 0]
+                    y = xy[r, c, 1]
+                else:
+                    x = (c - kinv[1]) * kinv[0]
+                    y = yr
                 dx = a0 * x + a1 * y + a2
                 dy = a3 * x + a4 * y + a5
                 dz = a6 * x + a7 * y + a8
@@ -226,13 +231,11 @@ def _maps_kernel(xy, poses, hgrid, lamg, gstep, use_h, K, inv, ox, oy, n0, e0, m
                     # (determinism whatever the cache history)
                     qx = int(math.floor((e - e0) * sc + 0.5 - 16.0)) - bx
                     qy = int(math.floor((n - n0) * sc + 0.5 - 16.0)) - by
-                    m1[r, c, 0] = qx >> 5
-                    m1[r, c, 1] = qy >> 5
-                    m2[r, c] = (qy & 31) * 32 + (qx & 31)
+                    m[r, c, 0] = qx * 0.03125
+                    m[r, c, 1] = qy * 0.03125
                 else:
-                    m1[r, c, 0] = -30000
-                    m1[r, c, 1] = -30000
-                    m2[r, c] = 0
+                    m[r, c, 0] = -30000.0
+                    m[r, c, 1] = -30000.0
 
 
 @njit(cache=True, nogil=True)
@@ -631,17 +634,17 @@ class Renderer:
         nL = len(levels)
         if relief:
             hgrid = np.ascontiguousarray(hgrid, dtype=np.float64)
-        map1 = np.empty((K, nL, H, W, 2), np.int16)
-        map2 = np.empty((K, nL, H, W), np.uint16)
+        maps = np.empty((K, nL, H, W, 2), np.float32)
         lam_px = np.empty((H, W), np.float32)
-        _maps_kernel(xy, poses, hgrid, lam, gstep, relief, K, inv, np.array(ox, np.int64),
+        kinv = np.array([1.0 / cam.fx, cam.cx, 1.0 / cam.fy, cam.cy])
+        _maps_kernel(xy, cam.distorted, kinv, poses, hgrid, lam, gstep, relief, K, inv, np.array(ox, np.int64),
                      np.array(oy, np.int64), float(terr.n0), float(terr.e0), float(maxdist),
-                     map1, map2, lam_px)
+                     maps, lam_px)
         imgs = np.empty((K, nL, H, W), mosaics[0].dtype)
         fill = float(terr.fill) if imgs.dtype != np.uint8 else float(round(terr.fill))
         for k in range(K):
             for li in range(nL):
-                cv2.remap(mosaics[li], map1[k, li], map2[k, li], cv2.INTER_LINEAR, dst=imgs[k, li],
+                cv2.remap(mosaics[li], maps[k, li], None, cv2.INTER_LINEAR, dst=imgs[k, li],
                           borderMode=cv2.BORDER_CONSTANT, borderValue=fill)
         rc2 = max(cam.cx ** 2, (cam.width - 1 - cam.cx) ** 2) + max(cam.cy ** 2, (cam.height - 1 - cam.cy) ** 2)
         out8 = np.empty((H, W), np.uint8)
