@@ -201,7 +201,7 @@ class OdometryConfig:
     klt_points: str = param("shi-tomasi", "KLT mode: keyframe points from 'shi-tomasi' corners "
                             "(min-eigenvalue, well conditioned for LK) or the keyframe's 'surf' "
                             "keypoints", choices=("shi-tomasi", "surf"))
-    klt_window: int = param(21, "KLT window side", "px", min=5)
+    klt_window: int = param(15, "KLT window side", "px", min=5)
     klt_levels: int = param(3, "KLT pyramid levels above the base", "", min=0, max=6)
     klt_fb_px: float = param(0.5, "KLT forward-backward error limit", "px", min=0.0, min_open=True)
     guided_radius_px: float = param(0.0, "SURF mode: match only within this radius of the predicted "

@@ -21,10 +21,15 @@ def match_descriptors(des_a: np.ndarray, des_b: np.ndarray, ratio: float = 0.8, 
     if des_a is None or des_b is None or len(des_a) < 2 or len(des_b) < 2:
         return np.zeros((0, 2), np.int64)
     norm = cv2.NORM_HAMMING if binary else cv2.NORM_L2
-    if prior is not None and radius_px > 0 and pts_a is not None and pts_b is not None:
-        pa = apply(prior, pts_a)
-        d2 = ((pa[:, None, :] - np.asarray(pts_b, np.float64)[None, :, :]) ** 2).sum(-1)
-        allowed = (d2 < radius_px * radius_px).astype(np.uint8)
+    guided = prior is not None and radius_px > 0 and pts_a is not None and pts_b is not None
+    if guided or not binary:
+        # one distance matrix (BLAS) serves both directions of the mutual test
+        if guided:
+            pa = apply(prior, pts_a)
+            d2 = ((pa[:, None, :] - np.asarray(pts_b, np.float64)[None, :, :]) ** 2).sum(-1)
+            allowed = (d2 < radius_px * radius_px).astype(np.uint8)
+        else:
+            allowed = None
         if binary:
             a = np.unpackbits(des_a, axis=1).astype(np.float32)
             b = np.unpackbits(des_b, axis=1).astype(np.float32)
@@ -34,7 +39,8 @@ def match_descriptors(des_a: np.ndarray, des_b: np.ndarray, ratio: float = 0.8, 
             b = des_b.astype(np.float32)
             D = np.maximum((a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T), 0.0)
             D = np.sqrt(D)
-        D = np.where(allowed > 0, D, np.inf)
+        if allowed is not None:
+            D = np.where(allowed > 0, D, np.inf)
         if D.shape[1] < 2:
             return np.zeros((0, 2), np.int64)
         part = np.partition(D, 1, axis=1)

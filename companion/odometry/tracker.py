@@ -21,7 +21,7 @@ def track_klt(kf_image: np.ndarray, image: np.ndarray, pts: np.ndarray, predicte
         return np.zeros((0, 2), np.float32), np.zeros(0, bool)
     p0 = np.ascontiguousarray(pts, np.float32).reshape(-1, 1, 2)
     p1 = np.ascontiguousarray(predicted, np.float32).reshape(-1, 1, 2).copy()
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 10, 0.02)
     win = (int(window), int(window))
     src = kf_image  # (OpenCV's Python binding does not take a prebuilt pyramid reliably)
     p1, st1, _ = cv2.calcOpticalFlowPyrLK(src, image, p0, p1, winSize=win, maxLevel=int(levels),

@@ -1,0 +1,153 @@
+"""companion bench pipeline: VO frames/s on one thread at 640x480 -- the paper mode (SURF on every
+processed frame), KLT, the configured default -- with the OpenCV baseline on the same frames in the
+same run; plus the robust estimators (clustered 1-point RANSAC vs cv2 RANSAC vs USAC_MAGSAC) on
+the same synthetic match sets: time, inlier ratio, pose error.
+
+Frames: a flight folder (``--flight``, e.g. a hard scripted flight) or, by default, a synthetic
+planar flight (companion.odometry.synthetic; no files needed).
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from companion.bench import common
+
+
+def add_arguments(p):
+    p.add_argument("--flight", metavar="DIR", help="flight folder to take frames and telemetry from "
+                   "(default: a synthetic planar flight)")
+    p.add_argument("--frames", type=int, default=150, help="frames per mode (default 150)")
+    p.add_argument("--modes", default="paper,klt,default,fixed-low,baseline",
+                   help="comma list of: paper, klt, default, fixed-low (SURF with a fixed low "
+                   "threshold), baseline")
+    p.add_argument("--estimator-trials", type=int, default=30, help="match sets per estimator")
+
+
+def _frames(args, cam):
+    if args.flight:
+        from companion.attitude import AttitudeBuffer
+        from companion.flight import load_flight
+        from companion.replay import altitude_at
+        fl = load_flight(args.flight)
+        ta, rpy = fl.telemetry.attitude_samples()
+        th, hh = fl.telemetry.altitude_samples()
+        out = []
+        from companion.types import Attitude
+        for t, img in fl.iter_frames(0, args.frames):
+            a = Attitude(*(float(np.interp(t, ta, rpy[:, k])) for k in range(3)))
+            out.append((img, t, a, altitude_at(th, hh, t)))
+        return out, fl.camera, str(args.flight)
+    from companion.odometry.synthetic import PlanarWorld, make_flight, procedural_texture
+    world = PlanarWorld(procedural_texture(2048, seed=1), 0.05)
+    seq = make_flight("line", args.frames, cam, world, seed=3, speed=6.0, altitude=25.0,
+                      att_noise_deg=0.25, att_lag_s=0.01, alt_noise=0.05, pixel_noise=2.0,
+                      yaw_rate_dps=5.0)
+    return [(s.frame, s.t, s.attitude, s.altitude) for s in seq], cam, "synthetic line 6 m/s at 25 m"
+
+
+def _make(mode, cfg, cam):
+    from companion.odometry import VisualOdometry
+    from companion.odometry.baseline import BaselineOdometry
+    if mode == "baseline":
+        return BaselineOdometry(cfg, cam)
+    if mode == "paper":
+        return VisualOdometry(cfg.replace(odometry={"tracker": "surf"}), cam)
+    if mode == "klt":
+        return VisualOdometry(cfg.replace(odometry={"tracker": "klt"}), cam)
+    if mode == "fixed-low":
+        return VisualOdometry(cfg.replace(odometry={"tracker": "surf"},
+                                          adaptive={"mode": "fixed", "initial": 50.0}), cam)
+    return VisualOdometry(cfg, cam)
+
+
+def _run_mode(mode, cfg, cam, frames):
+    vo = _make(mode, cfg, cam)
+    # warm-up (numba compile, caches) on a few frames with a throw-away instance
+    warm = _make(mode, cfg, cam)
+    for f in frames[:3]:
+        warm.process(*f)
+    ts, stat, feats, stages = [], [], [], {}
+    for f in frames:
+        t0 = time.perf_counter()
+        e = vo.process(*f)
+        ts.append((time.perf_counter() - t0) * 1e3)
+        stat.append(e.status.has_position)
+        feats.append(e.features)
+        for k, v in e.timings.items():
+            stages.setdefault(k, []).append(v)
+    ts = np.array(ts)
+    return {"mode": mode, "median_ms": float(np.median(ts)), "mean_ms": float(ts.mean()),
+            "p90_ms": float(np.percentile(ts, 90)), "fps": 1000.0 / float(ts.mean()),
+            "tracked_pct": 100.0 * float(np.mean(stat)), "features_mean": float(np.mean(feats)),
+            "stages_mean_ms": {k: float(np.sum(v)) / len(frames) for k, v in stages.items()}}
+
+
+def _estimators(trials):
+    from companion.odometry.estimators import apply, estimate
+    rng = np.random.default_rng(0)
+    rows = []
+    for outl in (0.3, 0.5, 0.7):
+        acc = {m: {"ms": [], "err": [], "inl": []} for m in ("clustered", "ransac", "magsac")}
+        for k in range(trials):
+            a = math.radians(rng.uniform(-10, 10))
+            s = rng.uniform(0.9, 1.1)
+            M = np.array([[s * math.cos(a), -s * math.sin(a), rng.uniform(-80, 80)],
+                          [s * math.sin(a), s * math.cos(a), rng.uniform(-80, 80)], [0, 0, 1]])
+            n = 400
+            src = rng.uniform([0, 0], [640, 480], (n, 2))
+            dst = apply(M, src) + rng.normal(0, 0.5, (n, 2))
+            bad = rng.random(n) < outl
+            dst[bad] = rng.uniform([0, 0], [640, 480], (int(bad.sum()), 2))
+            prior = np.array([[s * math.cos(a + 0.005), -s * math.sin(a + 0.005), 0],
+                              [s * math.sin(a + 0.005), s * math.cos(a + 0.005), 0], [0, 0, 1]])
+            corners = np.array([[0, 0], [640, 0], [0, 480], [640, 480]], float)
+            for m in acc:
+                t0 = time.perf_counter()
+                fit = estimate(m, src, dst, 2.0, prior)
+                acc[m]["ms"].append((time.perf_counter() - t0) * 1e3)
+                err = float(np.abs(apply(fit.M, corners) - apply(M, corners)).max()) if fit.ok else 1e9
+                acc[m]["err"].append(err)
+                acc[m]["inl"].append(fit.n_inliers / n)
+        for m, d in acc.items():
+            rows.append({"estimator": m, "outliers": outl, "median_ms": float(np.median(d["ms"])),
+                         "corner_err_px_median": float(np.median(d["err"])),
+                         "corner_err_px_max": float(np.max(d["err"])),
+                         "inlier_ratio": float(np.mean(d["inl"])), "true_inlier_ratio": 1 - outl,
+                         "failures": int(np.sum(np.array(d["err"]) > 2.0))})
+    return rows
+
+
+def run(args) -> dict:
+    from companion.config import Config
+    from companion.geometry import Camera
+    common.single_thread()
+    cfg = Config()
+    cam = Camera.from_config(cfg.camera)
+    frames, cam, source = _frames(args, cam)
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    rows = [_run_mode(m, cfg, cam, frames) for m in modes]
+    base = next((r for r in rows if r["mode"] == "baseline"), None)
+    for r in rows:
+        r["x_baseline_fps"] = r["fps"] / base["fps"] if base else float("nan")
+    fixed = next((r for r in rows if r["mode"] == "fixed-low"), None)
+    paper = next((r for r in rows if r["mode"] == "paper"), None)
+    print(common.table(rows, ["mode", "fps", "median_ms", "p90_ms", "x_baseline_fps", "tracked_pct",
+                              "features_mean"],
+                       f"VO pipeline, one thread, {cam.width}x{cam.height}, {len(frames)} frames of {source}"))
+    for r in rows:
+        print(f"  {r['mode']:10s} stage ms/frame: " + ", ".join(
+            f"{k} {v:.2f}" for k, v in r["stages_mean_ms"].items() if k != "total"))
+    est = _estimators(args.estimator_trials)
+    print()
+    print(common.table(est, ["estimator", "outliers", "median_ms", "corner_err_px_median",
+                             "corner_err_px_max", "inlier_ratio", "true_inlier_ratio", "failures"],
+                       "robust estimators on 400 synthetic matches (0.5 px noise), same sets"))
+    doc = {"bench": "pipeline", "source": source, "frames": len(frames), "modes": rows,
+           "estimators": est, "environment": common.environment()}
+    if fixed and paper:
+        doc["fixed_low_over_adaptive_ms"] = fixed["mean_ms"] / paper["mean_ms"]
+        print(f"\nfixed low threshold / adaptive (paper mode) ms per frame: {doc['fixed_low_over_adaptive_ms']:.2f}")
+    return doc
