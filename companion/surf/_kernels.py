@@ -218,14 +218,17 @@ def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0):
         nj = C - 2 * margin
         if nj <= 0:
             continue
+        D1f = D1.ravel()
+        one = np.uint64(1)
+        nju = np.uint64(nj)
         for i in range(margin, R - margin):
-            # vectorised pre-pass over the row: above threshold and above both row neighbours
-            rc = D1[i, margin:]
-            rl = D1[i, margin - 1:]
-            rr = D1[i, margin + 1:]
-            for q in range(nj):
-                v = rc[q]
-                flag[q] = (v > thr) & (v > rl[q]) & (v > rr[q])
+            # vectorised pre-pass over the row (flat unsigned indices): above threshold and
+            # above both row neighbours
+            rb = np.uint64(i * C + margin)
+            for q in range(nju):
+                pq = rb + q
+                v = D1f[pq]
+                flag[q] = (v > thr) & (v > D1f[pq - one]) & (v > D1f[pq + one])
             for q in range(nj):
                 if not flag[q]:
                     continue
