@@ -87,7 +87,7 @@ if ! "$VENV/bin/companion" check-config "$ETC/companion.toml" >/dev/null; then
 fi
 # import the package as the service user (checks the install; numba compiles on first use and
 # keeps the machine code in NUMBA_CACHE_DIR, so only the first flight after an upgrade pays it)
-sudo -u companion env NUMBA_CACHE_DIR="$STATE/numba-cache" "$VENV/bin/python" -c \
+runuser -u companion -- env NUMBA_CACHE_DIR="$STATE/numba-cache" "$VENV/bin/python" -c \
   "import companion.surf" >/dev/null 2>&1 || true
 
 echo "== 5/6 systemd unit"
