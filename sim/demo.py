@@ -143,7 +143,7 @@ def add_demo_arguments(p) -> None:
                    help="companion config override, passed to `companion run --set`")
     p.add_argument("--vision-floor", type=float, default=0.2, help="stand-in's VISO_POS_M_NSE, m")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default="out", help="output folder (default out/)")
+    p.add_argument("--out", default=None, help="output folder (default out/)")
     p.add_argument("--json", action="store_true", help="print metrics.json instead of the table")
 
 
@@ -207,7 +207,7 @@ def build_commands(args, out: Path, pm: int, pz: int) -> tuple[list, list]:
 def run_demo(args) -> int:
     """Start both processes, show progress, print the table; 0 = mission flown."""
     from sim.missions import get_mission
-    out = Path(args.out)
+    out = Path(args.out or "out")
     out.mkdir(parents=True, exist_ok=True)
     for stale in ("metrics.json", "track.png"):
         (out / stale).unlink(missing_ok=True)

@@ -23,9 +23,8 @@ loop that made a real ArduCopter diverge (issue 6), reproduced here. Vision is f
 capture time against the buffered past position (the error is assumed constant over the delay:
 a simplification of EKF3's delayed-horizon fusion). Innovations beyond ``gate`` sigma are
 rejected; after ``reset_after_s`` of continuous vision rejections the position is reset to the
-measurement (like EKF3). A reset_counter change re-aligns the vision frame to the current
-estimate (an offset added to later vision positions), as ArduPilot's AP_VisualOdom and PX4's
-external-vision reset handling do: the estimate does not jump.
+measurement (like EKF3), and so does a reset_counter change (EKF3's external-nav position
+reset; ``realign=True`` would instead move the vision frame onto the estimate).
 
 Simplifications (said here, in docs/sitl.md): no Earth rotation, no IMU scale factors, yaw
 Jacobian of the compass update taken at level, flat ground for the rangefinder.
@@ -121,6 +120,7 @@ class InsEkf:
         self._fake_pos = np.zeros(3)
         self._fake_t = -1e9
         self.vision_offset = np.zeros(3)   # added to vision positions (re-alignment after a reset)
+        self.realign = False
 
     # ------------------------------------------------------------------------------------------
     def align(self, t: float, accel: np.ndarray, yaw: float, pos: np.ndarray | None = None) -> None:
@@ -220,13 +220,17 @@ class InsEkf:
             return "rejected"
         sigma = vision_sigma(cov21, self.p.pos_noise_floor, self.p.cov_mode)
         if self._reset_counter is not None and reset_counter != self._reset_counter:
-            # The vision frame jumped (the sender says so): like ArduPilot's AP_VisualOdom and
-            # PX4's EV reset handling, re-align the new vision frame to the current estimate
-            # instead of moving the estimate.
+            # The vision frame jumped (the sender says so): EKF3 resets its horizontal and
+            # vertical position to the external-nav measurement on a reset request
+            # (AP_VisualOdom passes the reset time; extNavDataDelayed.posReset), PX4's EKF2
+            # resets to the EV position likewise. ``realign=True`` instead keeps the estimate
+            # and moves the vision frame (T265-style alignment).
             self._reset_counter = reset_counter
-            self.vision_offset = self._pos_at(t_meas) - pos
-            self.stats["vision_resets"] += 1
-            return "reset"
+            if self.realign:
+                self.vision_offset = self._pos_at(t_meas) - pos
+                self.stats["vision_resets"] += 1
+                return "reset"
+            return self._reset_pos(pos + (self.pos - self._pos_at(t_meas)), sigma)
         self._reset_counter = reset_counter
         pos = pos + self.vision_offset
         innov = pos - self._pos_at(t_meas)

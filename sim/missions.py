@@ -137,7 +137,7 @@ class MissionRunner:
     def done(self) -> bool:
         return self.phase == "done"
 
-    def update(self, t: float, pos: np.ndarray, vz: float):
+    def update(self, t: float, pos: np.ndarray, vz: float, near_ground: bool = False):
         m = self.m
         dt = max(t - self._last_t, 0.0)
         self._last_t = t
@@ -185,7 +185,9 @@ class MissionRunner:
         self.land_z = min(self.land_z + m.land_rate * dt, 2.0)
         sp = np.array([*self.land_xy, self.land_z])
         ff = np.array([0.0, 0.0, m.land_rate])
-        if pos[2] > -1.0 and abs(vz) < 0.15:
+        # land detector: believed within 1 m of the ground and still, or the rangefinder reads
+        # below its minimum range and the vehicle is still (ArduPilot also uses throttle-at-min)
+        if (pos[2] > -1.0 or near_ground) and abs(vz) < (0.3 if near_ground else 0.15):
             if self._still_since is None:
                 self._still_since = t
             elif t - self._still_since > 1.0:

@@ -167,7 +167,8 @@ class SimCore:
         if self.ground is not None and self.k % 20 == 0:
             self.air.set_ground_height(self.ground(s.position[0], s.position[1]))
         nav = self.nav()
-        sp, ff, yaw, idle = self.runner.update(t, nav.position, nav.velocity[2])
+        near_ground = self.last_range is None and self.rf.true_range(s) < self.rf.min_m
+        sp, ff, yaw, idle = self.runner.update(t, nav.position, nav.velocity[2], near_ground)
         if not self.ekf.initialized:
             idle = True
         self.air.set_motors(*self.ctrl.update(nav, sp, yaw, ff, idle))

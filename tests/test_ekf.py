@@ -41,7 +41,7 @@ def test_static_alignment_and_bounded_when_unaided():
     assert ekf.stats["fake_pos"] > 0
 
 
-def test_gate_rejects_an_outlier_and_a_reset_counter_change_realigns():
+def test_gate_rejects_an_outlier_and_a_reset_counter_change_resets():
     ekf = InsEkf()
     f = np.array([0.0, 0.0, -9.80665])
     ekf.align(0.0, f, 0.0)
@@ -55,9 +55,12 @@ def test_gate_rejects_an_outlier_and_a_reset_counter_change_realigns():
             assert ekf.fuse_vision(t, np.zeros(3), cov, 0) == "fused"
     assert ekf.fuse_vision(t, np.array([30.0, 0, 0]), cov, 0) == "rejected"
     assert ekf.fuse_vision(t, np.array([30.0, 0, 0]), cov, 1) == "reset"
-    assert abs(ekf.pos[0]) < 0.1                         # the estimate did not jump ...
-    assert ekf.fuse_vision(t, np.array([30.05, 0, 0]), cov, 1) == "fused"   # ... the frame moved
-    assert ekf.pos[0] == pytest.approx(0.05, abs=0.05)
+    assert ekf.pos[0] == pytest.approx(30.0)             # EKF3: position reset to the vision
+    ekf.realign = True
+    assert ekf.fuse_vision(t, np.array([0.0, 0, 0]), cov, 2) == "reset"
+    assert ekf.pos[0] == pytest.approx(30.0)             # realign: the estimate stays ...
+    assert ekf.fuse_vision(t, np.array([0.05, 0, 0]), cov, 2) == "fused"   # ... the frame moves
+    assert ekf.pos[0] == pytest.approx(30.05, abs=0.05)
 
 
 def _fly(mission, vision, t_max=120.0, seed=0):

@@ -1,0 +1,192 @@
+"""Closed loop with the real processes: `python -m sim` (JSBSim + stand-in EKF + MAVSDK) and
+`companion run` (the service with the real VO), over MAVLink UDP and Zenoh on 127.0.0.1,
+lockstep, a short mission; and the failure paths (no companion, wrong port, companion killed)."""
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("jsbsim")
+pytest.importorskip("mavsdk")
+pytest.importorskip("zenoh")
+
+ROOT = Path(__file__).resolve().parents[1]
+PY = sys.executable
+
+
+def free_port(kind):
+    s = socket.socket(socket.AF_INET, kind)
+    s.bind(("127.0.0.1", 0))
+    p = s.getsockname()[1]
+    s.close()
+    return p
+
+
+def start_sim(tmp, pm, pz, *extra, name="sim"):
+    log = open(tmp / f"{name}.log", "w")
+    cmd = [PY, "-m", "sim", "--mavlink-port", str(pm), "--zenoh-port", str(pz), "--fps", "10",
+           "--out", str(tmp / "out"), "--progress-jsonl", *extra]
+    return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=log, text=True,
+                            start_new_session=True), log
+
+
+def start_companion(tmp, pm, pz, *extra):
+    log = open(tmp / "companion.log", "w")
+    cmd = [PY, "-m", "companion.cli", "run", "--mavlink", f"udpout:127.0.0.1:{pm}",
+           "--frames", "zenoh:companion/uav1/camera/down", "--zenoh-connect", f"tcp/127.0.0.1:{pz}",
+           "--lockstep", *extra]
+    return subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
+                            start_new_session=True), log
+
+
+def stop(p, sig=signal.SIGTERM, wait=10.0):
+    if p.poll() is None:
+        os.kill(p.pid, sig)
+        try:
+            p.wait(wait)
+        except subprocess.TimeoutExpired:
+            os.kill(p.pid, signal.SIGKILL)
+            p.wait(5)
+    return p.returncode
+
+
+def alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie of ours still answers kill 0; reaped processes do not
+    try:
+        return Path(f"/proc/{pid}/status").read_text().find("State:\tZ") < 0
+    except OSError:
+        return False
+
+
+def test_closed_loop_short_mission_flies_on_vision(tmp_path):
+    pm, pz = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
+    sim, slog = start_sim(tmp_path, pm, pz, "--mission", "short", "--seconds", "90")
+    comp, clog = start_companion(tmp_path, pm, pz)
+    try:
+        sim.wait(240)
+    finally:
+        stop(sim, signal.SIGINT, 20)
+        rc_comp = stop(comp)
+        slog.close(), clog.close()
+    assert sim.returncode == 0, (tmp_path / "sim.log").read_text()[-2000:]
+    assert rc_comp == 0
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    # flew the mission on its own estimate, fed by the companion's vision only
+    assert m["nav"] == "ekf" and m["mission_complete"]
+    assert m["waypoints_reached"] >= 2
+    assert m["estimator_error_m"]["mean"] < 1.5 and m["estimator_error_m"]["max"] < 4.0
+    assert m["landing_error_m"] < 3.0
+    assert m["vision"]["fused"] > 150
+    # every estimate decoded, none malformed, monotonic, matched to its frame, timely
+    link = m["link"]
+    assert link["vision_decoded"] == m["vision"]["received"]
+    assert link["malformed"] == 0 and link["non_monotonic"] == 0
+    assert link["usec_mismatch"] == 0 and link["usec_late"] == 0
+    assert m["frames"]["answered"] >= m["frames"]["published"] - 1
+    for f in ("groundtruth.tum", "estimate.tum", "vo.tum", "truth.npz", "track.png"):
+        assert (tmp_path / "out" / f).stat().st_size > 0
+    assert not alive(sim.pid) and not alive(comp.pid)
+
+
+def test_sim_without_companion_says_what_is_missing(tmp_path):
+    pm, pz = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
+    t0 = time.monotonic()
+    sim, slog = start_sim(tmp_path, pm, pz, "--mission", "short", "--connect-timeout", "3")
+    try:
+        rc = sim.wait(60)
+    finally:
+        stop(sim)
+        slog.close()
+    err = (tmp_path / "sim.log").read_text()
+    assert rc == 3
+    assert "no companion" in err and f"127.0.0.1:{pm}" in err and "companion/uav1/camera/down" in err
+    assert time.monotonic() - t0 < 40
+
+
+def test_companion_on_the_wrong_port_and_companion_alone_do_not_hang(tmp_path):
+    pm, pz = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
+    wrong = free_port(socket.SOCK_DGRAM)
+    sim, slog = start_sim(tmp_path, pm, pz, "--mission", "short", "--connect-timeout", "6")
+    comp, clog = start_companion(tmp_path, wrong, pz)       # frames reach it, MAVLink does not
+    try:
+        rc = sim.wait(60)
+        time.sleep(1.0)
+        assert comp.poll() is None                          # the companion keeps waiting ...
+        t0 = time.monotonic()
+        rc_comp = stop(comp)                                # ... and stops promptly on SIGTERM
+        assert time.monotonic() - t0 < 3.0
+    finally:
+        stop(sim), stop(comp)
+        slog.close(), clog.close()
+    err = (tmp_path / "sim.log").read_text()
+    assert rc == 3 and "no HEARTBEAT" in err and "no subscriber" not in err
+    assert rc_comp == 0
+
+
+def test_companion_going_away_mid_flight_stops_the_sim_cleanly(tmp_path):
+    pm, pz = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
+    sim, slog = start_sim(tmp_path, pm, pz, "--mission", "short", "--seconds", "90")
+    comp, clog = start_companion(tmp_path, pm, pz)
+    try:
+        t_end = time.monotonic() + 120
+        answered = 0
+        while answered < 30 and time.monotonic() < t_end and sim.poll() is None:
+            line = sim.stdout.readline()
+            if line.startswith("{"):
+                answered = json.loads(line).get("answered", answered)
+        assert answered >= 30
+        os.kill(comp.pid, signal.SIGKILL)                   # the Zenoh + MAVLink peer vanishes
+        comp.wait(5)
+        t0 = time.monotonic()
+        rc = sim.wait(60)
+        took = time.monotonic() - t0
+    finally:
+        stop(sim, signal.SIGINT, 20), stop(comp)
+        slog.close(), clog.close()
+    err = (tmp_path / "sim.log").read_text()
+    assert rc == 1
+    assert "stopped answering" in err or "HEARTBEAT stopped" in err
+    assert took < 30
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())   # partial results kept
+    assert m["frames"]["answered"] >= 30
+
+
+def test_demo_ctrl_c_stops_both_processes_and_still_writes_results(tmp_path):
+    import re
+    out = tmp_path / "demo"
+    p = subprocess.Popen([PY, "-m", "sim.demo", "--mission", "short", "--out", str(out)], cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    pids = []
+    try:
+        t_end = time.monotonic() + 120
+        buf = ""
+        while time.monotonic() < t_end and p.poll() is None:
+            ch = p.stderr.read(1)
+            buf += ch
+            if not pids:
+                mm = re.search(r"sim pid (\d+) \(.*companion pid (\d+);", buf)
+                if mm:
+                    pids = [int(mm.group(1)), int(mm.group(2))]
+            if re.search(r"frames (\d{2,})", buf):         # flying, >= 10 frames answered
+                break
+        assert pids, buf[-2000:]
+        os.kill(p.pid, signal.SIGINT)                      # Ctrl-C
+        rest, _ = p.communicate(timeout=60)
+    finally:
+        stop(p)
+    assert p.returncode == 130
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["stop_reason"] == "interrupted" and m["frames"]["answered"] >= 10
+    assert (out / "estimate.tum").stat().st_size > 0 and (out / "companion.log").exists()
+    for pid in pids:
+        assert not alive(pid), f"process {pid} left behind"
