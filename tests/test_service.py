@@ -507,3 +507,31 @@ def test_speed_and_odometry_messages_on_the_wire():
             assert m.estimator_type == M.MAV_ESTIMATOR_TYPE_VISION and m.quality == 80
     finally:
         peer.close()
+
+
+def test_slow_vo_does_not_stall_mavlink():
+    """A VO taking 300 ms per frame runs in the worker thread: heartbeats, TIMESYNC and our
+    answers keep flowing; frames in between are dropped (latest-frame policy), counted."""
+    class Slow(StandIn):
+        def process(self, frame, t, attitude, altitude):
+            time.sleep(0.3)
+            return super().process(frame, t, attitude, altitude)
+
+    peer = Peer()
+
+    async def during(svc):
+        await asyncio.sleep(1.0)
+        for i in range(10):                                    # autopilot TIMESYNC requests
+            peer.send(M.MAVLink_timesync_message(0, 1000 + i))
+            await asyncio.sleep(0.2)
+        await asyncio.sleep(0.5)
+    try:
+        svc = run_service(make_cfg(peer, mavlink={"heartbeat_hz": 5.0}), Slow(), during)
+        hb = [t for t, m in peer.timed("HEARTBEAT")]
+        assert len(hb) >= 12 and max(np.diff(hb)) < 0.5       # 5 Hz, never held up by the VO
+        answered = {m.ts1 for m in peer.msgs("TIMESYNC") if m.tc1 != 0}
+        assert {1000 + i for i in range(10)} <= answered
+        assert svc.source.slot.dropped > 10                    # ~30 fps in, ~3 fps processed
+        assert 5 <= svc.stats["frames_processed"] <= 13
+    finally:
+        peer.close()
