@@ -554,6 +554,15 @@ class Service:
                                      frames=dict(src.stats, dropped=src.slot.dropped) if src else None)
             self.notifier.status(f"{'tracking' if not self.lost else 'not tracking'}; "
                                  f"{self.stats['vpe_sent']} estimates sent")
+            if int(now) % 30 == 0 and src is not None:         # a summary line for the journal
+                vo = [v for t, v in self.vo_times if now - t <= 30.0]
+                lat = list(self.latencies)[-300:]
+                log.info("%s; link %s; %d results/30 s, %d sent, %d frames dropped, VO p50 %.1f ms, "
+                         "capture->wire p50 %.1f ms; clock %s",
+                         "tracking" if not self.lost else f"not tracking ({self.last_status_reason[:60]})",
+                         "up" if self.link_up else "DOWN", len(vo), self.stats["vpe_sent"],
+                         src.slot.dropped, float(np.median(vo)) if vo else float("nan"),
+                         float(np.median(lat)) if lat else float("nan"), self.clock.source)
 
     async def _fill_loop(self) -> None:
         """Keep [output] rate_hz while VO results are late (frames dropped while the VO was busy, a
