@@ -383,8 +383,10 @@ class ZenohSource(FrameSource):
 
 class Picamera2Source(FrameSource):  # pragma: no cover - needs a Pi camera and picamera2
     """Raspberry Pi camera through picamera2 (libcamera). Untested here: no Pi camera. The
-    capture time is the request's SensorTimestamp metadata (ns, CLOCK_MONOTONIC domain per
-    libcamera), falling back to time.monotonic() at completion."""
+    capture time is the request's SensorTimestamp metadata (ns, start of exposure of the first
+    row; taken as CLOCK_MONOTONIC or CLOCK_BOOTTIME, whichever it is closer to, and converted to
+    monotonic) plus half the ExposureTime; without it, time.monotonic() at completion minus
+    [frames] latency_s. The Y plane of YUV420 is the gray image."""
     kind = "picamera2"
 
     def __init__(self, spec, width, height, fps=30.0, exposure=-1.0, latency_s=0.0):
@@ -406,8 +408,16 @@ class Picamera2Source(FrameSource):  # pragma: no cover - needs a Pi camera and 
                 t_read = time.monotonic()
                 try:
                     md = req.get_metadata()
-                    ts = md.get("SensorTimestamp")
-                    t = ts / 1e9 if ts else t_read - self.latency_s
+                    ts = md.get("SensorTimestamp")       # ns, start of exposure of the first row
+                    if ts:
+                        ts_s = ts / 1e9
+                        mono, boot = time.monotonic(), time.clock_gettime(time.CLOCK_BOOTTIME)
+                        if abs(boot - ts_s) < abs(mono - ts_s):     # CLOCK_BOOTTIME domain
+                            ts_s -= boot - mono
+                        # mid-exposure of the first row (the rolling-shutter readout is not added)
+                        t = ts_s + md.get("ExposureTime", 0) / 2e6
+                    else:
+                        t = t_read - self.latency_s
                     img = req.make_array("main")[: self.height, : self.width]
                 finally:
                     req.release()
