@@ -162,3 +162,23 @@ def test_upright_and_extended_detector(sequence):
     det = SurfDetector(SurfConfig(upright=True, extended=True), AdaptiveConfig(mode="one-pass"))
     r = det.detect_and_describe(img)
     assert r.descriptors.shape[1] == 128 and np.all(r.keypoints.angle == 270.0)
+
+
+@pytest.mark.parametrize("mode", ["fixed", "per-frame", "in-frame", "one-pass"])
+def test_detector_degenerate_frames(mode):
+    det = SurfDetector(SurfConfig(), AdaptiveConfig(mode=mode, max_iterations=50))
+    flat = det.detect_and_describe(np.full((480, 640), 90, np.uint8))
+    assert flat.n == 0 and flat.descriptors.shape == (0, 64)
+    if mode in ("per-frame", "in-frame"):
+        assert det.h < 400.0                       # adapted downwards, bounded by the floor
+        assert det.h >= 0.1
+    tiny = det.detect_and_describe(np.zeros((8, 8), np.float32))
+    assert tiny.n == 0
+    with pytest.raises(TypeError, match="dtype"):
+        det.detect(np.zeros((48, 64), np.int32))
+    with pytest.raises(ValueError, match="shape"):
+        det.detect(np.zeros((48, 64), np.uint8), mask=np.ones((10, 10), np.uint8))
+    rng = np.random.default_rng(3)
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, (480, 640)).astype(np.float32), (0, 0), 2.0)
+    r = det.detect_and_describe(tex * 3 - 250)     # float32 input, 0-255 scale (clipping not needed)
+    assert r.n > 0 and np.isfinite(r.descriptors).all()
