@@ -133,7 +133,7 @@ class HessianPyramid:
     def _ensure(self, thr: float) -> None:
         if thr >= self._floor:
             return
-        cap = 4096
+        cap = 16384
         while True:
             cf = np.empty((cap, 4), np.float32)
             ci = np.empty((cap, 4), np.int64)
