@@ -141,7 +141,7 @@ def _gauss(seed, frame, idx):
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _maps_kernel(xy, use_xy, kinv, poses, hgrid, lamg, gstep, use_h, K, inv, ox, oy, n0, e0,
-                 maxdist, maps, lam_out):
+                 maxdist, maps):
     """Per pixel: level (bilinear in the grid ``lamg``), ground point(s), remap coordinates.
 
     xy (H, W, 2) undistorted normalised rays (use_xy; else x = (c - cx) / fx, y = (r - cy) / fy
@@ -189,9 +189,6 @@ def _maps_kernel(xy, use_xy, kinv, poses, hgrid, lamg, gstep, use_h, K, inv, ox,
                 w01 = ax * (1.0 - ay)
                 w10 = (1.0 - ax) * ay
                 w11 = ax * ay
-                if kl == 0:
-                    lam_out[r, c] = lamg[iy, ix] * w00 + lamg[iy, ix + 1] * w01 + \
-                        lamg[iy + 1, ix] * w10 + lamg[iy + 1, ix + 1] * w11
                 h = 0.0
                 if use_h:
                     h = hgrid[iy, ix] * w00 + hgrid[iy, ix + 1] * w01 + hgrid[iy + 1, ix] * w10 + \
@@ -239,17 +236,29 @@ def _maps_kernel(xy, use_xy, kinv, poses, hgrid, lamg, gstep, use_h, K, inv, ox,
 
 
 @njit(cache=True, nogil=True)
-def _combine_kernel(imgs, lam, L0, gain, offset, vig, cx, cy, rc2, sigma, shot, seed, frame,
+def _combine_kernel(imgs, lamg, gstep, L0, gain, offset, vig, cx, cy, rc2, sigma, shot, seed, frame,
                     out8, outf, want_float):
-    """Blend the per-level remaps by the pixel's level, average the exposure samples, apply the
-    photometric model; out8 (uint8, rounded and clipped) or outf (float32)."""
+    """Blend the per-level images by the pixel's level (bilinear in the grid ``lamg`` of nodes
+    every ``gstep`` px), average the exposure samples, apply the photometric model; out8 (uint8,
+    rounded and clipped) or outf (float32)."""
     K = imgs.shape[0]
     nL = imgs.shape[1]
     H = imgs.shape[2]
     W = imgs.shape[3]
+    gh = lamg.shape[0]
+    gw = lamg.shape[1]
+    ig = 1.0 / gstep
     for r in range(H):
+        gy = r * ig
+        iy = min(int(gy), gh - 2)
+        ay = gy - iy
         for c in range(W):
-            lv = lam[r, c] - L0
+            gx = c * ig
+            ix = min(int(gx), gw - 2)
+            ax = gx - ix
+            lam = (lamg[iy, ix] * (1.0 - ax) + lamg[iy, ix + 1] * ax) * (1.0 - ay) + \
+                (lamg[iy + 1, ix] * (1.0 - ax) + lamg[iy + 1, ix + 1] * ax) * ay
+            lv = lam - L0
             if lv < 0.0:
                 lv = 0.0
             if lv > nL - 1:
@@ -634,26 +643,59 @@ class Renderer:
         nL = len(levels)
         if relief:
             hgrid = np.ascontiguousarray(hgrid, dtype=np.float64)
-        maps = np.empty((K, nL, H, W, 2), np.float32)
-        lam_px = np.empty((H, W), np.float32)
-        kinv = np.array([1.0 / cam.fx, cam.cx, 1.0 / cam.fy, cam.cy])
-        _maps_kernel(xy, cam.distorted, kinv, poses, hgrid, lam, gstep, relief, K, inv, np.array(ox, np.int64),
-                     np.array(oy, np.int64), float(terr.n0), float(terr.e0), float(maxdist),
-                     maps, lam_px)
         imgs = np.empty((K, nL, H, W), mosaics[0].dtype)
-        fill = float(terr.fill) if imgs.dtype != np.uint8 else float(round(terr.fill))
-        for k in range(K):
-            for li in range(nL):
-                cv2.remap(mosaics[li], maps[k, li], None, cv2.INTER_LINEAR, dst=imgs[k, li],
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=fill)
+        fill = float(terr.fill)
+        uniform = poses.shape[0] == 1 or np.array_equal(poses[0], poses[-1])
+        fast = uniform and not relief and not cam.distorted
+        if fast:
+            # exact plane homography per (sample, level): cv2.warpPerspective, no maps in memory.
+            # Blur samples are the exact sub-poses (constant velocity and rates) between the
+            # exposure's start and end poses.
+            Kinv = np.linalg.inv(cam.K)
+            Pa, Pb = poses[0, 0], poses[0, -1]
+            Ra, Rb = Pa[:9].reshape(3, 3), Pb[:9].reshape(3, 3)
+            rv = cv2.Rodrigues(Ra.T @ Rb)[0].ravel()
+            for k in range(K):
+                f = (k + 0.5) / K if poses.shape[1] > 1 else 0.0
+                Rk = Ra @ cv2.Rodrigues(rv * f)[0]
+                pk = Pa[9:] + f * (Pb[9:] - Pa[9:])
+                # ground (n, e, 1) ~ [p_n R3 - p_z R1; p_e R3 - p_z R2; R3] K^-1 (u, v, 1)
+                Mg = np.array([pk[0] * Rk[2] - pk[2] * Rk[0], pk[1] * Rk[2] - pk[2] * Rk[1], Rk[2]]) @ Kinv
+                for li in range(nL):
+                    A = np.array([[0.0, inv[li], -terr.e0 * inv[li] - 0.5 - ox[li]],
+                                  [inv[li], 0.0, -terr.n0 * inv[li] - 0.5 - oy[li]],
+                                  [0.0, 0.0, 1.0]])
+                    cv2.warpPerspective(mosaics[li], A @ Mg, (W, H), dst=imgs[k, li],
+                                        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                        borderMode=cv2.BORDER_CONSTANT, borderValue=fill)
+            # rays beyond the horizon / farther than maxdist: haze, as in the kernel path
+            if far.any():
+                fb = far.copy()             # a block touching a far node is haze (conservative)
+                fb[:-1] |= far[1:]
+                fb[:, :-1] |= far[:, 1:]
+                farpx = cv2.resize(fb.astype(np.uint8), None, fx=gstep, fy=gstep,
+                                   interpolation=cv2.INTER_NEAREST)[:H, :W].astype(bool)
+                if farpx.shape == (H, W):
+                    imgs[:, :, farpx] = fill
+        else:
+            maps = np.empty((K, nL, H, W, 2), np.float32)
+            kinv = np.array([1.0 / cam.fx, cam.cx, 1.0 / cam.fy, cam.cy])
+            _maps_kernel(xy, cam.distorted, kinv, poses, hgrid, lam, gstep, relief, K, inv,
+                         np.array(ox, np.int64), np.array(oy, np.int64), float(terr.n0), float(terr.e0),
+                         float(maxdist), maps)
+            for k in range(K):
+                for li in range(nL):
+                    cv2.remap(mosaics[li], maps[k, li], None, cv2.INTER_LINEAR, dst=imgs[k, li],
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=fill)
         rc2 = max(cam.cx ** 2, (cam.width - 1 - cam.cx) ** 2) + max(cam.cy ** 2, (cam.height - 1 - cam.cy) ** 2)
         out8 = np.empty((H, W), np.uint8)
         outf = np.empty((H, W) if want_float else (1, 1), np.float32)
-        _combine_kernel(imgs, lam_px, float(L0), float(photo["gain"]), float(photo["offset"]),
+        _combine_kernel(imgs, lam, gstep, float(L0), float(photo["gain"]), float(photo["offset"]),
                         float(photo["vig"]), float(cam.cx), float(cam.cy), float(max(rc2, 1.0)),
                         float(photo["sigma"]), float(photo["shot"]), int(o.seed), int(photo["frame"]),
                         out8, outf, want_float)
-        self.last_info = dict(levels=levels, samples=K, tiles_generated=terr.cache.generated)
+        self.last_info = dict(levels=levels, samples=K, tiles_generated=terr.cache.generated,
+                              path="homography" if fast else "ray map")
         return outf if want_float else out8
 
 
@@ -735,6 +777,86 @@ def _bench(frames: int = 60, seed: int = 0) -> dict:
     return results
 
 
+def _accuracy() -> list[dict]:
+    """Geometric and anti-aliasing accuracy figures (the checks of tests/test_render.py, printed)."""
+    import cv2
+
+    from sim.terrain import OrthoTerrain, ProceduralTerrain
+    rows = []
+    mpp, half, sig = 0.05, 40.0, 0.12
+    H = W = int(2 * half / mpp)
+    north = (H / 2 - np.arange(H) - 0.5) * mpp
+    east = (np.arange(W) + 0.5 - W / 2) * mpp
+    dots = np.array([(n, e) for n in np.arange(-36.0, 36.1, 3.0) for e in np.arange(-36.0, 36.1, 3.0)])
+    img = np.full((H, W), 40.0)
+    for n, e in dots:
+        rs, cs = np.abs(north - n) < 5 * sig, np.abs(east - e) < 5 * sig
+        img[np.ix_(rs, cs)] += 200.0 * np.exp(-(north[rs] - n) ** 2 / (2 * sig ** 2))[:, None] * \
+            np.exp(-(east[cs] - e) ** 2 / (2 * sig ** 2))[None, :]
+    k = np.arange(161)
+    step = 2 * half / 161
+    hill = 4.0 * np.exp(-(((half - (k + 0.5) * step)[:, None] - 3.0) ** 2 +
+                          ((-half + (k + 0.5) * step)[None, :] + 2.0) ** 2) / (2 * 12.0 ** 2))
+    flat_t, hill_t = OrthoTerrain(img, mpp), OrthoTerrain(img, mpp, height=hill)
+
+    def centroid_err(rnd, cam, p, att, relief):
+        terr = rnd.terrain
+        z = -terr.height(dots[:, 0], dots[:, 1]) if relief else np.zeros(len(dots))
+        uv, dep = cam.project(np.c_[dots, z], p, att.roll, att.pitch, att.yaw)
+        im = rnd.render(cam, p, att).astype(float)
+        errs = []
+        good = dep > 0
+        for (u, v), ok in zip(uv, good):
+            if not (ok and 14 < u < cam.width - 15 and 14 < v < cam.height - 15):
+                continue
+            d = np.hypot(*(uv[good] - (u, v)).T)
+            R = int(max(3, min(8, math.floor(0.45 * np.sort(d)[1]))))
+            cu, cv = int(round(u)), int(round(v))
+            sub = im[cv - 2:cv + 3, cu - 2:cu + 3]
+            dy, dx = np.unravel_index(np.argmax(sub), sub.shape)
+            cu, cv = cu + dx - 2, cv + dy - 2
+            w = np.maximum(im[cv - R:cv + R + 1, cu - R:cu + R + 1] - 40.0, 0)
+            w[w < 0.05 * w.max()] = 0
+            ys, xs = np.mgrid[cv - R:cv + R + 1, cu - R:cu + R + 1]
+            errs.append(math.hypot((w * xs).sum() / w.sum() - u, (w * ys).sum() / w.sum() - v))
+        return np.array(errs)
+
+    cam = Camera(320, 240, 250.0, 250.0, 159.5, 119.5)
+    dist = (-0.12, 0.03, 0.0005, -0.0004, 0.0)
+    cases = [("nadir 25 m", cam, (0, 0, -25), (0, 0, 0), False),
+             ("roll 30 deg, 22 m", cam, (-8, 3, -22), (math.radians(30), 0, 0.3), False),
+             ("pitch -30 deg, yaw -1.1", cam, (6, 5, -22), (0, math.radians(-30), -1.1), False),
+             ("mount (3,-8,5) deg + tilt", Camera(320, 240, 250.0, 250.0, 159.5, 119.5, mount=(3, -8, 5)),
+              (2, -4, -28), (math.radians(12), math.radians(15), 2.0), False),
+             ("distortion k1=-0.12, 60 m", Camera(320, 240, 250.0, 250.0, 159.5, 119.5, dist=dist, mount=(0, 10, 0)),
+              (0, 0, -60), (math.radians(20), math.radians(-20), 0.1), False),
+             ("4 m hill, 15 m, relief on", cam, (2, -1, -15), (0, 0, 0), True),
+             ("4 m hill, 40 m, pitch -30", cam, (2, -1, -40), (-0.2, math.radians(-30), 1.0), True)]
+    for name, c, p, a, rel in cases:
+        rnd = Renderer(hill_t if rel else flat_t, RenderOptions(relief=rel))
+        e = centroid_err(rnd, c, np.array(p, float), Attitude(*a), rel)
+        rows.append(dict(check=f"dots vs Camera.project: {name}", n=len(e), mean=float(e.mean()),
+                         max=float(e.max()), unit="px"))
+    # anti-aliasing at 120 m vs an 8x supersampled box-filtered reference
+    terr = ProceduralTerrain(seed=4)
+    small = Camera(160, 120, 500.0, 500.0, 79.5, 59.5)
+    S = 8
+    big = Camera(160 * S, 120 * S, 500.0 * S, 500.0 * S, 80.0 * S - 0.5, 60.0 * S - 0.5)
+    p = np.array([310.0, -140.0, -120.0])
+    att = Attitude(math.radians(8), math.radians(-5), 0.4)
+    ref = cv2.resize(Renderer(terr, RenderOptions(lod=False)).render(big, p, att).astype(np.float32),
+                     (160, 120), interpolation=cv2.INTER_AREA).astype(float)
+    for name, o in (("trilinear LOD (default)", RenderOptions()), ("level 0 only (no AA)", RenderOptions(lod=False))):
+        d = Renderer(terr, o).render(small, p, att).astype(float) - ref
+        F = np.abs(np.fft.fft2(d)) ** 2
+        hf = np.zeros_like(F, bool)
+        hf[30:91, :] = True
+        hf[:, 40:121] = True
+        rows.append(dict(check=f"120 m vs 8x supersampled: {name}", n=d.size, mean=float(np.sqrt(np.mean(d ** 2))),
+                         max=float(np.sqrt(F[hf].sum()) / d.size), unit="DN rms / HF rms"))
+    return rows
+
+
 def _pictures(out_dir: str) -> list[str]:
     """The pictures of docs/renderer.md (procedural terrain at two levels, clean vs hard)."""
     from pathlib import Path
@@ -780,8 +902,18 @@ def main(argv=None) -> int:
     ap.add_argument("--bench", action="store_true", help="time clean and hard 640x480 frames")
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--accuracy", action="store_true", help="print geometric / anti-aliasing accuracy")
     ap.add_argument("--pictures", metavar="DIR", help="write the pictures of docs/renderer.md to DIR")
     a = ap.parse_args(argv)
+    if a.accuracy:
+        rows = _accuracy()
+        if a.json:
+            print(json.dumps(rows, indent=2))
+        else:
+            print(f"{'check':62s} {'n':>6s} {'mean':>8s} {'max':>8s}  unit")
+            for r in rows:
+                print(f"{r['check']:62s} {r['n']:6d} {r['mean']:8.3f} {r['max']:8.3f}  {r['unit']}")
+        return 0
     if a.pictures:
         for f in _pictures(a.pictures):
             print("wrote", f)

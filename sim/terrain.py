@@ -258,22 +258,27 @@ class TiledTerrain:
     def mosaic(self, level: int, rng) -> tuple[np.ndarray, tuple[int, int]]:
         """A contiguous float32 image of level ``level`` covering tile range ``rng`` = (ty0, ty1,
         tx0, tx1) inclusive (rows growing north; level pixel (ty0*T, tx0*T) at index (0, 0)), for
-        cv2.remap. Returns (image, (ty0, tx0)). The last mosaic of each level is kept and reused
-        while the asked range stays inside it; a rebuild adds one tile of slack on every side."""
+        cv2.remap. Returns (image, (ty0', tx0')) with the origin snapped to a multiple of 4 tiles. The
+        last mosaic of each level is kept and reused while the asked range fits it (same origin)."""
         T = self.tile_size
         cache = self.__dict__.setdefault("_mosaics", {})
         if rng is None:
             rng = (0, 0, 0, 0)
         ty0, ty1, tx0, tx1 = (int(v) for v in rng)
+        # the origin is snapped to a multiple of B tiles, so that the same view always gets the
+        # same origin whatever was rendered before (bit-exact determinism of warps that compute
+        # coordinates relative to the mosaic); the far end gets one tile of slack once the view
+        # has moved (a flight then reuses the mosaic)
+        B = 4
+        ty0 = (ty0 // B) * B
+        tx0 = (tx0 // B) * B
         hit = cache.get(level)
         if hit is not None:
             (a0, a1, b0, b1), img = hit
-            if a0 <= ty0 and ty1 <= a1 and b0 <= tx0 and tx1 <= b1:
+            if a0 == ty0 and ty1 <= a1 and b0 == tx0 and tx1 <= b1:
                 return img, (a0, b0)
-        # slack: none for the first mosaic of a level (a single frame needs none), one tile on
-        # every side once the view has moved out of a mosaic (a flight then reuses it)
         slack = 1 if hit is not None else 0
-        ty0, ty1, tx0, tx1 = ty0 - slack, ty1 + slack, tx0 - slack, tx1 + slack
+        ty1, tx1 = ty1 + slack, tx1 + slack
         ny, nx = ty1 - ty0 + 1, tx1 - tx0 + 1
         if ny * T >= 32000 or nx * T >= 32000:
             raise ValueError(f"mosaic: level {level} range {rng} is too large for one remap "
