@@ -6,10 +6,10 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
 
 from companion.surf import describe, detect
 from .test_surf import real_image
+from .test_surf_reference import nearest
 
 THR = 800.0
 
@@ -43,13 +43,12 @@ def repeatability(kp_a, kp_b, A, scale, shape_b, valid_b):
     ins &= (kp_a.size * scale >= 18) & (kp_a.size * scale <= 180)
     ins[ins] &= valid_b[yi[ins], xi[ins]] > 0
     tol = 2.5 * max(1.0, scale)
-    tree = cKDTree(kp_b.pts)
+    pb = kp_b.pts.astype(np.float64)
     hit = 0
     for i in np.flatnonzero(ins):
-        for j in tree.query_ball_point(p[i], tol):
-            if abs(kp_b.size[j] - kp_a.size[i] * scale) <= 0.3 * kp_a.size[i] * scale:
-                hit += 1
-                break
+        near = np.flatnonzero(((pb - p[i]) ** 2).sum(1) <= tol * tol)
+        if np.any(np.abs(kp_b.size[near] - kp_a.size[i] * scale) <= 0.3 * kp_a.size[i] * scale):
+            hit += 1
     return hit / max(1, ins.sum()), int(ins.sum())
 
 
@@ -58,7 +57,7 @@ def match_rate(kp_a, d_a, kp_b, d_b, A, tol, scale=1.0):
     in B whose match lies within ``tol`` px of the true position."""
     p = kp_a.pts @ A[:, :2].T + A[:, 2]
     sel = (kp_a.size * scale >= 18) & (kp_a.size * scale <= 180)
-    nn = cKDTree(d_b).query(d_a[sel], k=1)[1]
+    nn = nearest(d_a[sel], d_b)
     return float(np.mean(np.linalg.norm(kp_b.pts[nn] - p[sel], axis=1) <= tol))
 
 

@@ -8,7 +8,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
 
 from companion.surf import describe, detect
 
@@ -26,15 +25,26 @@ def _ref():
     return load
 
 
+def nearest(a, b):
+    """Index in b of the nearest (L2) row for each row of a (brute force, in chunks)."""
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    out = np.empty(len(a), np.int64)
+    bb = (b * b).sum(1)
+    for i in range(0, len(a), 512):
+        d = bb[None, :] - 2.0 * a[i:i + 512] @ b.T
+        out[i:i + 512] = np.argmin(d, axis=1)
+    return out
+
+
 def match_reference(kp, ref):
     """For each reference keypoint, index of one of ours within 1 px and 20 % in size (-1 if none)."""
-    tree = cKDTree(kp.pts)
-    rp = np.stack([ref["x"], ref["y"]], 1)
-    dist, idx = tree.query(rp, k=6, distance_upper_bound=1.0)
-    out = np.full(len(rp), -1)
-    for i in range(len(rp)):
-        for d, j in zip(dist[i], idx[i]):
-            if np.isfinite(d) and abs(kp.size[j] - ref["size"][i]) <= 0.2 * ref["size"][i]:
+    pts = kp.pts.astype(np.float64)
+    out = np.full(len(ref["x"]), -1)
+    for i, (x, y, s) in enumerate(zip(ref["x"], ref["y"], ref["size"])):
+        d2 = (pts[:, 0] - x) ** 2 + (pts[:, 1] - y) ** 2
+        for j in np.flatnonzero(d2 <= 1.0)[np.argsort(d2[d2 <= 1.0])]:
+            if abs(kp.size[j] - s) <= 0.2 * s:
                 out[i] = j
                 break
     return out
@@ -86,7 +96,7 @@ def correct_match_rate(pa, da, pb, db, H, shape_b, tol=3.0):
     proj = cv2.perspectiveTransform(pa.reshape(-1, 1, 2).astype(np.float64), H).reshape(-1, 2)
     inside = ((proj[:, 0] >= 0) & (proj[:, 0] < shape_b[1]) & (proj[:, 1] >= 0)
               & (proj[:, 1] < shape_b[0]))
-    nn = cKDTree(db).query(da[inside], k=1)[1]
+    nn = nearest(da[inside], db)
     err = np.linalg.norm(pb[nn] - proj[inside], axis=1)
     return float(np.mean(err <= tol)), int(inside.sum())
 
