@@ -139,7 +139,8 @@ class AdaptiveConfig:
                            min=0.0)
     range_min: int = param(700, "lower end of the wanted keypoint count band", "keypoints", min=0)
     range_max: int = param(1300, "upper end of the wanted keypoint count band", "keypoints", min=1)
-    h_min: float = param(0.1, "threshold floor", "", min=0.0)
+    h_min: float = param(0.1, "threshold floor (OpenCV hessianThreshold units; the paper's 0.1 read "
+                         "in these units, see docs/surf.md)", "", min=0.0)
     k: float = param(0.8, "adaptation factor", "", min=0.0, max=1.0, min_open=True, max_open=True)
     max_iterations: int = param(8, "in-frame mode: re-threshold passes at most", "", min=1)
     grid: tuple = param((0, 0), "even spatial spread: grid buckets (cols, rows); (0, 0) = off", "")
