@@ -368,6 +368,7 @@ def orientation(S, xs, ys, sizes, apt, aptw, angles, valid):
     instead of re-summing every sample for every window (same sums, up to float rounding).
     """
     H1, W1 = S.shape
+    Sf = S.ravel()
     ns = apt.shape[0]
     fx = np.zeros(72)
     fy = np.zeros(72)
@@ -394,6 +395,10 @@ def orientation(S, xs, ys, sizes, apt, aptw, angles, valid):
         w = 1.0 / (h * g)
         xk = xs[k]
         yk = ys[k]
+        uh = np.uint64(h)
+        ug = np.uint64(g)
+        uhw = np.uint64(h * W1)
+        ugw = np.uint64(g * W1)
         off = (g - 1) / 2.0
         na = 0
         for q in range(ns):
@@ -403,14 +408,15 @@ def orientation(S, xs, ys, sizes, apt, aptw, angles, valid):
             if y < 0 or y >= H1 - g or x < 0 or x >= W1 - g:
                 continue
             # dx: right half minus left half; dy: top half minus bottom half (OpenCV's patterns)
-            s00 = S[y, x]
-            s0h = S[y, x + h]
-            s0g = S[y, x + g]
-            sh0 = S[y + h, x]
-            shg = S[y + h, x + g]
-            sg0 = S[y + g, x]
-            sgh = S[y + g, x + h]
-            sgg = S[y + g, x + g]
+            o = np.uint64(y * W1 + x)       # flat unsigned: no negative-index handling
+            s00 = Sf[o]
+            s0h = Sf[o + uh]
+            s0g = Sf[o + ug]
+            sh0 = Sf[o + uhw]
+            shg = Sf[o + uhw + ug]
+            sg0 = Sf[o + ugw]
+            sgh = Sf[o + ugw + uh]
+            sgg = Sf[o + ugw + ug]
             # right - left = (s0h + sgg - sgh - s0g) - (s00 + sgh - sg0 - s0h)
             vx = float((2 * s0h + sgg + sg0) - (2 * sgh + s0g + s00)) * w * aptw[q]
             # top - bottom = (s00 + shg - sh0 - s0g) - (sh0 + sgg - sg0 - shg)
@@ -820,6 +826,10 @@ def _patch_level(L, b, x0, y0, sin_d, cos_d, c, weight, patch, add):
     W = L.shape[2]
     sh = 0.5 if b % 2 == 0 else 0.0      # even boxes are centred half a pixel up-left
     img = L[b - 1]
+    imf = img.ravel()
+    one = np.uint64(1)
+    wu = np.uint64(W)
+    wu1 = np.uint64(W + 1)
     xmax = W - 1.0
     ymax = H - 1.0
     for dy in range(21):
@@ -834,10 +844,11 @@ def _patch_level(L, b, x0, y0, sin_d, cos_d, c, weight, patch, add):
             iy = min(int(y), H - 2)
             fx = x - ix
             fy = y - iy
-            p00 = np.float32(img[iy, ix])
-            p01 = np.float32(img[iy, ix + 1])
-            p10 = np.float32(img[iy + 1, ix])
-            p11 = np.float32(img[iy + 1, ix + 1])
+            o = np.uint64(iy * W + ix)       # flat unsigned: no negative-index handling
+            p00 = np.float32(imf[o])
+            p01 = np.float32(imf[o + one])
+            p10 = np.float32(imf[o + wu])
+            p11 = np.float32(imf[o + wu1])
             top = p00 + (p01 - p00) * np.float32(fx)
             bot = p10 + (p11 - p10) * np.float32(fx)
             val = np.float32(weight) * (top + (bot - top) * np.float32(fy))
