@@ -339,7 +339,7 @@ def format_table(m: dict) -> str:
 
 VARIANTS = {
     "attitude": ("companion de-tilts with ATTITUDE (default)", []),
-    "ahrs2": ("companion de-tilts with AHRS2 (stand-in's DCM-like filter)", ["--attitude-source", "AHRS2", "--realtime"]),
+    "ahrs2": ("companion de-tilts with AHRS2 (stand-in's DCM-like filter; lockstep: AHRS2 stamped by arrival)", ["--attitude-source", "AHRS2"]),
     "imu": ("companion's own IMU filter (SCALED_IMU)", ["--attitude-source", "IMU"]),
     "orb": ("ORB features in place of SURF (odometry.detector=orb)", ["--set", "odometry.detector=orb"]),
     "nan-cov": ("covariance ignored by the stand-in: VISO_POS_M_NSE floor only", ["--vision-floor", "0.2", "--set", "attitude.sigma_deg=0.0"]),
@@ -361,6 +361,8 @@ def compare(mission: str, variants: list[str], out_root: Path, extra: list[str])
         m = json.loads(mp.read_text()) if mp.exists() else {}
         m["variant"], m["description"], m["rc"] = v, desc, rc
         rows.append(m)
+        if rc == 130:               # Ctrl-C stops the whole comparison
+            break
     return rows
 
 

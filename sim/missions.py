@@ -137,6 +137,14 @@ class MissionRunner:
     def done(self) -> bool:
         return self.phase == "done"
 
+    def land_now(self, nav_xy, z: float) -> None:
+        """Abort the mission and land at the believed position (failsafe)."""
+        if self.phase in ("land", "done"):
+            return
+        self.phase = "land"
+        self.land_xy = np.asarray(nav_xy, float).copy()
+        self.land_z = float(z)
+
     def update(self, t: float, pos: np.ndarray, vz: float, near_ground: bool = False):
         m = self.m
         dt = max(t - self._last_t, 0.0)

@@ -58,6 +58,7 @@ class SimSettings:
     rangefinder_max_m: float = 100.0
     rangefinder_glitch: float = 0.005
     relief: bool = True                # rangefinder sees the terrain's relief
+    failsafe_s: float = 3.0            # no vision fused this long during the mission -> land
 
 
 @dataclass
@@ -104,6 +105,7 @@ class SimCore:
         self.log_vision: list = []      # (t_capture, t_received, x, y, z, sigma_used, result)
         self.frames: list = []          # (index, t_capture)
         self._acc0: list = []
+        self.failsafe = ""
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -167,11 +169,21 @@ class SimCore:
         if self.ground is not None and self.k % 20 == 0:
             self.air.set_ground_height(self.ground(s.position[0], s.position[1]))
         nav = self.nav()
+        if (self.s.nav == "ekf" and self.runner.phase == "wp" and self.ekf.initialized
+                and t - self.ekf.last_aid_t > self.s.failsafe_s):
+            # EKF failsafe, as ArduPilot's: no position source for failsafe_s in flight -> land
+            # where it believes it is (flying a mission on dead reckoning is how it crashes)
+            self.failsafe = f"no vision fused for {t - self.ekf.last_aid_t:.1f} s at t = {t:.1f} s: landing"
+            self.runner.land_now(nav_xy=self.ekf.pos[:2], z=self.ekf.pos[2])
         near_ground = self.last_range is None and self.rf.true_range(s) < self.rf.min_m
         sp, ff, yaw, idle = self.runner.update(t, nav.position, nav.velocity[2], near_ground)
         if not self.ekf.initialized:
             idle = True
-        self.air.set_motors(*self.ctrl.update(nav, sp, yaw, ff, idle))
+        u = self.ctrl.update(nav, sp, yaw, ff, idle)
+        if not all(np.isfinite(u)):
+            raise FloatingPointError(f"controller output not finite at t = {t:.3f} s (EKF position "
+                                     f"{self.ekf.pos.tolist()}, attitude {self.ekf.attitude})")
+        self.air.set_motors(*u)
         self.air.step()
         self.k += 1
         self.truth = self.air.state()
@@ -191,6 +203,11 @@ class SimCore:
             res = "open-loop"
         else:
             res = self.ekf.fuse_vision(t_capture, pos, cov21, reset_counter)
+            if not (np.all(np.isfinite(self.ekf.pos)) and np.all(np.isfinite(self.ekf.P))):
+                raise FloatingPointError(
+                    f"stand-in EKF state not finite after fusing vision captured at {t_capture:.3f} s "
+                    f"(now {self.t:.3f} s): position {list(pos)}, covariance[0,6,11] "
+                    f"{[cov21[i] for i in (0, 6, 11)]}, reset {reset_counter}")
         from sim.ekf import vision_sigma
         sig = float(vision_sigma(np.asarray(cov21, float), self.s.vision_floor_m, self.s.cov_mode)[0])
         self.log_vision.append((t_capture, self.t if t_received is None else t_received,
@@ -237,6 +254,7 @@ class SimCore:
                                  error_mean_m=round(float(verr.mean()), 3), error_max_m=round(float(verr.max()), 3),
                                  sigma_used_median_m=round(float(np.median(v[:, 5])), 3))
         out["ekf"] = dict(self.ekf.stats)
+        out["failsafe"] = self.failsafe
         out["rangefinder_glitches"] = self.rf.glitches
         return out
 
@@ -427,6 +445,9 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
         return m
 
     reason = "mission complete"
+    if renderer is not None and opts.render:
+        # the first frame compiles the renderer's kernels (seconds): not inside the flight
+        renderer.render(camera, np.array([0.0, 0.0, -20.0 - h_home]), Attitude(0.0, 0.0, 0.0))
     try:
         # ---- wait for the companion (HEARTBEAT on MAVLink, subscriber on the frame key)
         if opts.wait_companion:
@@ -468,10 +489,13 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
                     ahead = core.t / opts.max_speed - (time.monotonic() - wall_fly0)
                     if ahead > 0.002:
                         await asyncio.sleep(ahead)
+                    elif core.k % 40 == 0:
+                        await asyncio.sleep(0)
                 if realtime:
                     lag = core.t - (time.monotonic() - wall0)
-                    if lag > 0:
-                        await asyncio.sleep(lag)
+                    # always yield: MAVLink callbacks and the heartbeat must run even when the
+                    # sim is catching up with the wall clock
+                    await asyncio.sleep(max(lag, 0.0))
                     take_vision()
                     while not answers.empty():
                         vo_docs.append(answers.get_nowait())
@@ -547,6 +571,11 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
         e.metrics = summary(str(e))
         e.core = core
         raise
+    except (FloatingPointError, ArithmeticError, ValueError, np.linalg.LinAlgError) as e:
+        err = WorldError(f"the simulation diverged at t = {core.t:.2f} s: {type(e).__name__}: {e}")
+        err.metrics = summary(str(err))
+        err.core = core
+        raise err from None
     finally:
         hb.cancel()
         try:
