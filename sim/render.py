@@ -63,6 +63,8 @@ class RenderOptions:
     jpeg_quality: int | None = None   # 1..100, None = raw
     rolling_shutter_s: float = 0.0    # s per image row (line readout time); 0 = global shutter
     fps: float = 30.0                 # frame rate (time of frame_index for auto-exposure)
+    map_grid_px: int = 8              # ray map (relief, distortion, rolling shutter) computed every
+                                      # this many px and bilinear in between (0/1 = every pixel, exact)
     lod: bool = True                  # anti-aliasing by pyramid level (False = level 0 only)
     lod_bias: float = -0.5            # added to the level (+ = blurrier); -0.5 matches a box filter
                                       # of the pixel footprint best (the levels are prefiltered)
@@ -96,6 +98,9 @@ class RenderOptions:
         chk("rolling_shutter_s", 0, 0.001)
         chk("fps", 0, lo_open=True)
         chk("lod_bias", -4, 4)
+        chk("map_grid_px", 0, 32)
+        if int(self.map_grid_px) != self.map_grid_px:
+            raise ValueError(f"RenderOptions: map_grid_px = {self.map_grid_px!r} must be a whole number")
         if self.jpeg_quality is not None:
             q = self.jpeg_quality
             if int(q) != q or not 1 <= q <= 100:
@@ -140,12 +145,14 @@ def _gauss(seed, frame, idx):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _maps_kernel(xy, use_xy, kinv, poses, hgrid, lamg, gstep, use_h, K, inv, ox, oy, n0, e0,
+def _maps_kernel(xy, use_xy, kinv, pix, poses, hgrid, lamg, gstep, use_h, K, inv, ox, oy, n0, e0,
                  maxdist, maps):
     """Per pixel: level (bilinear in the grid ``lamg``), ground point(s), remap coordinates.
 
     xy (H, W, 2) undistorted normalised rays (use_xy; else x = (c - cx) / fx, y = (r - cy) / fy
-    from kinv = (1/fx, cx, 1/fy, cy), saving the memory traffic); poses (H, nsub, 12) rows [R_nc row-major, p];
+    from kinv = (1/fx, cx, 1/fy, cy), saving the memory traffic); element (r, c) is the pixel
+    (u0 + du c, v0 + dv r) with pix = (u0, du, v0, dv) (a full frame: (0, 1, 0, 1); a coarse grid
+    of nodes: its spacing and first node); poses (H, nsub, 12) rows [R_nc row-major, p];
     hgrid: ground height at the grid nodes (relief; bilinear between nodes); K: samples along the
     exposure (ground points interpolated between the start and end poses); inv/ox/oy (nL,):
     pixels per metre and mosaic origin (level pixels) of each active level. maps (K, nL, H, W, 2)
@@ -171,7 +178,8 @@ def _maps_kernel(xy, use_xy, kinv, poses, hgrid, lamg, gstep, use_h, K, inv, ox,
         by = oy[l] * 32
         m = maps[k, l]
         for r in range(H):
-            gy = r * ig
+            vr = pix[2] + pix[3] * r
+            gy = vr * ig
             iy = min(int(gy), gh - 2)
             ay = gy - iy
             Pa = poses[r, 0]
@@ -180,9 +188,10 @@ def _maps_kernel(xy, use_xy, kinv, poses, hgrid, lamg, gstep, use_h, K, inv, ox,
             Pb = poses[r, nsub - 1]
             b0, b1, b2, b3, b4, b5, b6, b7, b8 = Pb[0], Pb[1], Pb[2], Pb[3], Pb[4], Pb[5], Pb[6], Pb[7], Pb[8]
             b9, b10, b11 = Pb[9], Pb[10], Pb[11]
-            yr = (r - kinv[3]) * kinv[2]
+            yr = (vr - kinv[3]) * kinv[2]
             for c in range(W):
-                gx = c * ig
+                uc = pix[0] + pix[1] * c
+                gx = uc * ig
                 ix = min(int(gx), gw - 2)
                 ax = gx - ix
                 w00 = (1.0 - ax) * (1.0 - ay)
@@ -197,7 +206,7 @@ def _maps_kernel(xy, use_xy, kinv, poses, hgrid, lamg, gstep, use_h, K, inv, ox,
                     x = xy[r, c, 0]
                     y = xy[r, c, 1]
                 else:
-                    x = (c - kinv[1]) * kinv[0]
+                    x = (uc - kinv[1]) * kinv[0]
                     y = yr
                 dx = a0 * x + a1 * y + a2
                 dy = a3 * x + a4 * y + a5
@@ -405,6 +414,23 @@ class Renderer:
             self._rays.clear()
         self._rays[key] = (xy, G)
         return xy, G
+
+    def _node_rays(self, cam: Camera, g: int):
+        """Undistorted rays (gh2, gw2, 2) of the coarse map nodes and their pixel layout
+        (u0, du, v0, dv): node (i, j) at pixel (u0 + du j, v0 + dv i), one node beyond the frame."""
+        key = ("nodes", g, cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, cam.dist)
+        hit = self._rays.get(key)
+        if hit is None:
+            gw2 = -(-cam.width // g) + 2
+            gh2 = -(-cam.height // g) + 2
+            u0 = (g - 1) / 2.0 - g
+            pix = np.array([u0, float(g), u0, float(g)])
+            u = u0 + g * np.arange(gw2)
+            v = u0 + g * np.arange(gh2)
+            xy = np.ascontiguousarray(np.stack(self._normalize(cam, *np.meshgrid(u, v)), -1), np.float32)
+            hit = (xy, pix)
+            self._rays[key] = hit
+        return hit
 
     @staticmethod
     def _normalize(cam: Camera, u, v):
@@ -647,6 +673,7 @@ class Renderer:
         fill = float(terr.fill)
         uniform = poses.shape[0] == 1 or np.array_equal(poses[0], poses[-1])
         fast = uniform and not relief and not cam.distorted
+        haze = fast
         if fast:
             # exact plane homography per (sample, level): cv2.warpPerspective, no maps in memory.
             # Blur samples are the exact sub-poses (constant velocity and rates) between the
@@ -668,25 +695,46 @@ class Renderer:
                     cv2.warpPerspective(mosaics[li], A @ Mg, (W, H), dst=imgs[k, li],
                                         flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                         borderMode=cv2.BORDER_CONSTANT, borderValue=fill)
-            # rays beyond the horizon / farther than maxdist: haze, as in the kernel path
-            if far.any():
-                fb = far.copy()             # a block touching a far node is haze (conservative)
-                fb[:-1] |= far[1:]
-                fb[:, :-1] |= far[:, 1:]
-                farpx = cv2.resize(fb.astype(np.uint8), None, fx=gstep, fy=gstep,
-                                   interpolation=cv2.INTER_NEAREST)[:H, :W].astype(bool)
-                if farpx.shape == (H, W):
-                    imgs[:, :, farpx] = fill
         else:
-            maps = np.empty((K, nL, H, W, 2), np.float32)
             kinv = np.array([1.0 / cam.fx, cam.cx, 1.0 / cam.fy, cam.cy])
-            _maps_kernel(xy, cam.distorted, kinv, poses, hgrid, lam, gstep, relief, K, inv,
-                         np.array(ox, np.int64), np.array(oy, np.int64), float(terr.n0), float(terr.e0),
-                         float(maxdist), maps)
-            for k in range(K):
-                for li in range(nL):
-                    cv2.remap(mosaics[li], maps[k, li], None, cv2.INTER_LINEAR, dst=imgs[k, li],
-                              borderMode=cv2.BORDER_CONSTANT, borderValue=fill)
+            oxa, oya = np.array(ox, np.int64), np.array(oy, np.int64)
+            g = int(o.map_grid_px)
+            if g > 1:
+                # the ray map on nodes every g px (one extra node around the frame), bilinear in
+                # between by cv2.resize (node j sits at pixel g j + (g - 1) / 2 - g, which is
+                # exactly where resize by g puts it); approximation: see RenderOptions.map_grid_px
+                nx_rays, pixg = self._node_rays(cam, g)
+                gh2, gw2 = nx_rays.shape[:2]
+                vrows = np.clip(np.rint(pixg[2] + pixg[3] * np.arange(gh2)), 0, H - 1).astype(int)
+                cm = np.empty((K, nL, gh2, gw2, 2), np.float32)
+                _maps_kernel(nx_rays, True, kinv, pixg, np.ascontiguousarray(poses[vrows]), hgrid,
+                             lam, gstep, relief, K, inv, oxa, oya, float(terr.n0), float(terr.e0),
+                             float(maxdist), cm)
+                for k in range(K):
+                    for li in range(nL):
+                        full = cv2.resize(cm[k, li], (gw2 * g, gh2 * g), interpolation=cv2.INTER_LINEAR)
+                        cv2.remap(mosaics[li], full[g:g + H, g:g + W], None, cv2.INTER_LINEAR,
+                                  dst=imgs[k, li], borderMode=cv2.BORDER_CONSTANT, borderValue=fill)
+                haze = True
+            else:
+                maps = np.empty((K, nL, H, W, 2), np.float32)
+                _maps_kernel(xy, cam.distorted, kinv, np.array([0.0, 1.0, 0.0, 1.0]), poses, hgrid,
+                             lam, gstep, relief, K, inv, oxa, oya, float(terr.n0), float(terr.e0),
+                             float(maxdist), maps)
+                for k in range(K):
+                    for li in range(nL):
+                        cv2.remap(mosaics[li], maps[k, li], None, cv2.INTER_LINEAR, dst=imgs[k, li],
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=fill)
+                haze = False
+        if haze and far.any():
+            # rays beyond the horizon / farther than maxdist: haze, as in the per-pixel path
+            fb = far.copy()             # a block touching a far node is haze (conservative)
+            fb[:-1] |= far[1:]
+            fb[:, :-1] |= far[:, 1:]
+            farpx = cv2.resize(fb.astype(np.uint8), None, fx=gstep, fy=gstep,
+                               interpolation=cv2.INTER_NEAREST)[:H, :W].astype(bool)
+            if farpx.shape == (H, W):
+                imgs[:, :, farpx] = fill
         rc2 = max(cam.cx ** 2, (cam.width - 1 - cam.cx) ** 2) + max(cam.cy ** 2, (cam.height - 1 - cam.cy) ** 2)
         out8 = np.empty((H, W), np.uint8)
         outf = np.empty((H, W) if want_float else (1, 1), np.float32)
@@ -695,7 +743,8 @@ class Renderer:
                         float(photo["sigma"]), float(photo["shot"]), int(o.seed), int(photo["frame"]),
                         out8, outf, want_float)
         self.last_info = dict(levels=levels, samples=K, tiles_generated=terr.cache.generated,
-                              path="homography" if fast else "ray map")
+                              path="homography" if fast else (f"ray map every {int(o.map_grid_px)} px"
+                                                             if int(o.map_grid_px) > 1 else "ray map per pixel"))
         return outf if want_float else out8
 
 
@@ -833,10 +882,12 @@ def _accuracy() -> list[dict]:
              ("4 m hill, 15 m, relief on", cam, (2, -1, -15), (0, 0, 0), True),
              ("4 m hill, 40 m, pitch -30", cam, (2, -1, -40), (-0.2, math.radians(-30), 1.0), True)]
     for name, c, p, a, rel in cases:
-        rnd = Renderer(hill_t if rel else flat_t, RenderOptions(relief=rel))
-        e = centroid_err(rnd, c, np.array(p, float), Attitude(*a), rel)
-        rows.append(dict(check=f"dots vs Camera.project: {name}", n=len(e), mean=float(e.mean()),
-                         max=float(e.max()), unit="px"))
+        for grid in ((8, 0) if (rel or c.distorted) else (8,)):
+            rnd = Renderer(hill_t if rel else flat_t, RenderOptions(relief=rel, map_grid_px=grid))
+            e = centroid_err(rnd, c, np.array(p, float), Attitude(*a), rel)
+            tag = "" if not (rel or c.distorted) else (" [map every 8 px]" if grid else " [map per pixel]")
+            rows.append(dict(check=f"dots vs Camera.project: {name}{tag}", n=len(e), mean=float(e.mean()),
+                             max=float(e.max()), unit="px"))
     # anti-aliasing at 120 m vs an 8x supersampled box-filtered reference
     terr = ProceduralTerrain(seed=4)
     small = Camera(160, 120, 500.0, 500.0, 79.5, 59.5)
@@ -910,9 +961,9 @@ def main(argv=None) -> int:
         if a.json:
             print(json.dumps(rows, indent=2))
         else:
-            print(f"{'check':62s} {'n':>6s} {'mean':>8s} {'max':>8s}  unit")
+            print(f"{'check':74s} {'n':>6s} {'mean':>8s} {'max':>8s}  unit")
             for r in rows:
-                print(f"{r['check']:62s} {r['n']:6d} {r['mean']:8.3f} {r['max']:8.3f}  {r['unit']}")
+                print(f"{r['check']:74s} {r['n']:6d} {r['mean']:8.3f} {r['max']:8.3f}  {r['unit']}")
         return 0
     if a.pictures:
         for f in _pictures(a.pictures):
