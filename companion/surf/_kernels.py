@@ -121,10 +121,10 @@ def hessian_layer(P, H1, W1, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_
         mo = np.uint64(m)
         for j in range(nju):
             q = base + j
-            dxx = np.float32(_narrow(Pf[q + c0] + Pf[q + c1] - Pf[q + c2] - Pf[q + c3], Pf) - 3 * _narrow(Pf[q + c4] + Pf[q + c5] - Pf[q + c6] - Pf[q + c7], Pf)) * fxx
-            dyy = np.float32(_narrow(Pf[q + c8] + Pf[q + c9] - Pf[q + c10] - Pf[q + c11], Pf) - 3 * _narrow(Pf[q + c12] + Pf[q + c13] - Pf[q + c14] - Pf[q + c15], Pf)) * fxx
-            dxy = np.float32(_narrow(Pf[q + c16] + Pf[q + c17] - Pf[q + c18] - Pf[q + c19], Pf) - _narrow(Pf[q + c20] + Pf[q + c21] - Pf[q + c22] - Pf[q + c23], Pf)
-                             - _narrow(Pf[q + c24] + Pf[q + c25] - Pf[q + c26] - Pf[q + c27], Pf) + _narrow(Pf[q + c28] + Pf[q + c29] - Pf[q + c30] - Pf[q + c31], Pf)) * fxy
+            dxx = np.float32(_narrow(_narrow(Pf[q + c0] + Pf[q + c1] - Pf[q + c2] - Pf[q + c3], Pf) - 3 * _narrow(Pf[q + c4] + Pf[q + c5] - Pf[q + c6] - Pf[q + c7], Pf), Pf)) * fxx
+            dyy = np.float32(_narrow(_narrow(Pf[q + c8] + Pf[q + c9] - Pf[q + c10] - Pf[q + c11], Pf) - 3 * _narrow(Pf[q + c12] + Pf[q + c13] - Pf[q + c14] - Pf[q + c15], Pf), Pf)) * fxx
+            dxy = np.float32(_narrow(_narrow(Pf[q + c16] + Pf[q + c17] - Pf[q + c18] - Pf[q + c19], Pf) - _narrow(Pf[q + c20] + Pf[q + c21] - Pf[q + c22] - Pf[q + c23], Pf)
+                             - _narrow(Pf[q + c24] + Pf[q + c25] - Pf[q + c26] - Pf[q + c27], Pf) + _narrow(Pf[q + c28] + Pf[q + c29] - Pf[q + c30] - Pf[q + c31], Pf), Pf)) * fxy
             orow[j + mo] = dxx * dyy - k081 * dxy * dxy
 
 
