@@ -267,15 +267,18 @@ class TiledTerrain:
         ty0, ty1, tx0, tx1 = (int(v) for v in rng)
         # the origin is snapped to a multiple of B tiles, so that the same view always gets the
         # same origin whatever was rendered before (bit-exact determinism of warps that compute
-        # coordinates relative to the mosaic); the far end gets one tile of slack once the view
-        # has moved (a flight then reuses the mosaic)
+        # coordinates relative to the mosaic). Only the asked tiles are filled in (the rest holds
+        # the fill value and is never sampled); the far end gets one tile of slack once the view
+        # has moved, so a flight reuses the mosaic and just fills in new tiles.
         B = 4
+        need = (ty0, ty1, tx0, tx1)
         ty0 = (ty0 // B) * B
         tx0 = (tx0 // B) * B
         hit = cache.get(level)
         if hit is not None:
-            (a0, a1, b0, b1), img = hit
-            if a0 == ty0 and ty1 <= a1 and b0 == tx0 and tx1 <= b1:
+            (a0, a1, b0, b1), img, filled = hit
+            if a0 == ty0 and need[1] <= a1 and b0 == tx0 and need[3] <= b1:
+                self._fill_mosaic(level, img, filled, a0, b0, need)
                 return img, (a0, b0)
         slack = 1 if hit is not None else 0
         ty1, tx1 = ty1 + slack, tx1 + slack
@@ -283,12 +286,20 @@ class TiledTerrain:
         if ny * T >= 32000 or nx * T >= 32000:
             raise ValueError(f"mosaic: level {level} range {rng} is too large for one remap "
                              f"({ny * T}x{nx * T} px); is the camera looking at the horizon?")
-        img = np.empty((ny * T + 1, nx * T + 1), np.float32)
-        for jy, ty in enumerate(range(ty0, ty1 + 1)):
-            for jx, tx in enumerate(range(tx0, tx1 + 1)):
-                img[jy * T:jy * T + T + 1, jx * T:jx * T + T + 1] = self.tile(level, ty, tx)
-        cache[level] = ((ty0, ty1, tx0, tx1), img)
+        img = np.full((ny * T + 1, nx * T + 1), self.fill, np.float32)
+        filled = np.zeros((ny, nx), bool)
+        self._fill_mosaic(level, img, filled, ty0, tx0, need)
+        cache[level] = ((ty0, ty1, tx0, tx1), img, filled)
         return img, (ty0, tx0)
+
+    def _fill_mosaic(self, level, img, filled, ty0, tx0, need) -> None:
+        T = self.tile_size
+        for ty in range(need[0], need[1] + 1):
+            for tx in range(need[2], need[3] + 1):
+                jy, jx = ty - ty0, tx - tx0
+                if not filled[jy, jx]:
+                    img[jy * T:jy * T + T + 1, jx * T:jx * T + T + 1] = self.tile(level, ty, tx)
+                    filled[jy, jx] = True
 
     def tile(self, level: int, ty: int, tx: int) -> np.ndarray:
         """One (T+1, T+1) float32 tile (through the LRU cache)."""

@@ -97,6 +97,14 @@ def _dot_errors(renderer, cam, p, att, ground_z=None, img=None):
     return np.hypot(*(c - uv[m]).T)
 
 
+@pytest.fixture(scope="module")
+def city():
+    return ProceduralTerrain(seed=11)
+
+
+POSE = (np.array([120.0, 80.0, -30.0]), Attitude(0.05, -0.04, 0.9))
+
+
 @pytest.mark.parametrize("case", [
     dict(p=(0.0, 0.0, -25.0), att=(0.0, 0.0, 0.0)),
     dict(p=(1.3, -2.1, -30.0), att=(0.0, 0.0, 0.7)),
@@ -127,11 +135,11 @@ def test_nadir_view_equals_level_render(dots):
     assert uv[0, 1] < CAM.cy and img[int(round(uv[0, 1])), int(round(uv[0, 0]))] > 150
 
 
-def test_rotation_warp_of_tilted_view_matches_nadir_view():
+def test_rotation_warp_of_tilted_view_matches_nadir_view(city):
     """Ground truth for the perspective correction: K R K^-1 of a tilted frame = nadir frame."""
-    terr = ProceduralTerrain(seed=3, relief_m=3.0)
-    r = Renderer(terr, RenderOptions.clean().replace(relief=True))     # depth-independent, relief on
-    p = np.array([40.0, -25.0, -30.0])
+    assert city.has_relief
+    r = Renderer(city, RenderOptions.clean().replace(relief=True))     # depth-independent, relief on
+    p = np.array([125.0, 75.0, -30.0])
     att = Attitude(math.radians(12), math.radians(-9), 0.6)
     tilted = r.render(CAM, p, att)
     nadir = r.render_nadir(CAM, p, att.yaw).astype(float)
@@ -146,13 +154,13 @@ def test_rotation_warp_of_tilted_view_matches_nadir_view():
     assert np.abs(warped[ok] - nadir[ok]).mean() < 3.0
 
 
-def test_render_equals_terrain_sample_at_ground_points():
-    """The remap/mosaic path agrees with the terrain's own sampler at the ray-ground points
+def test_render_equals_terrain_sample_at_ground_points(city):
+    """The warp/mosaic path agrees with the terrain's own sampler at the ray-ground points
     (also across tile borders, which cross this view)."""
-    terr = ProceduralTerrain(seed=8)
+    terr = city
     r = Renderer(terr)
     cam = Camera(200, 150, 250.0, 250.0, 99.5, 74.5)
-    p = np.array([12.8, 12.8, -12.0])           # over a level-0 tile corner
+    p = np.array([128.0, 76.8, -12.0])          # over a level-0 tile corner
     att = Attitude(0.1, -0.05, 0.3)
     img = r.render(cam, p, att).astype(float)
     v, u = np.mgrid[0:150, 0:200]
@@ -164,12 +172,12 @@ def test_render_equals_terrain_sample_at_ground_points():
     assert d.mean() < 1.0 and np.percentile(d, 99) < 6.0, (d.mean(), np.percentile(d, 99))
 
 
-def test_anti_aliasing_at_120m():
-    terr = ProceduralTerrain(seed=4)
+def test_anti_aliasing_at_120m(city):
+    terr = city
     cam = Camera(160, 120, 500.0, 500.0, 79.5, 59.5)
     S = 8
     big = Camera(160 * S, 120 * S, 500.0 * S, 500.0 * S, (79.5 + 0.5) * S - 0.5, (59.5 + 0.5) * S - 0.5)
-    p = np.array([310.0, -140.0, -120.0])
+    p = np.array([130.0, 90.0, -120.0])
     att = Attitude(math.radians(8), math.radians(-5), 0.4)
     ours = Renderer(terr).render(cam, p, att).astype(float)
     naive = Renderer(terr, RenderOptions(lod=False)).render(cam, p, att).astype(float)
@@ -240,14 +248,6 @@ def test_relief_off_means_flat_even_on_hilly_terrain(hilly_dots):
 
 
 # ------------------------------------------------------------------------------ hard effects
-
-@pytest.fixture(scope="module")
-def city():
-    return ProceduralTerrain(seed=11)
-
-
-POSE = (np.array([120.0, 80.0, -30.0]), Attitude(0.05, -0.04, 0.9))
-
 
 def test_hard_is_deterministic_per_seed(city):
     o = RenderOptions.hard(seed=3).replace(rolling_shutter_s=2e-5)

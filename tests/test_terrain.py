@@ -42,7 +42,9 @@ def test_tiles_match_the_scene_function_and_each_other(world):
 def test_no_seam_across_tile_borders(world):
     """Jumps across tile borders are like jumps anywhere else in the image."""
     T = world.tile_size
-    img, _ = world.mosaic(0, (10, 13, -6, -3))
+    img, (ty0, tx0) = world.mosaic(0, (10, 13, -6, -3))
+    img = img[(10 - ty0) * T:(14 - ty0) * T + 1, (-6 - tx0) * T:(-2 - tx0) * T + 1]
+    assert img.shape == (4 * T + 1, 4 * T + 1)
     d = np.abs(np.diff(img, axis=1))
     border = d[:, [T - 1 + k * T for k in range(1, 4)]].mean()
     inner = d[:, [T // 2 + k * T for k in range(0, 4)]].mean()
