@@ -88,9 +88,9 @@ def test_route_promises(trajs):
 
 
 def test_deterministic_from_seed():
-    a = make_trajectory("fig3", seed=4, fps=30)
-    b = make_trajectory("fig3", seed=4, fps=30)
-    c = make_trajectory("fig3", seed=5, fps=30)
+    a = make_trajectory("square", seed=4, fps=30)
+    b = make_trajectory("square", seed=4, fps=30)
+    c = make_trajectory("square", seed=5, fps=30)
     np.testing.assert_array_equal(a.position, b.position)
     np.testing.assert_array_equal(a.attitude, b.attitude)
     assert np.abs(a.position[:len(c)] - c.position[:len(a)]).max() > 1.0
@@ -162,16 +162,17 @@ def test_hard_telemetry_model(hard_fig3):
 def test_clean_is_exact_and_deterministic(tmp_path):
     from sim.flights import generate_flight, dense_trajectory
     from companion.flight import load_flight
-    a = load_flight(generate_flight("square", tmp_path / "a", seed=1, preset="clean", fps=5,
-                                    duration=4.0, camera=TINY, progress=False))
-    b = load_flight(generate_flight("square", tmp_path / "b", seed=1, preset="clean", fps=5,
-                                    duration=4.0, camera=TINY, progress=False))
+    # fig5 is placed where the seed puts it (no placement search: quick)
+    a = load_flight(generate_flight("fig5", tmp_path / "a", seed=1, preset="clean", fps=5,
+                                    duration=6.0, camera=TINY, progress=False))
+    b = load_flight(generate_flight("fig5", tmp_path / "b", seed=1, preset="clean", fps=5,
+                                    duration=6.0, camera=TINY, progress=False))
     assert (tmp_path / "a" / "telemetry.csv").read_bytes() == (tmp_path / "b" / "telemetry.csv").read_bytes()
     for (_, x), (_, y) in zip(a.iter_frames(), b.iter_frames()):
         np.testing.assert_array_equal(x, y)
     ta, rpy = a.telemetry.attitude_samples()
     th, h = a.telemetry.altitude_samples()
-    tr = _placed(dense_trajectory("square", 1), a)
+    tr = _placed(dense_trajectory("fig5", 1), a)
     truth = tr.sample(ta).attitude
     np.testing.assert_allclose(np.angle(np.exp(1j * (rpy - truth))), 0, atol=1e-7)
     np.testing.assert_allclose(h, -tr.sample(th).position[:, 2], atol=1e-3)   # clean: flat ground
@@ -182,14 +183,14 @@ def test_parts_merge_to_the_same_flight(tmp_path):
     from sim.flights import generate_flight, merge_flight_parts
     from companion.flight import load_flight
     kw = dict(seed=2, preset="hard", fps=5, duration=2.0, camera=TINY, progress=False)
-    a = generate_flight("square", tmp_path / "a", frame_range=(0, 4), **kw)
-    b = generate_flight("square", tmp_path / "b", frame_range=(4, 100), **kw)
-    whole = load_flight(generate_flight("square", tmp_path / "w", **kw))
+    a = generate_flight("fig5", tmp_path / "a", frame_range=(0, 4), **kw)
+    b = generate_flight("fig5", tmp_path / "b", frame_range=(4, 100), **kw)
+    whole = load_flight(generate_flight("fig5", tmp_path / "w", **kw))
     assert merge_flight_parts(a, b) == len(whole) == 11
     merged = load_flight(a)
     np.testing.assert_array_equal(merged.frame_times, whole.frame_times)
     for (_, x), (_, y) in zip(merged.iter_frames(), whole.iter_frames()):
         np.testing.assert_array_equal(x, y)
-    c = generate_flight("square", tmp_path / "c", frame_range=(3, 100), **kw)
+    c = generate_flight("fig5", tmp_path / "c", frame_range=(3, 100), **kw)
     with pytest.raises(ValueError, match="starts at frame 3"):
         merge_flight_parts(a, c)
