@@ -652,7 +652,8 @@ class Renderer:
             b_ = [g for s, rr, g in subs if s == 1]
             blur_px = max(np.nanmax(np.hypot(b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]) / fp, initial=0.0)
                           for a, b in zip(a_, b_))
-            K = int(np.clip(math.ceil(blur_px), 1, o.blur_samples_max))
+            # samples at most ~1 px apart along the blur; below 0.3 px the blur is not worth one
+            K = 1 if blur_px < 0.3 else int(np.clip(math.ceil(blur_px + 0.5), 2, o.blur_samples_max))
         N = np.concatenate([g[..., 0][okg] for _, _, g in subs])
         E = np.concatenate([g[..., 1][okg] for _, _, g in subs])
         Lm = np.concatenate([lam[okg] for _ in subs])
