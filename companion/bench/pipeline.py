@@ -24,6 +24,12 @@ def add_arguments(p):
                    help="comma list of: paper, klt, default, fixed-low (SURF with a fixed low "
                    "threshold), baseline")
     p.add_argument("--estimator-trials", type=int, default=30, help="match sets per estimator")
+    p.add_argument("--evaluate", metavar="DIR", help="instead: accuracy of the VO (and --odometry "
+                   "overrides) and the baseline on this flight folder with ground truth, plus the "
+                   "NEES of the VO's horizontal covariance")
+    p.add_argument("--odometry", metavar="JSON", default="{}", help="[odometry] overrides for "
+                   "--evaluate, e.g. '{\"tracker\": \"klt\"}'")
+    p.add_argument("--no-baseline", action="store_true", help="--evaluate: skip the baseline")
 
 
 def _frames(args, cam):
@@ -120,8 +126,53 @@ def _estimators(trials):
     return rows
 
 
-def run(args) -> dict:
+def evaluate_flight(path, n=None, odometry=None, baseline=True) -> dict:
+    """VO (config defaults + ``odometry`` overrides) and baseline accuracy on a flight folder, via
+    companion.replay/companion.evaluation; NEES = mean over frames of e_x^2/var_x (per axis,
+    after removing the first pose), 1 for an honest covariance."""
     from companion.config import Config
+    from companion.evaluation import evaluate
+    from companion.flight import load_flight, read_tum
+    from companion.odometry import VisualOdometry
+    from companion.odometry.baseline import BaselineOdometry
+    from companion.replay import replay
+    fl = load_flight(path)
+    gt = read_tum(f"{path}/groundtruth.tum")
+    cfg = Config().replace(odometry=odometry) if odometry else Config()
+    cands = [("vo", VisualOdometry(cfg, fl.camera))]
+    if baseline:
+        cands.append(("baseline", BaselineOdometry(Config(), fl.camera)))
+    out = {"flight": str(path), "odometry_overrides": odometry or {}}
+    for name, vo in cands:
+        r = replay(fl, vo, progress=True, stop=n)
+        m = evaluate(r.t, r.positions, r.yaws, gt, statuses=r.statuses, keyframes=r.keyframes)
+        m.pop("errors", None)
+        keep = {k: m[k] for k in ("frames", "frames_lost", "keyframes", "path_length_m", "ate_rmse_m",
+                                  "ate_pct", "final_drift_m", "final_drift_pct", "max_frame_error_m")
+                if k in m}
+        keep["ms_per_frame"] = float(np.mean(r.wall_ms))
+        if name == "vo":
+            gi = np.array([gt[np.argmin(np.abs(gt[:, 0] - t))] for t in r.t])
+            ok = np.isfinite(r.positions[:, 0])
+            i0 = int(np.flatnonzero(ok)[0])
+            err = (r.positions[:, :2] - r.positions[i0, :2]) - (gi[:, 1:3] - gi[i0, 1:3])
+            var = np.array([e.covariance[0] for e in r.estimates])
+            good = ok & np.isfinite(var) & (var > 0)
+            keep["nees_per_axis"] = float(np.mean((err[good] ** 2).sum(1) / var[good] / 2.0))
+            keep["sigma_xy_median_m"] = float(np.median(np.sqrt(var[good])))
+        out[name] = keep
+    rows = [dict(mode=k, **v) for k, v in out.items() if isinstance(v, dict) and "frames" in v]
+    print(common.table(rows, ["mode", "frames", "keyframes", "path_length_m", "final_drift_pct",
+                              "ate_pct", "max_frame_error_m", "ms_per_frame", "nees_per_axis"],
+                       f"accuracy on {path}"))
+    return out
+
+
+def run(args) -> dict:
+    import json
+    from companion.config import Config
+    if args.evaluate:
+        return evaluate_flight(args.evaluate, None, json.loads(args.odometry), not args.no_baseline)
     from companion.geometry import Camera
     common.single_thread()
     cfg = Config()
