@@ -271,6 +271,16 @@ class InsEkf:
         self.stats["range_fused" if ok else "range_rejected"] += 1
         return ok
 
+    def fuse_position(self, pos: np.ndarray, sigma: float) -> bool:
+        """A GPS-like position (NED m, 1-sigma m), fused now. Used by the open-loop mode, where
+        the stand-in's EKF is aided by the truth + noise so that its ATTITUDE is that of a
+        well-aided autopilot while the VO is only logged."""
+        ok = self._fuse(np.asarray(pos, float) - self.pos, np.eye(3, 15), np.full(3, sigma), self.p.gate)
+        if ok:
+            self.last_aid_t = self.t
+            self.aiding = True
+        return ok
+
     def fuse_baro(self, height: float) -> bool:
         """Barometric height above the start point (m, up positive)."""
         return self._fuse(np.array([-height - self.pos[2]]), np.eye(1, 15, 2),

@@ -106,6 +106,7 @@ class SimCore:
         self.frames: list = []          # (index, t_capture)
         self._acc0: list = []
         self.failsafe = ""
+        self._gps_rng = np.random.default_rng(rng.integers(1 << 31))
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -166,6 +167,9 @@ class SimCore:
                         self.outbox.append(Sample(kind, t, (self.ekf.attitude, tuple(self.ekf.rates))))
                     else:
                         self.outbox.append(Sample(kind, t, (self.ahrs.attitude,)))
+        if self.s.nav == "truth" and self.ekf.initialized and self.k % int(self.s.physics_hz / 10) == 0:
+            # open loop: a GPS-aided autopilot (truth + 0.1 m noise at 10 Hz); the VO is only logged
+            self.ekf.fuse_position(s.position + self._gps_rng.normal(0.0, 0.1, 3), 0.1)
         if self.ground is not None and self.k % 20 == 0:
             self.air.set_ground_height(self.ground(s.position[0], s.position[1]))
         nav = self.nav()
