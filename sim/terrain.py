@@ -256,7 +256,7 @@ class TiledTerrain:
         return np.zeros(n.shape)
 
     def mosaic(self, level: int, rng) -> tuple[np.ndarray, tuple[int, int]]:
-        """A contiguous float32 image of level ``level`` covering tile range ``rng`` = (ty0, ty1,
+        """A contiguous uint8 image (tiles rounded) of level ``level`` covering tile range ``rng`` = (ty0, ty1,
         tx0, tx1) inclusive (rows growing north; level pixel (ty0*T, tx0*T) at index (0, 0)), for
         cv2.remap. Returns (image, (ty0', tx0')) with the origin snapped to a multiple of 4 tiles. The
         last mosaic of each level is kept and reused while the asked range fits it (same origin)."""
@@ -286,7 +286,7 @@ class TiledTerrain:
         if ny * T >= 32000 or nx * T >= 32000:
             raise ValueError(f"mosaic: level {level} range {rng} is too large for one remap "
                              f"({ny * T}x{nx * T} px); is the camera looking at the horizon?")
-        img = np.full((ny * T + 1, nx * T + 1), self.fill, np.float32)
+        img = np.full((ny * T + 1, nx * T + 1), round(self.fill), np.uint8)
         filled = np.zeros((ny, nx), bool)
         self._fill_mosaic(level, img, filled, ty0, tx0, need)
         cache[level] = ((ty0, ty1, tx0, tx1), img, filled)
@@ -298,7 +298,8 @@ class TiledTerrain:
             for tx in range(need[2], need[3] + 1):
                 jy, jx = ty - ty0, tx - tx0
                 if not filled[jy, jx]:
-                    img[jy * T:jy * T + T + 1, jx * T:jx * T + T + 1] = self.tile(level, ty, tx)
+                    img[jy * T:jy * T + T + 1, jx * T:jx * T + T + 1] = np.clip(
+                        np.rint(self.tile(level, ty, tx)), 0, 255)
                     filled[jy, jx] = True
 
     def tile(self, level: int, ty: int, tx: int) -> np.ndarray:
