@@ -103,7 +103,7 @@ def run(args) -> dict:
     from companion.config import AdaptiveConfig, SurfConfig
     from companion.surf import HessianPyramid, SurfDetector, describe, detect
     from companion.surf import _kernels as K
-    from companion.surf.describe import _DW, box_levels
+    from companion.surf.describe import _DW, box_levels, level_choice
     from companion.surf.detect import _APT, _APTW
 
     common.single_thread()
@@ -147,7 +147,7 @@ def run(args) -> dict:
             "pyramid": stage_pyr,
             "nms": stage_nms,
             "orientation": stage_ori,
-            "levels": lambda: box_levels(img, kp.size, False),
+            "levels": lambda: box_levels(img, level_choice(kp.size, False)),
             "describe_exact": lambda: describe(img, kp, exact=True),
         }, repeat)
         rows.append({"image": name, "threshold": round(thr, 1), "keypoints": len(kp),

@@ -208,7 +208,9 @@ def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0):
     cap = out_f.shape[0]
     A = np.empty((3, 3))
     b = np.empty(3)
-    flag = np.empty(max(C, 1), np.bool_)
+    nw = (max(C, 1) + 7) // 8
+    flag = np.zeros(8 * nw, np.uint8)
+    fw = flag.view(np.uint64)        # 8 flags per word: skip empty words at once
     for l in range(1, nl - 1):
         size = sizes[l]
         margin = (sizes[l + 1] // 2) // step + 1
@@ -220,69 +222,77 @@ def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0):
             continue
         D1f = D1.ravel()
         one = np.uint64(1)
+        cu = np.uint64(C)
         nju = np.uint64(nj)
+        nwr = (nj + 7) // 8
+        for q in range(nj, 8 * nwr):
+            flag[q] = 0
         for i in range(margin, R - margin):
             # vectorised pre-pass over the row (flat unsigned indices): above threshold and
-            # above both row neighbours
+            # above its 4 neighbours in the layer; then only non-zero 8-flag words are visited
             rb = np.uint64(i * C + margin)
             for q in range(nju):
                 pq = rb + q
                 v = D1f[pq]
-                flag[q] = (v > thr) & (v > D1f[pq - one]) & (v > D1f[pq + one])
-            for q in range(nj):
-                if not flag[q]:
+                flag[q] = ((v > thr) & (v > D1f[pq - one]) & (v > D1f[pq + one])
+                           & (v > D1f[pq - cu]) & (v > D1f[pq + cu]))
+            for wq in range(nwr):
+                if fw[wq] == 0:
                     continue
-                j = q + margin
-                v = D1[i, j]
-                if not (v > D1[i - 1, j - 1] and v > D1[i - 1, j] and v > D1[i - 1, j + 1]
-                        and v > D1[i + 1, j - 1] and v > D1[i + 1, j] and v > D1[i + 1, j + 1]):
-                    continue
-                ismax = True
-                for dd in range(2):
-                    D = D0 if dd == 0 else D2
-                    for di in range(-1, 2):
-                        for dj in range(-1, 2):
-                            if not v > D[i + di, j + dj]:
-                                ismax = False
+                for q in range(8 * wq, 8 * wq + 8):
+                    if flag[q] == 0:
+                        continue
+                    j = q + margin
+                    v = D1[i, j]
+                    if not (v > D1[i - 1, j - 1] and v > D1[i - 1, j + 1]
+                            and v > D1[i + 1, j - 1] and v > D1[i + 1, j + 1]):
+                        continue
+                    ismax = True
+                    for dd in range(2):
+                        D = D0 if dd == 0 else D2
+                        for di in range(-1, 2):
+                            for dj in range(-1, 2):
+                                if not v > D[i + di, j + dj]:
+                                    ismax = False
+                        if not ismax:
+                            break
                     if not ismax:
-                        break
-                if not ismax:
-                    continue
-                # Brown & Lowe: one Newton step on a 3D quadratic (central differences)
-                b[0] = -(D1[i, j + 1] - D1[i, j - 1]) / 2.0
-                b[1] = -(D1[i + 1, j] - D1[i - 1, j]) / 2.0
-                b[2] = -(D2[i, j] - D0[i, j]) / 2.0
-                dxy = (D1[i + 1, j + 1] - D1[i + 1, j - 1] - D1[i - 1, j + 1] + D1[i - 1, j - 1]) / 4.0
-                dxs = (D2[i, j + 1] - D2[i, j - 1] - D0[i, j + 1] + D0[i, j - 1]) / 4.0
-                dys = (D2[i + 1, j] - D2[i - 1, j] - D0[i + 1, j] + D0[i - 1, j]) / 4.0
-                A[0, 0] = D1[i, j - 1] - 2.0 * v + D1[i, j + 1]
-                A[1, 1] = D1[i - 1, j] - 2.0 * v + D1[i + 1, j]
-                A[2, 2] = D0[i, j] - 2.0 * v + D2[i, j]
-                A[0, 1] = dxy
-                A[1, 0] = dxy
-                A[0, 2] = dxs
-                A[2, 0] = dxs
-                A[1, 2] = dys
-                A[2, 1] = dys
-                ok, x0, x1, x2 = _solve3(A, b)
-                if not ok or (x0 == 0.0 and x1 == 0.0 and x2 == 0.0):
-                    continue
-                if abs(x0) > 1.0 or abs(x1) > 1.0 or abs(x2) > 1.0:
-                    continue
-                if n >= cap:
-                    return -1
-                sum_i = step * (i - (size // 2) // step)
-                sum_j = step * (j - (size // 2) // step)
-                ds = size - sizes[l - 1]
-                out_f[n, 0] = sum_j + (size - 1) * 0.5 + x0 * step
-                out_f[n, 1] = sum_i + (size - 1) * 0.5 + x1 * step
-                out_f[n, 2] = np.rint(size + x2 * ds)
-                out_f[n, 3] = v
-                out_i[n, 0] = octave
-                out_i[n, 1] = size
-                out_i[n, 2] = sum_i
-                out_i[n, 3] = sum_j
-                n += 1
+                        continue
+                    # Brown & Lowe: one Newton step on a 3D quadratic (central differences)
+                    b[0] = -(D1[i, j + 1] - D1[i, j - 1]) / 2.0
+                    b[1] = -(D1[i + 1, j] - D1[i - 1, j]) / 2.0
+                    b[2] = -(D2[i, j] - D0[i, j]) / 2.0
+                    dxy = (D1[i + 1, j + 1] - D1[i + 1, j - 1] - D1[i - 1, j + 1] + D1[i - 1, j - 1]) / 4.0
+                    dxs = (D2[i, j + 1] - D2[i, j - 1] - D0[i, j + 1] + D0[i, j - 1]) / 4.0
+                    dys = (D2[i + 1, j] - D2[i - 1, j] - D0[i + 1, j] + D0[i - 1, j]) / 4.0
+                    A[0, 0] = D1[i, j - 1] - 2.0 * v + D1[i, j + 1]
+                    A[1, 1] = D1[i - 1, j] - 2.0 * v + D1[i + 1, j]
+                    A[2, 2] = D0[i, j] - 2.0 * v + D2[i, j]
+                    A[0, 1] = dxy
+                    A[1, 0] = dxy
+                    A[0, 2] = dxs
+                    A[2, 0] = dxs
+                    A[1, 2] = dys
+                    A[2, 1] = dys
+                    ok, x0, x1, x2 = _solve3(A, b)
+                    if not ok or (x0 == 0.0 and x1 == 0.0 and x2 == 0.0):
+                        continue
+                    if abs(x0) > 1.0 or abs(x1) > 1.0 or abs(x2) > 1.0:
+                        continue
+                    if n >= cap:
+                        return -1
+                    sum_i = step * (i - (size // 2) // step)
+                    sum_j = step * (j - (size // 2) // step)
+                    ds = size - sizes[l - 1]
+                    out_f[n, 0] = sum_j + (size - 1) * 0.5 + x0 * step
+                    out_f[n, 1] = sum_i + (size - 1) * 0.5 + x1 * step
+                    out_f[n, 2] = np.rint(size + x2 * ds)
+                    out_f[n, 3] = v
+                    out_i[n, 0] = octave
+                    out_i[n, 1] = size
+                    out_i[n, 2] = sum_i
+                    out_i[n, 3] = sum_j
+                    n += 1
     return n
 
 
@@ -401,7 +411,29 @@ def orientation(S, xs, ys, sizes, apt, aptw, angles, valid):
         ugw = np.uint64(g * W1)
         off = (g - 1) / 2.0
         na = 0
-        for q in range(ns):
+        # all samples inside (the usual case): one branch-free loop (vectorisable), else the
+        # per-sample test below
+        rx = 6.0 * s + 1.0
+        if (xk - rx - off >= 0.0 and xk + rx - off < W1 - g - 1
+                and yk - rx - off >= 0.0 and yk + rx - off < H1 - g - 1):
+            bxk = xk - off + 0.5
+            byk = yk - off + 0.5
+            for q in range(ns):
+                x = int(math.floor(bxk + apt[q, 0] * s))
+                y = int(math.floor(byk + apt[q, 1] * s))
+                o = np.uint64(y * W1 + x)
+                s00 = Sf[o]
+                s0h = Sf[o + uh]
+                s0g = Sf[o + ug]
+                sh0 = Sf[o + uhw]
+                shg = Sf[o + uhw + ug]
+                sg0 = Sf[o + ugw]
+                sgh = Sf[o + ugw + uh]
+                sgg = Sf[o + ugw + ug]
+                X[q] = float((2 * s0h + sgg + sg0) - (2 * sgh + s0g + s00)) * w * aptw[q]
+                Y[q] = float((s00 + 2 * shg + sg0) - (2 * sh0 + s0g + sgg)) * w * aptw[q]
+            na = ns
+        for q in range(ns if na == 0 else 0):
             # cvRound; floor(v + 0.5) differs from round-half-even only on exact .5 ties
             x = int(math.floor(xk + apt[q, 0] * s - off + 0.5))
             y = int(math.floor(yk + apt[q, 1] * s - off + 0.5))
@@ -819,70 +851,71 @@ def _gradients(patch, DW, DXa, DYa):
 
 
 @njit(fastmath=True, **_NB)
-def _patch_level(L, b, x0, y0, sin_d, cos_d, c, weight, patch, add):
-    """patch (+)= weight * bilinear samples of box-filtered level ``L[b-1]`` at OpenCV's rotated
-    patch-pixel centres (coordinates clamped to the image = border replication)."""
-    H = L.shape[1]
-    W = L.shape[2]
-    sh = 0.5 if b % 2 == 0 else 0.0      # even boxes are centred half a pixel up-left
-    img = L[b - 1]
-    imf = img.ravel()
+def _sample_level(imf, H, W, sh, x0, y0, cc, cs, U, V, patch):
+    """patch (441,) = bilinear samples of one level (flat uint8/float ``imf``, H x W) at OpenCV's
+    rotated patch-pixel centres ``(x0 + sh + U cc + V cs, y0 + sh - U cs + V cc)`` (U, V = patch
+    column/row - 10; cc = c cos, cs = c sin of the descriptor direction), coordinates clamped to
+    the image (= border replication). float32, branch-free: LLVM vectorises the address and
+    interpolation arithmetic."""
+    f0 = np.float32(0.0)
+    xmax = np.float32(W - 1)
+    ymax = np.float32(H - 1)
+    bx = np.float32(x0 + sh)
+    by = np.float32(y0 + sh)
+    ccf = np.float32(cc)
+    csf = np.float32(cs)
+    wi = np.int32(W)
+    w2 = np.int32(W - 2)
+    h2 = np.int32(H - 2)
     one = np.uint64(1)
     wu = np.uint64(W)
     wu1 = np.uint64(W + 1)
-    xmax = W - 1.0
-    ymax = H - 1.0
-    for dy in range(21):
-        v = (dy - 10) * c
-        bx = x0 + v * sin_d + sh
-        by = y0 + v * cos_d + sh
-        for dx in range(21):
-            u = (dx - 10) * c
-            x = min(max(bx + u * cos_d, 0.0), xmax)
-            y = min(max(by - u * sin_d, 0.0), ymax)
-            ix = min(int(x), W - 2)
-            iy = min(int(y), H - 2)
-            fx = x - ix
-            fy = y - iy
-            o = np.uint64(iy * W + ix)       # flat unsigned: no negative-index handling
-            p00 = np.float32(imf[o])
-            p01 = np.float32(imf[o + one])
-            p10 = np.float32(imf[o + wu])
-            p11 = np.float32(imf[o + wu1])
-            top = p00 + (p01 - p00) * np.float32(fx)
-            bot = p10 + (p11 - p10) * np.float32(fx)
-            val = np.float32(weight) * (top + (bot - top) * np.float32(fy))
-            if add:
-                patch[dy, dx] += val
-            else:
-                patch[dy, dx] = val
+    for q in range(441):
+        u = U[q]
+        v = V[q]
+        x = min(max(bx + u * ccf + v * csf, f0), xmax)
+        y = min(max(by - u * csf + v * ccf, f0), ymax)
+        ix = min(np.int32(x), w2)
+        iy = min(np.int32(y), h2)
+        fx = x - np.float32(ix)
+        fy = y - np.float32(iy)
+        o = np.uint64(iy * wi + ix)          # flat unsigned: no negative-index handling
+        p00 = np.float32(imf[o])
+        p01 = np.float32(imf[o + one])
+        p10 = np.float32(imf[o + wu])
+        p11 = np.float32(imf[o + wu1])
+        top = p00 + (p01 - p00) * fx
+        bot = p10 + (p11 - p10) * fx
+        patch[q] = top + (bot - top) * fy
 
 
 @njit(fastmath=True, **_NB)
-def describe_levels_kernel(L, S, xs, ys, sizes, angles, upright, extended, DW, out):
+def describe_levels_kernel(L, S, xs, ys, sizes, angles, lev, upright, extended, DW, UV, out):
     """SURF descriptor, fast approximation of OpenCV's (see ``describe_kernel``), constant cost
     per keypoint. OpenCV's patch pixel is (up to uint8 rounding) the image convolved with its
     bilinear tent and then averaged over a c x c cell (c = window/patch ratio ~ s), rotated.
-    Here: bilinear samples, at the same 21x21 rotated centres, of box-filtered images
-    ``L[b-1]`` = box_b * image (b = 1 .. len(L)), which is box_b * tent; the two levels around
-    c are blended so that the kernel's second moment equals OpenCV's (b**2 -> c**2; upright,
-    which OpenCV samples by nearest pixel: c**2 - 2). Keypoints with c beyond the largest
-    level use :func:`_patch_integral`. Needs H, W >= 2."""
-    nb = L.shape[0]
+    Here: bilinear samples, at the same 21x21 rotated centres, of the box-filtered image
+    ``L[lev[k]-1]`` = box_b * image, i.e. box_b * tent, b chosen by :func:`level_choice` so that
+    the kernel's second moment is nearest OpenCV's. ``lev[k] == 0``: the cell is larger than the
+    largest level; :func:`_patch_integral` is used. ``UV`` (2, 441) float32 = patch column/row
+    offsets from the centre. Needs H, W >= 2."""
+    H = L.shape[1]
+    W = L.shape[2]
     P = 20
     patch = np.empty((P + 1, P + 1), np.float32)
+    pf = patch.ravel()
     DXa = np.empty((P, P), np.float32)
     DYa = np.empty((P, P), np.float32)
+    U = UV[0]
+    V = UV[1]
     for k in range(xs.shape[0]):
         s = np.float32(sizes[k]) * np.float32(1.2) / np.float32(9.0)
         ws = int((P + 1) * s)
         if ws < 1:
             ws = 1
         c = ws / float(P + 1)
-        t = c * c - 2.0 if upright else c * c + 1.0
-        if t < 1.0:
-            t = 1.0
-        if t > nb * nb:
+        b = lev[k]
+        if b <= 0:
             _patch_integral(S, xs[k], ys[k], angles[k], c, upright, patch)
         else:
             x0 = xs[k]
@@ -898,18 +931,8 @@ def describe_levels_kernel(L, S, xs, ys, sizes, angles, upright, extended, DW, o
                 d = angles[k] * (math.pi / 180.0)
                 sin_d = -math.sin(d)
                 cos_d = math.cos(d)
-            blo = min(int(math.sqrt(t)), nb)
-            wlo = 1.0
-            if blo < nb:
-                wlo = ((blo + 1) * (blo + 1) - t) / (2 * blo + 1)
-            # mostly one level dominates: snap (second moment off by < 0.3 of a level step,
-            # median descriptor change ~0.002) and sample once; else blend the two
-            if wlo >= 0.7:
-                _patch_level(L, blo, x0, y0, sin_d, cos_d, c, 1.0, patch, False)
-            elif wlo <= 0.3:
-                _patch_level(L, blo + 1, x0, y0, sin_d, cos_d, c, 1.0, patch, False)
-            else:
-                _patch_level2(L, blo, blo + 1, wlo, x0, y0, sin_d, cos_d, c, patch)
+            sh = 0.5 if b % 2 == 0 else 0.0      # even boxes are centred half a pixel up-left
+            _sample_level(L[b - 1].ravel(), H, W, sh, x0, y0, c * cos_d, c * sin_d, U, V, pf)
         _gradients(patch, DW, DXa, DYa)
         _accumulate(DXa, DYa, extended, out, k)
 
@@ -983,47 +1006,3 @@ def _accumulate(DXa, DYa, extended, out, k):
     sc = 1.0 / (math.sqrt(sq) + 1.1920929e-07)
     for q in range(dsize):
         out[k, q] *= sc
-
-
-@njit(fastmath=True, **_NB)
-def _patch_level2(L, blo, bhi, wlo, x0, y0, sin_d, cos_d, c, patch):
-    """patch = wlo * bilinear(L[blo-1]) + (1 - wlo) * bilinear(L[bhi-1]) at OpenCV's rotated
-    patch-pixel centres, one pass (coordinates clamped to the image = border replication).
-    Even box sides are centred half a pixel up-left, so they are sampled half a pixel later."""
-    H = L.shape[1]
-    W = L.shape[2]
-    shl = 0.5 if blo % 2 == 0 else 0.0
-    shh = 0.5 if bhi % 2 == 0 else 0.0
-    A = L[blo - 1]
-    B = L[bhi - 1]
-    wl = np.float32(wlo)
-    wh = np.float32(1.0 - wlo)
-    xmax = W - 1.0
-    ymax = H - 1.0
-    for dy in range(21):
-        v = (dy - 10) * c
-        bx = x0 + v * sin_d
-        by = y0 + v * cos_d
-        for dx in range(21):
-            u = (dx - 10) * c
-            xr = bx + u * cos_d
-            yr = by - u * sin_d
-            x = min(max(xr + shl, 0.0), xmax)
-            y = min(max(yr + shl, 0.0), ymax)
-            ix = min(int(x), W - 2)
-            iy = min(int(y), H - 2)
-            fx = np.float32(x - ix)
-            fy = np.float32(y - iy)
-            t0 = np.float32(A[iy, ix]) + (np.float32(A[iy, ix + 1]) - np.float32(A[iy, ix])) * fx
-            t1 = np.float32(A[iy + 1, ix]) + (np.float32(A[iy + 1, ix + 1]) - np.float32(A[iy + 1, ix])) * fx
-            va = t0 + (t1 - t0) * fy
-            x = min(max(xr + shh, 0.0), xmax)
-            y = min(max(yr + shh, 0.0), ymax)
-            ix = min(int(x), W - 2)
-            iy = min(int(y), H - 2)
-            fx = np.float32(x - ix)
-            fy = np.float32(y - iy)
-            t0 = np.float32(B[iy, ix]) + (np.float32(B[iy, ix + 1]) - np.float32(B[iy, ix])) * fx
-            t1 = np.float32(B[iy + 1, ix]) + (np.float32(B[iy + 1, ix + 1]) - np.float32(B[iy + 1, ix])) * fx
-            vb = t0 + (t1 - t0) * fy
-            patch[dy, dx] = wl * va + wh * vb

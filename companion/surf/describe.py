@@ -20,26 +20,35 @@ _DW = np.outer(_g, _g).astype(np.float32)
 _MAX_LEVEL = 8      # box levels 1..8 px; larger patch cells use the integral image
 
 
-def box_levels(img: np.ndarray, sizes: np.ndarray, upright: bool) -> np.ndarray:
-    """(B, H, W) box-filtered copies of ``img`` (box side 1 .. B, cv2.blur) for the fast
-    descriptor; B covers the keypoints' patch cells c ~ 1.2*size/9 up to ``_MAX_LEVEL``."""
-    # the kernel's variance model: t = c**2 + 1 (rotated), c**2 - 2 (upright); it reads the
-    # levels floor(sqrt(t)) and the next one
+_UV = np.stack([np.tile(np.arange(21) - 10, 21), np.repeat(np.arange(21) - 10, 21)]).astype(np.float32)
+
+
+def level_choice(sizes: np.ndarray, upright: bool) -> np.ndarray:
+    """Box level b (side b px, 1 .. ``_MAX_LEVEL``) the fast descriptor samples per keypoint, 0 =
+    patch cell too large (integral-image path). The kernel's variance model: OpenCV's rotated
+    kernel has c**2/12 + 1/6 (c = window/patch ratio ~ 1.2 size/9), a box b sampled bilinearly
+    (b**2 - 1)/12 + 1/6, so b**2 should be t = c**2 + 1 (upright, sampled by nearest pixel as
+    OpenCV's upright window: c**2 - 2); b = the integer whose square is nearest t
+    (an approximation: the second moment is off by at most half a level step)."""
     s32 = np.asarray(sizes, np.float32) * np.float32(1.2) / np.float32(9.0)
     c = np.maximum(np.floor(21 * s32.astype(np.float64)), 1) / 21
     t = np.maximum(c * c + (-2.0 if upright else 1.0), 1.0)
-    lo = np.floor(np.sqrt(t)).astype(np.int64)
-    lo = lo[lo <= _MAX_LEVEL]
-    need = np.zeros(_MAX_LEVEL + 3, np.bool_)
-    for d in (-1, 0, 1, 2):        # +-1 margin against rounding differences with the kernel
-        need[np.clip(lo + d, 1, _MAX_LEVEL)] = True
-    need[_MAX_LEVEL + 1:] = False
-    nb = int(max(1, np.flatnonzero(need).max() if need.any() else 1))
+    lo = np.minimum(np.floor(np.sqrt(t)), _MAX_LEVEL)
+    lev = np.where(t <= lo * lo + lo + 0.5, lo, lo + 1).astype(np.int64)
+    lev[t > _MAX_LEVEL * _MAX_LEVEL] = 0
+    return lev
+
+
+def box_levels(img: np.ndarray, lev: np.ndarray) -> np.ndarray:
+    """(B, H, W) box-filtered copies of ``img`` (box side 1 .. B, cv2.blur, border replicated)
+    for the fast descriptor, B = max(lev); only the levels in ``lev`` are computed (the others
+    stay unset)."""
+    nb = int(max(1, lev.max() if len(lev) else 1))
     L = np.empty((nb,) + img.shape, img.dtype)
     L[0] = img
-    for b in range(2, nb + 1):
-        if need[b]:               # levels no keypoint reads stay unset
-            cv2.blur(img, (b, b), dst=L[b - 1], borderType=cv2.BORDER_REPLICATE)
+    for b in np.unique(lev):
+        if b >= 2:
+            cv2.blur(img, (int(b), int(b)), dst=L[b - 1], borderType=cv2.BORDER_REPLICATE)
     return L
 
 
@@ -80,10 +89,11 @@ def describe(image, keypoints: Keypoints, upright: bool = False, extended: bool 
         K.describe_fast_kernel(S, *args, _DW, out)
     else:
         # process keypoints grouped by box level and by row: better cache locality
-        c = np.floor(keypoints.size * np.float32(1.2 * 21 / 9)) / 21
-        order = np.lexsort((keypoints.y, np.floor(c)))
-        args = tuple(a[order] if isinstance(a, np.ndarray) else a for a in args)
+        lev = level_choice(keypoints.size, upright)
+        order = np.lexsort((keypoints.y, lev))
+        x, y, size, angle = (a[order] for a in args[:4])
         tmp = np.empty_like(out)
-        K.describe_levels_kernel(box_levels(img, keypoints.size, upright), S, *args, _DW, tmp)
+        K.describe_levels_kernel(box_levels(img, lev), S, x, y, size, angle, lev[order],
+                                 bool(upright), bool(extended), _DW, _UV, tmp)
         out[order] = tmp
     return out
