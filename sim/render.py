@@ -244,7 +244,7 @@ def _maps_kernel(xy, use_xy, kinv, pix, poses, hgrid, lamg, gstep, use_h, K, inv
                     m[r, c, 1] = -30000.0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _combine_kernel(imgs, lamg, gstep, L0, gain, offset, vig, cx, cy, rc2, sigma, shot, seed, frame,
                     out8, outf, want_float):
     """Blend the per-level images by the pixel's level (bilinear in the grid ``lamg`` of nodes
