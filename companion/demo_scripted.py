@@ -104,12 +104,13 @@ def run_scripted_demo(args) -> int:
             "ATE m": m.get("ate_rmse_m", float("nan")), "ATE %": m.get("ate_pct", float("nan")),
             "drift m": m.get("final_drift_m", float("nan")),
             "drift %": m.get("final_drift_pct", float("nan")),
+            "drift xy m": m.get("final_drift_xy_m", float("nan")),
             "RPE/10m m": m.get("rpe10_rmse_m", float("nan")),
             "max frame err m": m.get("max_frame_error_m", float("nan")),
             "keyframes": m.get("keyframes", 0), "lost": m.get("frames_lost", 0),
             "ms/frame": m["ms_per_frame"],
         })
-    cols = ["VO", "ATE m", "ATE %", "drift m", "drift %", "RPE/10m m", "max frame err m",
+    cols = ["VO", "ATE m", "ATE %", "drift m", "drift %", "drift xy m", "RPE/10m m", "max frame err m",
             "keyframes", "lost", "ms/frame"]
     m0 = runs[0][2]
     print()

@@ -124,7 +124,7 @@ def plot_trajectory(path, runs, groundtruth=None, title: str = "") -> Path:
     ax_z.set_ylabel("height [m]")
     ax_z.set_xlabel("time [s]")
     ax_z.grid(alpha=0.3)
-    ax_z.legend(loc="upper left", fontsize=8, ncol=3)
+    ax_z.legend(loc="best", fontsize=8, ncol=3, framealpha=0.6)
     ax_z.set_title("altitude", fontsize=10)
 
     if not title:
