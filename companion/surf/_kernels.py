@@ -386,12 +386,6 @@ def orientation(S, xs, ys, sizes, apt, aptw, angles, valid):
     hiy = np.zeros(72)
     lox = np.zeros(72)
     loy = np.zeros(72)
-    ex = np.zeros(85)
-    ey = np.zeros(85)
-    ehx = np.zeros(85)
-    ehy = np.zeros(85)
-    elx = np.zeros(85)
-    ely = np.zeros(85)
     X = np.empty(ns)
     Y = np.empty(ns)
     A = np.empty(ns, np.int64)
@@ -479,44 +473,36 @@ def orientation(S, xs, ys, sizes, apt, aptw, angles, valid):
             ia = A[q]
             bq = (ia + 2) // 5
             r = ia - 5 * bq
-            if bq >= 72:
-                bq -= 72
-            fx[bq] += X[q]
-            fy[bq] += Y[q]
-            if r >= 1:
-                hix[bq] += X[q]
-                hiy[bq] += Y[q]
-            elif r <= -1:
-                lox[bq] += X[q]
-                loy[bq] += Y[q]
-        # unrolled circle: E[i] = block (i - 6) mod 72, i = 0 .. 84, so window m reads
-        # full blocks E[m+1 .. m+11], the top part of E[m] and the bottom part of E[m+12]
-        for i in range(85):
-            q = i - 6
-            if q < 0:
-                q += 72
-            elif q >= 72:
-                q -= 72
-            ex[i] = fx[q]
-            ey[i] = fy[q]
-            ehx[i] = hix[q]
-            ehy[i] = hiy[q]
-            elx[i] = lox[q]
-            ely[i] = loy[q]
+            bq -= 72 * (bq >= 72)
+            xq = X[q]
+            yq = Y[q]
+            fx[bq] += xq
+            fy[bq] += yq
+            hi = r >= 1
+            lo = r <= -1
+            hix[bq] += xq * hi
+            hiy[bq] += yq * hi
+            lox[bq] += xq * lo
+            loy[bq] += yq * lo
+        # window m (mod 72): full blocks m-5 .. m+5, the top part of block m-6 and the bottom
+        # part of block m+6; slid by adding block m+5 and removing block m-6
         sx = 0.0
         sy = 0.0
-        for i in range(1, 12):
-            sx += ex[i]
-            sy += ey[i]
+        for i in range(-5, 6):
+            sx += fx[i % 72]
+            sy += fy[i % 72]
         best = 0.0
         bx = 0.0
         by = 0.0
         for m in range(72):
+            im6 = m - 6 + 72 * (m < 6)
+            ip6 = m + 6 - 72 * (m >= 66)
             if m > 0:
-                sx += ex[m + 11] - ex[m]
-                sy += ey[m + 11] - ey[m]
-            wx = sx + ehx[m] + elx[m + 12]
-            wy = sy + ehy[m] + ely[m + 12]
+                ip5 = m + 5 - 72 * (m >= 67)
+                sx += fx[ip5] - fx[im6]
+                sy += fy[ip5] - fy[im6]
+            wx = sx + hix[im6] + lox[ip6]
+            wy = sy + hiy[im6] + loy[ip6]
             mod = wx * wx + wy * wy
             if mod > best:
                 best = mod
@@ -890,17 +876,21 @@ def _sample_level(imf, H, W, sh, x0, y0, cc, cs, U, V, patch):
 
 
 @njit(fastmath=True, **_NB)
-def describe_levels_kernel(L, S, xs, ys, sizes, angles, lev, upright, extended, DW, UV, out):
+def describe_levels_kernel(L, L2, S, xs, ys, sizes, angles, lev, upright, extended, DW, UV, out):
     """SURF descriptor, fast approximation of OpenCV's (see ``describe_kernel``), constant cost
     per keypoint. OpenCV's patch pixel is (up to uint8 rounding) the image convolved with its
     bilinear tent and then averaged over a c x c cell (c = window/patch ratio ~ s), rotated.
     Here: bilinear samples, at the same 21x21 rotated centres, of the box-filtered image
-    ``L[lev[k]-1]`` = box_b * image, i.e. box_b * tent, b chosen by :func:`level_choice` so that
-    the kernel's second moment is nearest OpenCV's. ``lev[k] == 0``: the cell is larger than the
-    largest level; :func:`_patch_integral` is used. ``UV`` (2, 441) float32 = patch column/row
+    ``L[lev[k]-1]`` = box_b * image, i.e. box_b * tent, b chosen by ``describe.level_choice`` so
+    that the kernel's second moment is nearest OpenCV's; ``lev[k] < 0``: the same on the
+    half-resolution image (2x2 means) ``L2[-lev[k]-1]`` (pixel k there is centred at full-res
+    2k + 0.5). ``lev[k] == 0``: the cell is larger than the largest level;
+    :func:`_patch_integral` is used. ``UV`` (2, 441) float32 = patch column/row
     offsets from the centre. Needs H, W >= 2."""
     H = L.shape[1]
     W = L.shape[2]
+    H2 = L2.shape[1]
+    W2 = L2.shape[2]
     P = 20
     patch = np.empty((P + 1, P + 1), np.float32)
     pf = patch.ravel()
@@ -915,7 +905,7 @@ def describe_levels_kernel(L, S, xs, ys, sizes, angles, lev, upright, extended, 
             ws = 1
         c = ws / float(P + 1)
         b = lev[k]
-        if b <= 0:
+        if b == 0:
             _patch_integral(S, xs[k], ys[k], angles[k], c, upright, patch)
         else:
             x0 = xs[k]
@@ -932,7 +922,11 @@ def describe_levels_kernel(L, S, xs, ys, sizes, angles, lev, upright, extended, 
                 sin_d = -math.sin(d)
                 cos_d = math.cos(d)
             sh = 0.5 if b % 2 == 0 else 0.0      # even boxes are centred half a pixel up-left
-            _sample_level(L[b - 1].ravel(), H, W, sh, x0, y0, c * cos_d, c * sin_d, U, V, pf)
+            if b > 0:
+                _sample_level(L[b - 1].ravel(), H, W, sh, x0, y0, c * cos_d, c * sin_d, U, V, pf)
+            else:
+                _sample_level(L2[-b - 1].ravel(), H2, W2, sh, 0.5 * (x0 - 0.5), 0.5 * (y0 - 0.5),
+                              0.5 * c * cos_d, 0.5 * c * sin_d, U, V, pf)
         _gradients(patch, DW, DXa, DYa)
         _accumulate(DXa, DYa, extended, out, k)
 
