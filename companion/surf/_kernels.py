@@ -164,9 +164,9 @@ def _hrow(A0, A1, A2, A3, B0, B1, B2, B3, C0, C1, C2, C3, D0, D1, D2, D3,
 
 
 @njit(**_NB)
-def _solve3(A, b):
-    """Solve A x = b (3x3, partial pivoting). Returns (ok, x0, x1, x2)."""
-    M = np.empty((3, 4))
+def _solve3(A, b, M):
+    """Solve A x = b (3x3, partial pivoting; ``M`` (3, 4) float64 scratch). Returns
+    (ok, x0, x1, x2)."""
     for r in range(3):
         for c in range(3):
             M[r, c] = A[r, c]
@@ -208,6 +208,7 @@ def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0):
     cap = out_f.shape[0]
     A = np.empty((3, 3))
     b = np.empty(3)
+    M = np.empty((3, 4))
     nw = (max(C, 1) + 7) // 8
     flag = np.zeros(8 * nw, np.uint8)
     fw = flag.view(np.uint64)        # 8 flags per word: skip empty words at once
@@ -248,14 +249,14 @@ def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0):
                             and v > D1[i + 1, j - 1] and v > D1[i + 1, j + 1]):
                         continue
                     ismax = True
-                    for dd in range(2):
-                        D = D0 if dd == 0 else D2
-                        for di in range(-1, 2):
-                            for dj in range(-1, 2):
-                                if not v > D[i + di, j + dj]:
-                                    ismax = False
-                        if not ismax:
-                            break
+                    for di in range(-1, 2):
+                        for dj in range(-1, 2):
+                            ismax &= v > D0[i + di, j + dj]
+                    if not ismax:
+                        continue
+                    for di in range(-1, 2):
+                        for dj in range(-1, 2):
+                            ismax &= v > D2[i + di, j + dj]
                     if not ismax:
                         continue
                     # Brown & Lowe: one Newton step on a 3D quadratic (central differences)
@@ -274,7 +275,7 @@ def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0):
                     A[2, 0] = dxs
                     A[1, 2] = dys
                     A[2, 1] = dys
-                    ok, x0, x1, x2 = _solve3(A, b)
+                    ok, x0, x1, x2 = _solve3(A, b, M)
                     if not ok or (x0 == 0.0 and x1 == 0.0 and x2 == 0.0):
                         continue
                     if abs(x0) > 1.0 or abs(x1) > 1.0 or abs(x2) > 1.0:
