@@ -12,6 +12,7 @@ Conventions (as OpenCV's xfeatures2d ``surf.cpp``):
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -26,6 +27,7 @@ def _rnd(v: float) -> int:
     return int(np.rint(v))
 
 
+@functools.lru_cache(maxsize=256)
 def hessian_geometry(size: int) -> tuple:
     """Lobe bounds of the 9x9 Dxx/Dyy/Dxy box patterns scaled to ``size`` (cvRound, as OpenCV).
 
@@ -838,6 +840,40 @@ def _gradients(patch, DW, DXa, DYa):
 
 
 @njit(fastmath=True, **_NB)
+def _grad_acc64(patch, DW, acc, out, k):
+    """64-d descriptor row ``out[k]`` from the 21x21 patch in one pass: Gaussian-weighted 2x2
+    Haar gradients (as :func:`_gradients`), summed per 4x4 sub-region (as :func:`_accumulate`,
+    non-extended) via per-column sums over each band of 5 rows (contiguous, vectorisable);
+    unit length. ``acc`` (4, 20) float32 scratch."""
+    sq = 0.0
+    for i4 in range(4):
+        for x in range(20):
+            acc[0, x] = 0.0
+            acc[1, x] = 0.0
+            acc[2, x] = 0.0
+            acc[3, x] = 0.0
+        for y in range(5 * i4, 5 * i4 + 5):
+            for x in range(20):
+                dw = DW[y, x]
+                tx = (patch[y, x + 1] - patch[y, x] + patch[y + 1, x + 1] - patch[y + 1, x]) * dw
+                ty = (patch[y + 1, x] - patch[y, x] + patch[y + 1, x + 1] - patch[y, x + 1]) * dw
+                acc[0, x] += tx
+                acc[1, x] += ty
+                acc[2, x] += abs(tx)
+                acc[3, x] += abs(ty)
+        for j4 in range(4):
+            o = 16 * i4 + 4 * j4
+            for c in range(4):
+                v = (acc[c, 5 * j4] + acc[c, 5 * j4 + 1] + acc[c, 5 * j4 + 2] + acc[c, 5 * j4 + 3]
+                     + acc[c, 5 * j4 + 4])
+                out[k, o + c] = v
+                sq += v * v
+    sc = np.float32(1.0 / (math.sqrt(sq) + 1.1920929e-07))
+    for q in range(64):
+        out[k, q] *= sc
+
+
+@njit(fastmath=True, **_NB)
 def _sample_level(imf, H, W, sh, x0, y0, cc, cs, U, V, patch):
     """patch (441,) = bilinear samples of one level (flat uint8/float ``imf``, H x W) at OpenCV's
     rotated patch-pixel centres ``(x0 + sh + U cc + V cs, y0 + sh - U cs + V cc)`` (U, V = patch
@@ -897,6 +933,7 @@ def describe_levels_kernel(L, L2, S, xs, ys, sizes, angles, lev, upright, extend
     pf = patch.ravel()
     DXa = np.empty((P, P), np.float32)
     DYa = np.empty((P, P), np.float32)
+    acc = np.empty((4, P), np.float32)
     U = UV[0]
     V = UV[1]
     for k in range(xs.shape[0]):
@@ -928,8 +965,11 @@ def describe_levels_kernel(L, L2, S, xs, ys, sizes, angles, lev, upright, extend
             else:
                 _sample_level(L2[-b - 1].ravel(), H2, W2, sh, 0.5 * (x0 - 0.5), 0.5 * (y0 - 0.5),
                               0.5 * c * cos_d, 0.5 * c * sin_d, U, V, pf)
-        _gradients(patch, DW, DXa, DYa)
-        _accumulate(DXa, DYa, extended, out, k)
+        if extended:
+            _gradients(patch, DW, DXa, DYa)
+            _accumulate(DXa, DYa, extended, out, k)
+        else:
+            _grad_acc64(patch, DW, acc, out, k)
 
 
 @njit(fastmath=True, **_NB)
