@@ -22,6 +22,7 @@ import math
 
 import numpy as np
 
+from companion.attitude import quat_multiply
 from companion.types import Attitude
 
 __all__ = ["MahonyFilter", "imu_from_scaled", "G"]
@@ -34,15 +35,6 @@ def imu_from_scaled(xacc, yacc, zacc, xgyro, ygyro, zgyro) -> tuple[np.ndarray, 
     gyro = np.array([xgyro, ygyro, zgyro], dtype=float) * 1e-3
     acc = np.array([xacc, yacc, zacc], dtype=float) * 1e-3 * G
     return gyro, acc
-
-
-def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-                     w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-                     w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
 
 
 class MahonyFilter:
@@ -99,7 +91,7 @@ class MahonyFilter:
             e = np.cross(acc / an, v) * weight
             self.bias -= self.ki * e * dt
             w = w + self.kp * e
-        dq = 0.5 * _qmul(self.q, np.array([0.0, w[0], w[1], w[2]]))
+        dq = 0.5 * quat_multiply(self.q, np.array([0.0, w[0], w[1], w[2]]))
         q = self.q + dq * dt
         self.q = q / np.linalg.norm(q)
         return True
