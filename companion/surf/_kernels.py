@@ -46,10 +46,11 @@ def phase_split(S: np.ndarray, step: int) -> np.ndarray:
     so a filter sampled every ``step`` columns reads contiguous memory (vectorisable)."""
     H1, W1 = S.shape
     wp = -(-W1 // step)
-    P = np.zeros((step, H1, wp), S.dtype)
+    P = np.empty((step, H1, wp), S.dtype)
     for p in range(step):
         col = S[:, p::step]
         P[p, :, :col.shape[1]] = col
+        P[p, :, col.shape[1]:] = 0
     return P
 
 
@@ -128,6 +129,17 @@ def hessian_layer(P, H1, W1, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_
             dxy = np.float32(_narrow(_narrow(Pf[q + c16] + Pf[q + c17] - Pf[q + c18] - Pf[q + c19], Pf) - _narrow(Pf[q + c20] + Pf[q + c21] - Pf[q + c22] - Pf[q + c23], Pf)
                              - _narrow(Pf[q + c24] + Pf[q + c25] - Pf[q + c26] - Pf[q + c27], Pf) + _narrow(Pf[q + c28] + Pf[q + c29] - Pf[q + c30] - Pf[q + c31], Pf), Pf)) * fxy
             orow[j + mo] = dxx * dyy - k081 * dxy * dxy
+
+
+@njit(**_NB)
+def hessian_octave(P, H1, W1, step, geom, fgeom, out):
+    """All layers of one octave: ``out[l]`` = :func:`hessian_layer` with ``geom[l]`` = (size, t,
+    y0, y1, a1, a4, a5, a8) int64 and ``fgeom[l]`` = (inv_xx, inv_xy) (one call instead of one
+    per layer)."""
+    for l in range(out.shape[0]):
+        g = geom[l]
+        hessian_layer(P, H1, W1, g[0], step, g[1], g[2], g[3], g[4], g[5], g[6], g[7],
+                      fgeom[l, 0], fgeom[l, 1], out[l])
 
 
 @njit(inline="always", **_NB)

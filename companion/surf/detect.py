@@ -7,6 +7,8 @@ det = Dxx*Dyy - 0.81*Dxy**2 of area-normalised box responses, compared with ``th
 """
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
 
@@ -91,6 +93,18 @@ def _ori_table():
 _APT, _APTW = _ori_table()
 
 
+@functools.lru_cache(maxsize=64)
+def _octave_geometry(sizes: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """(L, 8) int64 (size, lobe bounds) and (L, 2) float64 (lobe weights) of one octave's layers
+    (:func:`companion.surf._kernels.hessian_geometry`). Read-only, shared."""
+    geo = [K.hessian_geometry(s) for s in sizes]
+    geom = np.array([(s,) + g[:7] for s, g in zip(sizes, geo)], np.int64)
+    fgeom = np.array([g[7:] for g in geo], np.float64)
+    geom.flags.writeable = False
+    fgeom.flags.writeable = False
+    return geom, fgeom
+
+
 class HessianPyramid:
     """The determinant-of-Hessian response pyramid of one image, computed once.
 
@@ -116,9 +130,8 @@ class HessianPyramid:
             sizes = np.array([(9 + 6 * l) << o for l in range(self.layers + 2)], np.int64)
             d = np.empty((self.layers + 2, H // step, W // step), np.float32)
             P = self.sum[None] if step == 1 else K.phase_split(self.sum, step)
-            for l, size in enumerate(sizes):
-                g = K.hessian_geometry(int(size))
-                K.hessian_layer(P, H1, W1, int(size), step, *g[:7], g[7], g[8], d[l])
+            geom, fgeom = _octave_geometry(tuple(int(v) for v in sizes))
+            K.hessian_octave(P, H1, W1, step, geom, fgeom, d)
             self.dets.append(d)
             self.sizes.append(sizes)
         self._floor = np.inf          # candidates cached for responses > _floor
