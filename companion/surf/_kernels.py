@@ -208,6 +208,43 @@ def _solve3(A, b, M):
 
 
 @njit(**_NB)
+def _nms_candidates(D1, margin, thr, flag, cand):
+    """Flat indices into ``D1`` (R, C) of the entries in rows/columns margin .. -margin-1 that
+    are above ``thr`` and above their 4 neighbours in the layer, in row-major order, into
+    ``cand`` (capacity >= R*C/2 + 1: strict maxima of 4-neighbourhoods cannot be adjacent);
+    returns their number. Per row: a branch-free (vectorised) flag pass with flat unsigned
+    indices, then a scan of the flags 8 at a time (``flag`` uint8, a multiple of 8 long)."""
+    R, C = D1.shape
+    D1f = D1.ravel()
+    nj = C - 2 * margin
+    if nj <= 0:
+        return 0
+    nwr = (nj + 7) // 8
+    for q in range(nj, 8 * nwr):
+        flag[q] = 0
+    fw = flag.view(np.uint64)
+    one = np.uint64(1)
+    cu = np.uint64(C)
+    nju = np.uint64(nj)
+    n = 0
+    for i in range(margin, R - margin):
+        rb = np.uint64(i * C + margin)
+        for q in range(nju):
+            pq = rb + q
+            v = D1f[pq]
+            flag[q] = ((v > thr) & (v > D1f[pq - one]) & (v > D1f[pq + one])
+                       & (v > D1f[pq - cu]) & (v > D1f[pq + cu]))
+        base = i * C + margin
+        for wq in range(nwr):
+            if fw[wq] != 0:
+                for q in range(8 * wq, 8 * wq + 8):
+                    if flag[q] != 0:
+                        cand[n] = base + q
+                        n += 1
+    return n
+
+
+@njit(**_NB)
 def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0):
     """3x3x3 non-maximum suppression + Brown-Lowe interpolation over the middle layers of one octave.
 
@@ -223,9 +260,8 @@ def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0):
     A = np.empty((3, 3))
     b = np.empty(3)
     M = np.empty((3, 4))
-    nw = (max(C, 1) + 7) // 8
-    flag = np.zeros(8 * nw, np.uint8)
-    fw = flag.view(np.uint64)        # 8 flags per word: skip empty words at once
+    flag = np.zeros(8 * ((max(C, 1) + 7) // 8), np.uint8)
+    cand = np.empty(R * C // 2 + 1, np.int64)
     for l in range(1, nl - 1):
         size = sizes[l]
         margin = (sizes[l + 1] // 2) // step + 1
@@ -235,79 +271,61 @@ def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0):
         nj = C - 2 * margin
         if nj <= 0:
             continue
-        D1f = D1.ravel()
-        one = np.uint64(1)
-        cu = np.uint64(C)
-        nju = np.uint64(nj)
-        nwr = (nj + 7) // 8
-        for q in range(nj, 8 * nwr):
-            flag[q] = 0
-        for i in range(margin, R - margin):
-            # vectorised pre-pass over the row (flat unsigned indices): above threshold and
-            # above its 4 neighbours in the layer; then only non-zero 8-flag words are visited
-            rb = np.uint64(i * C + margin)
-            for q in range(nju):
-                pq = rb + q
-                v = D1f[pq]
-                flag[q] = ((v > thr) & (v > D1f[pq - one]) & (v > D1f[pq + one])
-                           & (v > D1f[pq - cu]) & (v > D1f[pq + cu]))
-            for wq in range(nwr):
-                if fw[wq] == 0:
-                    continue
-                for q in range(8 * wq, 8 * wq + 8):
-                    if flag[q] == 0:
-                        continue
-                    j = q + margin
-                    v = D1[i, j]
-                    if not (v > D1[i - 1, j - 1] and v > D1[i - 1, j + 1]
-                            and v > D1[i + 1, j - 1] and v > D1[i + 1, j + 1]):
-                        continue
-                    ismax = True
-                    for di in range(-1, 2):
-                        for dj in range(-1, 2):
-                            ismax &= v > D0[i + di, j + dj]
-                    if not ismax:
-                        continue
-                    for di in range(-1, 2):
-                        for dj in range(-1, 2):
-                            ismax &= v > D2[i + di, j + dj]
-                    if not ismax:
-                        continue
-                    # Brown & Lowe: one Newton step on a 3D quadratic (central differences)
-                    b[0] = -(D1[i, j + 1] - D1[i, j - 1]) / 2.0
-                    b[1] = -(D1[i + 1, j] - D1[i - 1, j]) / 2.0
-                    b[2] = -(D2[i, j] - D0[i, j]) / 2.0
-                    dxy = (D1[i + 1, j + 1] - D1[i + 1, j - 1] - D1[i - 1, j + 1] + D1[i - 1, j - 1]) / 4.0
-                    dxs = (D2[i, j + 1] - D2[i, j - 1] - D0[i, j + 1] + D0[i, j - 1]) / 4.0
-                    dys = (D2[i + 1, j] - D2[i - 1, j] - D0[i + 1, j] + D0[i - 1, j]) / 4.0
-                    A[0, 0] = D1[i, j - 1] - 2.0 * v + D1[i, j + 1]
-                    A[1, 1] = D1[i - 1, j] - 2.0 * v + D1[i + 1, j]
-                    A[2, 2] = D0[i, j] - 2.0 * v + D2[i, j]
-                    A[0, 1] = dxy
-                    A[1, 0] = dxy
-                    A[0, 2] = dxs
-                    A[2, 0] = dxs
-                    A[1, 2] = dys
-                    A[2, 1] = dys
-                    ok, x0, x1, x2 = _solve3(A, b, M)
-                    if not ok or (x0 == 0.0 and x1 == 0.0 and x2 == 0.0):
-                        continue
-                    if abs(x0) > 1.0 or abs(x1) > 1.0 or abs(x2) > 1.0:
-                        continue
-                    if n >= cap:
-                        return -1
-                    sum_i = step * (i - (size // 2) // step)
-                    sum_j = step * (j - (size // 2) // step)
-                    ds = size - sizes[l - 1]
-                    out_f[n, 0] = sum_j + (size - 1) * 0.5 + x0 * step
-                    out_f[n, 1] = sum_i + (size - 1) * 0.5 + x1 * step
-                    out_f[n, 2] = np.rint(size + x2 * ds)
-                    out_f[n, 3] = v
-                    out_i[n, 0] = octave
-                    out_i[n, 1] = size
-                    out_i[n, 2] = sum_i
-                    out_i[n, 3] = sum_j
-                    n += 1
+        # vectorised pre-pass: above threshold and above its 4 neighbours in the layer
+        nc = _nms_candidates(D1, margin, thr, flag, cand)
+        for ic in range(nc):
+            i = cand[ic] // C
+            j = cand[ic] - i * C
+            v = D1[i, j]
+            if not (v > D1[i - 1, j - 1] and v > D1[i - 1, j + 1]
+                    and v > D1[i + 1, j - 1] and v > D1[i + 1, j + 1]):
+                continue
+            ismax = True
+            for di in range(-1, 2):
+                for dj in range(-1, 2):
+                    ismax &= v > D0[i + di, j + dj]
+            if not ismax:
+                continue
+            for di in range(-1, 2):
+                for dj in range(-1, 2):
+                    ismax &= v > D2[i + di, j + dj]
+            if not ismax:
+                continue
+            # Brown & Lowe: one Newton step on a 3D quadratic (central differences)
+            b[0] = -(D1[i, j + 1] - D1[i, j - 1]) / 2.0
+            b[1] = -(D1[i + 1, j] - D1[i - 1, j]) / 2.0
+            b[2] = -(D2[i, j] - D0[i, j]) / 2.0
+            dxy = (D1[i + 1, j + 1] - D1[i + 1, j - 1] - D1[i - 1, j + 1] + D1[i - 1, j - 1]) / 4.0
+            dxs = (D2[i, j + 1] - D2[i, j - 1] - D0[i, j + 1] + D0[i, j - 1]) / 4.0
+            dys = (D2[i + 1, j] - D2[i - 1, j] - D0[i + 1, j] + D0[i - 1, j]) / 4.0
+            A[0, 0] = D1[i, j - 1] - 2.0 * v + D1[i, j + 1]
+            A[1, 1] = D1[i - 1, j] - 2.0 * v + D1[i + 1, j]
+            A[2, 2] = D0[i, j] - 2.0 * v + D2[i, j]
+            A[0, 1] = dxy
+            A[1, 0] = dxy
+            A[0, 2] = dxs
+            A[2, 0] = dxs
+            A[1, 2] = dys
+            A[2, 1] = dys
+            ok, x0, x1, x2 = _solve3(A, b, M)
+            if not ok or (x0 == 0.0 and x1 == 0.0 and x2 == 0.0):
+                continue
+            if abs(x0) > 1.0 or abs(x1) > 1.0 or abs(x2) > 1.0:
+                continue
+            if n >= cap:
+                return -1
+            sum_i = step * (i - (size // 2) // step)
+            sum_j = step * (j - (size // 2) // step)
+            ds = size - sizes[l - 1]
+            out_f[n, 0] = sum_j + (size - 1) * 0.5 + x0 * step
+            out_f[n, 1] = sum_i + (size - 1) * 0.5 + x1 * step
+            out_f[n, 2] = np.rint(size + x2 * ds)
+            out_f[n, 3] = v
+            out_i[n, 0] = octave
+            out_i[n, 1] = size
+            out_i[n, 2] = sum_i
+            out_i[n, 3] = sum_j
+            n += 1
     return n
 
 
