@@ -205,6 +205,19 @@ class OdometryConfig:
     klt_window: int = param(15, "KLT window side", "px", min=5)
     klt_levels: int = param(3, "KLT pyramid levels above the base", "", min=0, max=6)
     klt_fb_px: float = param(0.5, "KLT forward-backward error limit", "px", min=0.0, min_open=True)
+    klt_coarse_points: int = param(64, "KLT: this many keyframe points are first tracked with the "
+                                   "full pyramid to refine the predicted motion; 0 = all points "
+                                   "with the full pyramid (the first pass's way)", "", min=0)
+    klt_fine_levels: int = param(1, "KLT: pyramid levels of the fine pass (all points, from the "
+                                 "refined prediction): few levels keep coarse-level windows off "
+                                 "the moving black border of the rectified view", "", min=0, max=6)
+    klt_fine_window: int = param(11, "KLT: window side of the fine pass", "px", min=5)
+    klt_highpass: int = param(9, "KLT: track on 128 + 2 (image - box mean of this side), "
+                              "insensitive to exposure steps/drift; 0 = grey gain/offset "
+                              "compensation instead", "px", min=0)
+    homography_regate: int = param(2, "with the plane homography (tilt from the image): refits "
+                                   "re-gating all matches on it (0 = keep the similarity's inliers)",
+                                   "", min=0, max=5)
     guided_radius_px: float = param(0.0, "SURF mode: match only within this radius of the predicted "
                                     "position; 0 = unguided", "px", min=0.0)
     blank_std: float = param(3.0, "a frame whose grey-level standard deviation is below this is "
@@ -264,6 +277,11 @@ class MavlinkConfig:
                           min=0.0)
     imu_ki: float = param(0.02, "own IMU filter: Mahony integral gain (gyro bias)", "1/s^2", min=0.0)
     origin_interval_s: float = param(1.0, "SET_GPS_GLOBAL_ORIGIN re-send interval", "s", min=0.1)
+    ahrs2_time: str = param("auto", "time given to AHRS2 (it has no timestamp): 'arrival' (mapped "
+                            "into autopilot time by TIMESYNC), 'attitude' (the time_boot_ms of the "
+                            "ATTITUDE received just before it: a SITL that sends both at one "
+                            "instant), 'auto' (attitude with --lockstep, else arrival)",
+                            choices=("auto", "arrival", "attitude"))
 
     def check(self) -> list[str]:
         errs = []
@@ -339,6 +357,11 @@ class OutputConfig:
                            choices=("auto", "autopilot", "companion"))
     statustext_interval_s: float = param(2.0, "at most one STATUSTEXT per this interval", "s",
                                          min=0.0)
+    estimator: str = param("companion", "what turns frames into the positions sent: 'companion' "
+                           "(companion.odometry.VisualOdometry) or 'baseline' (the OpenCV ORB "
+                           "baseline companion.odometry.baseline.BaselineOdometry, for side-by-side "
+                           "runs; it gives no covariance, so fallback_sigma_m applies)",
+                           choices=("companion", "baseline"))
 
 
 @dataclass(frozen=True)

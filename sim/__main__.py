@@ -37,6 +37,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--realtime", action="store_true", help="sim time follows the wall clock "
                    "(default: lockstep, waits for each frame's answer)")
     p.add_argument("--fps", type=float, default=30.0)
+    p.add_argument("--max-speed", type=float, default=0.0, help="lockstep: sim time at most this "
+                   "many times the wall time (default 0 = as fast as rendering and the companion allow)")
     p.add_argument("--map", metavar="PATH", help="orthophoto instead of the procedural terrain")
     p.add_argument("--mpp", type=float, default=0.05, help="metres per pixel of --map / terrain")
     p.add_argument("--preset", choices=("hard", "clean"), default="hard", help="renderer preset")
@@ -67,7 +69,7 @@ def main(argv=None) -> int:
     listen = args.zenoh_listen or f"tcp/127.0.0.1:{args.zenoh_port}"
     opts = RunOptions(mavlink_port=args.mavlink_port, mavlink_host=args.mavlink_listen, zenoh_listen=(listen,), vehicle=args.vehicle,
                       lockstep=not args.realtime, connect_timeout_s=args.connect_timeout,
-                      wait_companion=not args.no_wait, jpeg_quality=args.jpeg)
+                      wait_companion=not args.no_wait, jpeg_quality=args.jpeg, max_speed=args.max_speed)
     try:
         renderer, terrain = make_renderer(args.map, args.mpp, args.seed, args.preset)
     except (OSError, ValueError) as e:

@@ -20,8 +20,10 @@ dbg, dba]. The IMU drives the prediction; it fuses
 Because velocity errors couple into tilt through the specific force (the [R f]x term), a vision
 position that is wrong in a way correlated with the tilt drags the estimated attitude -- the
 loop that made a real ArduCopter diverge (issue 6), reproduced here. Vision is fused at its
-capture time against the buffered past position (the error is assumed constant over the delay:
-a simplification of EKF3's delayed-horizon fusion). Innovations beyond ``gate`` sigma are
+capture time against the buffered past position, corrected by every update made since (the
+error is assumed constant over the delay, and the gain is computed with the current covariance:
+a simplification of EKF3's delayed-horizon fusion, which runs the filter at the fusion horizon and
+predicts forward to the present). Innovations beyond ``gate`` sigma are
 rejected; after ``reset_after_s`` of continuous vision rejections the position is reset to the
 measurement (like EKF3), and so does a reset_counter change (EKF3's external-nav position
 reset; ``realign=True`` would instead move the vision frame onto the estimate).
@@ -109,7 +111,8 @@ class InsEkf:
                          + [0.005 ** 2] * 3 + [0.1 ** 2] * 3)
         self.t = 0.0
         self.initialized = False
-        self._hist: deque = deque(maxlen=400)  # (t, pos) for delayed fusion (2 s at 200 Hz)
+        self._hist: deque = deque(maxlen=400)  # (t, pos - _corr) for delayed fusion (2 s at 200 Hz)
+        self._corr = np.zeros(3)               # sum of the position corrections applied so far
         self.last_aid_t = -1e9
         self.aiding = False
         self._reject_since: float | None = None
@@ -171,7 +174,7 @@ class InsEkf:
         q[9:12] = p.gyro_bias_rw ** 2 * dt
         q[12:15] = p.accel_bias_rw ** 2 * dt
         self.P = F @ self.P @ F.T + np.diag(q)
-        self._hist.append((t, self.pos.copy()))
+        self._hist.append((t, self.pos - self._corr))
         if t - self.last_aid_t > p.aid_timeout_s:
             # constant-position mode (EKF3 AID_NONE): last known horizontal position, 5 Hz
             self.aiding = False
@@ -195,6 +198,10 @@ class InsEkf:
         IKH = np.eye(15) - K @ H
         self.P = IKH @ self.P @ IKH.T + K @ np.diag(np.asarray(sigma, float) ** 2) @ K.T
         self.pos = self.pos + dx[0:3]
+        # the correction applies to the buffered past positions too (the error is taken as
+        # constant over the delay): without this, a measurement captured before the previous
+        # correction was fused compared itself with the uncorrected past and fused it again
+        self._corr = self._corr + dx[0:3]
         self.vel = self.vel + dx[3:6]
         self.R = _orthonormalize(_exp_so3(dx[6:9]) @ self.R)
         self.bg = self.bg + dx[9:12]
@@ -202,6 +209,7 @@ class InsEkf:
         return True
 
     def _pos_at(self, t: float) -> np.ndarray:
+        """The estimated position at past time ``t`` (s), with every correction made since."""
         if not self._hist or t >= self._hist[-1][0]:
             return self.pos
         for i in range(len(self._hist) - 1, 0, -1):
@@ -209,8 +217,8 @@ class InsEkf:
             t0, p0 = self._hist[i - 1]
             if t0 <= t <= t1:
                 a = (t - t0) / max(t1 - t0, 1e-9)
-                return p0 + a * (p1 - p0)
-        return self._hist[0][1]
+                return p0 + a * (p1 - p0) + self._corr
+        return self._hist[0][1] + self._corr
 
     def fuse_vision(self, t_meas: float, pos: np.ndarray, cov21: np.ndarray, reset_counter: int = 0) -> str:
         """Fuse one vision position (NED m) captured at ``t_meas`` (s). Returns 'fused',
@@ -256,6 +264,7 @@ class InsEkf:
         self.P[:, 0:3] = 0.0
         self.P[0:3, 0:3] = np.diag(sigma ** 2)
         self._hist.clear()
+        self._corr = np.zeros(3)
         self.stats["vision_resets"] += 1
         self.last_aid_t = self.t
         return "reset"

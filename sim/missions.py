@@ -43,8 +43,10 @@ class Mission:
     name: str
     waypoints: tuple
     climb_rate: float = 2.0       # take-off, m/s
-    land_rate: float = 0.8        # m/s
+    land_rate: float = 0.8        # m/s (ArduCopter LAND_SPEED-like: the final descent)
     description: str = ""
+    land_rate_high: float = 0.0   # m/s above land_alt_low (WPNAV_SPEED_DN-like); 0 = land_rate all the way
+    land_alt_low: float = 10.0    # m, below it land_rate (LAND_ALT_LOW-like)
 
     @property
     def home(self) -> np.ndarray:
@@ -58,14 +60,20 @@ class Mission:
             p = np.array(wp.position, float)
             t += float(np.linalg.norm(p - prev)) / wp.speed + wp.hold + 1.0
             prev = p
-        return t + (-prev[2]) / self.land_rate + 3.0
+        h = -prev[2]
+        if self.land_rate_high > 0 and h > self.land_alt_low:
+            return t + (h - self.land_alt_low) / self.land_rate_high + self.land_alt_low / self.land_rate + 3.0
+        return t + h / self.land_rate + 3.0
 
 
 def _square(alt: float = 40.0, side: float = 60.0, speed: float = 5.0) -> Mission:
     z = -alt
     pts = [(0.0, 0.0, z), (side, 0.0, z), (side, side, z), (0.0, side, z), (0.0, 0.0, z)]
     wps = tuple(Waypoint(p, speed, hold=2.0 if i in (0, len(pts) - 1) else 0.0) for i, p in enumerate(pts))
-    return Mission("square", wps, description=f"{side:.0f} m square at {alt:.0f} m, {speed} m/s")
+    # take-off at 2.5 m/s, descent at 2 m/s down to 10 m, then 0.8 m/s (ArduCopter-like
+    # WPNAV_SPEED_UP / WPNAV_SPEED_DN / LAND_SPEED): about 105 s of flight
+    return Mission("square", wps, climb_rate=2.5, land_rate=0.8, land_rate_high=2.0, land_alt_low=10.0,
+                   description=f"{side:.0f} m square at {alt:.0f} m, {speed} m/s")
 
 
 def _urban() -> Mission:
@@ -190,9 +198,12 @@ class MissionRunner:
                     self.land_z = tgt[2]
             return sp, ff, self.yaw, False
         # land: descend at land_rate below the ground until still on the ground for 1 s
-        self.land_z = min(self.land_z + m.land_rate * dt, 2.0)
+        rate = m.land_rate
+        if m.land_rate_high > 0 and -pos[2] > m.land_alt_low:
+            rate = m.land_rate_high
+        self.land_z = min(self.land_z + rate * dt, 2.0)
         sp = np.array([*self.land_xy, self.land_z])
-        ff = np.array([0.0, 0.0, m.land_rate])
+        ff = np.array([0.0, 0.0, rate])
         # land detector: believed within 1 m of the ground and still, or the rangefinder reads
         # below its minimum range and the vehicle is still (ArduPilot also uses throttle-at-min)
         if (pos[2] > -1.0 or near_ground) and abs(vz) < (0.3 if near_ground else 0.15):

@@ -291,11 +291,11 @@ class RunOptions:
     wait_companion: bool = True        # False: fly anyway (the EKF then has no vision)
     jpeg_quality: int | None = None    # frame bus encoding (None = raw gray8)
     max_latency_ms: float = 200.0      # an estimate's usec must be within this of its capture
-    max_speed: float = 1.0             # lockstep: sim time at most this x wall time (0 = no limit).
-    # 1.0 because the companion maps autopilot time to its own clock with a TIMESYNC filter that
-    # assumes the two clocks run at the same rate (+-200 ppm); a sim running ahead of the wall
-    # clock made that mapping step (frames dropped as bad_time before the service took the VO
-    # time from the frame's own clock; AHRS2 stamping still depends on it).
+    max_speed: float = 0.0             # lockstep: sim time at most this x wall time (0 = no limit).
+    # No limit by default: the companion uses the frames' own (sim) clock for the VO, looks the
+    # attitude/altitude up by time_boot_ms, stamps AHRS2 with the ATTITUDE sent with it
+    # ([mavlink] ahrs2_time = auto -> attitude under --lockstep) and measures stream rates in
+    # autopilot time; only its TIMESYNC map (not used for clock-1 frames) assumes equal rates.
     render: bool = True
 
 

@@ -204,3 +204,38 @@ def test_sd_notify_ready_and_watchdog_from_companion_run(tmp_path):
             proc.kill()
         s.close()
         peer.close()
+
+
+@pytest.mark.parametrize("att_hz", [50.0, 0.0])
+def test_ahrs2_stamped_with_the_attitude_before_it(att_hz):
+    """[mavlink] ahrs2_time = 'attitude' (the lockstep SITL's default): AHRS2 takes the
+    time_boot_ms of the ATTITUDE received just before it -- without any ATTITUDE, no attitude."""
+    peer = Peer(att_hz=att_hz, attitude=lambda tb: (0.05, -0.03, 0.2))
+    est = StandIn()
+
+    async def during(svc):
+        t_end = time.monotonic() + 2.5
+        while time.monotonic() < t_end:
+            peer.send(M.MAVLink_ahrs2_message(-0.1, 0.08, 0.2, 0, 0, 0))
+            await asyncio.sleep(0.02)
+    try:
+        cfg = make_cfg(peer, attitude={"source": "AHRS2"}, mavlink={"ahrs2_time": "attitude"})
+        svc = run_service(cfg, est, during)
+        vpe = peer.msgs("VISION_POSITION_ESTIMATE")
+        if att_hz:
+            assert vpe and all(m.roll == pytest.approx(-0.1, abs=1e-4) for m in vpe)
+            assert svc.stats["att_rejected"] == 0
+        else:
+            assert not vpe and est.calls and all(a is None for _, a, _, _ in est.calls)
+    finally:
+        peer.close()
+
+
+def test_estimator_switch_selects_the_baseline_vo():
+    from companion.config import Config
+    from companion.odometry import VisualOdometry
+    from companion.odometry.baseline import BaselineOdometry
+    from companion.service.service import make_estimator
+    assert isinstance(make_estimator(Config()), VisualOdometry)
+    b = make_estimator(Config().replace(output={"estimator": "baseline"}))
+    assert isinstance(b, BaselineOdometry) and callable(b.process)

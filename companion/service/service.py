@@ -50,6 +50,22 @@ _TB_MSGS = ("ATTITUDE", "SYSTEM_TIME", "SCALED_IMU", "GLOBAL_POSITION_INT", "DIS
             "LOCAL_POSITION_NED")
 
 
+
+def make_estimator(cfg):
+    """The frame -> position estimator named by ``[output] estimator``: ours
+    (``companion.odometry.VisualOdometry(cfg)``) or the OpenCV baseline
+    (``companion.odometry.baseline.BaselineOdometry(cfg)``); both have
+    ``process(frame, t, attitude, altitude) -> Estimate``."""
+    name = cfg.output.estimator
+    try:
+        if name == "baseline":
+            from companion.odometry.baseline import BaselineOdometry
+            return BaselineOdometry(cfg)
+        from companion.odometry import VisualOdometry
+    except ImportError as e:
+        raise ServiceError(f"the VO core ([output] estimator = {name!r}) is not available: {e}") from None
+    return VisualOdometry(cfg)
+
 class ServiceError(RuntimeError):
     """A fatal problem at start (bad link URL, port in use, signing key, frame source)."""
 
@@ -130,6 +146,9 @@ class Service:
         self._streams_due = True
         self._last_yaw = float("nan")
         self._rates: dict[str, deque] = {}
+        self._ap_now: float | None = None      # latest time_boot_ms seen, s (lockstep rates)
+        self._last_att_tb: float | None = None  # time_boot_ms of the latest ATTITUDE, s
+        self._last_ahrs2_tb: float | None = None
         # output
         self.reset_offset = 0
         self.lost = True
@@ -205,12 +224,7 @@ class Service:
                 except Exception as e:
                     raise ServiceError(str(e)) from None
             if self.estimator is None:
-                try:
-                    from companion.odometry import VisualOdometry
-                except ImportError as e:
-                    raise ServiceError(f"the VO core (companion.odometry.VisualOdometry) is not "
-                                       f"available: {e}") from None
-                self.estimator = VisualOdometry(self.cfg)
+                self.estimator = make_estimator(self.cfg)
             self._frame_event = asyncio.Event()
             self.source.slot.bind(asyncio.get_running_loop(), self._frame_event)
             try:
@@ -218,9 +232,10 @@ class Service:
             except Exception as e:
                 raise ServiceError(str(e)) from None
             self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="vo")
-        log.info("started: mavlink %s (%s, local %s), frames %s, time base %s%s",
+        log.info("started: mavlink %s (%s, local %s), frames %s, estimator %s, time base %s%s",
                  self.mc.url, self.mc.autopilot, self.link.local_address,
-                 self.source.describe() if self.source else "none", self.time_base,
+                 self.source.describe() if self.source else "none",
+                 type(self.estimator).__name__ if self.estimator is not None else "none", self.time_base,
                  ", signing on" if key else "")
 
     async def run(self, stop: asyncio.Event) -> None:
@@ -334,7 +349,17 @@ class Service:
             if src != (self.link.system_id if self.link else -1) or comp != self.mc.component_id:
                 self.stats["other_systems"] += 1
             return
-        self._rates.setdefault(typ, deque(maxlen=256)).append(t_arr)
+        if self.lockstep:
+            # lockstep: the autopilot's clock follows the simulation, not the wall clock, so stream
+            # rates are measured in autopilot time (the latest time_boot_ms seen), else a sim
+            # running slower or faster than real time looks like slow or fast streams
+            if typ in _TB_MSGS:
+                self._ap_now = msg.time_boot_ms / 1000.0
+            stamp = self._ap_now
+        else:
+            stamp = t_arr
+        if stamp is not None:
+            self._rates.setdefault(typ, deque(maxlen=256)).append(stamp)
         if typ == "HEARTBEAT":
             if not self.link_up:
                 self.link_up = True
@@ -363,13 +388,24 @@ class Service:
                 self.stats["att_rejected"] += 1
                 return
             self._last_yaw = msg.yaw
+            self._last_att_tb = tb
             if src_att == "ATTITUDE":
                 self._push_att(tb, *vals)
         elif typ == "AHRS2" and src_att == "AHRS2":
-            try:
-                t_ap = self.clock.to_remote(t_arr)     # AHRS2 has no timestamp: arrival time
-            except LookupError:
-                return
+            mode = self.mc.ahrs2_time
+            if mode == "auto":
+                mode = "attitude" if self.lockstep else "arrival"
+            if mode == "attitude":
+                # AHRS2 has no timestamp: the time of the ATTITUDE sent just before it (the SITL
+                # sends both at the same instant; its clock is not the wall clock in lockstep)
+                if self._last_att_tb is None or self._last_att_tb == self._last_ahrs2_tb:
+                    return             # no ATTITUDE yet, or a second AHRS2 for the same one
+                t_ap = self._last_ahrs2_tb = self._last_att_tb
+            else:
+                try:
+                    t_ap = self.clock.to_remote(t_arr)     # AHRS2 has no timestamp: arrival time
+                except LookupError:
+                    return
             self._push_att(t_ap, msg.roll, msg.pitch, msg.yaw)
         elif typ == "SCALED_IMU" and src_att == "IMU":
             gyro, acc = imu_from_scaled(msg.xacc, msg.yacc, msg.zacc, msg.xgyro, msg.ygyro, msg.zgyro)
@@ -487,8 +523,10 @@ class Service:
         q = self._rates.get(typ)
         if not q:
             return 0.0
-        now = time.monotonic()
-        return sum(1 for t in q if now - t <= window) / window
+        now = self._ap_now if self.lockstep else time.monotonic()
+        if now is None:
+            return 0.0
+        return sum(1 for t in q if 0.0 <= now - t <= window) / window
 
     async def _stream_loop(self) -> None:
         last_check = time.monotonic()
