@@ -400,6 +400,31 @@ def _atan2_deg_nb(y, x):
 
 
 @njit(fastmath=True, **_NB)
+def _ori_samples(Sf, W1, bxk, byk, s, h, g, w, apt, aptw, X, Y):
+    """Weighted Haar responses (X: right - left, Y: top - bottom halves of the g x g wavelet)
+    at all orientation samples of one keypoint whose samples all lie inside the (flat ``Sf``,
+    row length W1) integral image; wavelet top-left = floor(b + apt * s). Branch-free."""
+    uh = np.uint64(h)
+    ug = np.uint64(g)
+    uhw = np.uint64(h * W1)
+    ugw = np.uint64(g * W1)
+    for q in range(apt.shape[0]):
+        x = int(math.floor(bxk + apt[q, 0] * s))
+        y = int(math.floor(byk + apt[q, 1] * s))
+        o = np.uint64(y * W1 + x)
+        s00 = Sf[o]
+        s0h = Sf[o + uh]
+        s0g = Sf[o + ug]
+        sh0 = Sf[o + uhw]
+        shg = Sf[o + uhw + ug]
+        sg0 = Sf[o + ugw]
+        sgh = Sf[o + ugw + uh]
+        sgg = Sf[o + ugw + ug]
+        X[q] = float((2 * s0h + sgg + sg0) - (2 * sgh + s0g + s00)) * w * aptw[q]
+        Y[q] = float((s00 + 2 * shg + sg0) - (2 * sh0 + s0g + sgg)) * w * aptw[q]
+
+
+@njit(fastmath=True, **_NB)
 def orientation(S, xs, ys, sizes, apt, aptw, angles, valid):
     """Dominant orientation per keypoint, as OpenCV: Haar wavelets of size 4s on the grid points
     of a radius-6 circle (spacing s = 1.2 size/9), Gaussian (sigma 2.5s) weights, sum of responses
@@ -443,22 +468,7 @@ def orientation(S, xs, ys, sizes, apt, aptw, angles, valid):
         rx = 6.0 * s + 1.0
         if (xk - rx - off >= 0.0 and xk + rx - off < W1 - g - 1
                 and yk - rx - off >= 0.0 and yk + rx - off < H1 - g - 1):
-            bxk = xk - off + 0.5
-            byk = yk - off + 0.5
-            for q in range(ns):
-                x = int(math.floor(bxk + apt[q, 0] * s))
-                y = int(math.floor(byk + apt[q, 1] * s))
-                o = np.uint64(y * W1 + x)
-                s00 = Sf[o]
-                s0h = Sf[o + uh]
-                s0g = Sf[o + ug]
-                sh0 = Sf[o + uhw]
-                shg = Sf[o + uhw + ug]
-                sg0 = Sf[o + ugw]
-                sgh = Sf[o + ugw + uh]
-                sgg = Sf[o + ugw + ug]
-                X[q] = float((2 * s0h + sgg + sg0) - (2 * sgh + s0g + s00)) * w * aptw[q]
-                Y[q] = float((s00 + 2 * shg + sg0) - (2 * sh0 + s0g + sgg)) * w * aptw[q]
+            _ori_samples(Sf, W1, xk - off + 0.5, yk - off + 0.5, s, h, g, w, apt, aptw, X, Y)
             na = ns
         for q in range(ns if na == 0 else 0):
             # cvRound; floor(v + 0.5) differs from round-half-even only on exact .5 ties

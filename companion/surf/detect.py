@@ -166,7 +166,10 @@ class HessianPyramid:
         lap = np.empty(n, np.int8)
         K.mask_and_sign(self.sum, self.sum, ci, False, keep, lap)
         # OpenCV's order: response, size, octave descending, then y descending, x ascending
-        order = np.lexsort((cf[:, 0], -cf[:, 1], -ci[:, 0], -cf[:, 2], -cf[:, 3]))
+        neg = -cf[:, 3]
+        order = np.argsort(neg, kind="stable")
+        if n > 1 and (np.diff(neg[order]) == 0).any():    # ties: the full key
+            order = np.lexsort((cf[:, 0], -cf[:, 1], -ci[:, 0], -cf[:, 2], neg))
         self._cf, self._ci, self._lap = cf[order], ci[order], lap[order]
         self._neg_resp = -self._cf[:, 3]
         self._floor = thr
