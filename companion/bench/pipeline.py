@@ -30,6 +30,7 @@ def add_arguments(p):
     p.add_argument("--odometry", metavar="JSON", default="{}", help="[odometry] overrides for "
                    "--evaluate, e.g. '{\"tracker\": \"klt\"}'")
     p.add_argument("--no-baseline", action="store_true", help="--evaluate: skip the baseline")
+    p.add_argument("--eval-frames", type=int, default=None, help="--evaluate: only the first N frames")
 
 
 def _frames(args, cam):
@@ -126,6 +127,27 @@ def _estimators(trials):
     return rows
 
 
+def _gt_at(gt, t):
+    """(N, 3) ground-truth NED positions linearly interpolated at times t."""
+    return np.stack([np.interp(t, gt[:, 0], gt[:, k]) for k in (1, 2, 3)], 1)
+
+
+def _horizontal(r, gt) -> dict:
+    """Horizontal (north/east) error figures, first-pose aligned: the largest absolute error
+    and the largest error of one frame's step (the 3-D ones mix the VO's z = -AGL with the
+    truth's NED z over the relief)."""
+    ok = np.isfinite(r.positions[:, 0]) & (r.t >= gt[0, 0]) & (r.t <= gt[-1, 0])
+    if ok.sum() < 2:
+        return {}
+    p = r.positions[ok, :2]
+    g = _gt_at(gt, r.t[ok])[:, :2]
+    e = (p - p[0]) - (g - g[0])
+    en = np.linalg.norm(e, axis=1)
+    step = np.linalg.norm(np.diff(e, axis=0), axis=1)
+    return {"max_error_xy_m": float(en.max()), "max_frame_error_xy_m": float(step.max()),
+            "max_frame_error_xy_t": float(r.t[ok][1:][int(np.argmax(step))])}
+
+
 def evaluate_flight(path, n=None, odometry=None, baseline=True) -> dict:
     """VO (config defaults + ``odometry`` overrides) and baseline accuracy on a flight folder, via
     companion.replay/companion.evaluation; NEES = mean over frames of e_x^2/var_x (per axis,
@@ -150,21 +172,28 @@ def evaluate_flight(path, n=None, odometry=None, baseline=True) -> dict:
         keep = {k: m[k] for k in ("frames", "frames_lost", "keyframes", "path_length_m", "ate_rmse_m",
                                   "ate_pct", "final_drift_m", "final_drift_pct", "max_frame_error_m")
                 if k in m}
+        for k in ("ate_xy_rmse_m", "ate_xy_pct", "final_drift_xy_m", "final_drift_xy_pct"):
+            if k in m:
+                keep[k] = m[k]
+        keep.update(_horizontal(r, gt))
         keep["ms_per_frame"] = float(np.mean(r.wall_ms))
         if name == "vo":
-            gi = np.array([gt[np.argmin(np.abs(gt[:, 0] - t))] for t in r.t])
+            gi = _gt_at(gt, r.t)
             ok = np.isfinite(r.positions[:, 0])
             i0 = int(np.flatnonzero(ok)[0])
-            err = (r.positions[:, :2] - r.positions[i0, :2]) - (gi[:, 1:3] - gi[i0, 1:3])
+            err = (r.positions[:, :2] - r.positions[i0, :2]) - (gi[:, 0:2] - gi[i0, 0:2])
             var = np.array([e.covariance[0] for e in r.estimates])
             good = ok & np.isfinite(var) & (var > 0)
             keep["nees_per_axis"] = float(np.mean((err[good] ** 2).sum(1) / var[good] / 2.0))
             keep["sigma_xy_median_m"] = float(np.median(np.sqrt(var[good])))
         out[name] = keep
     rows = [dict(mode=k, **v) for k, v in out.items() if isinstance(v, dict) and "frames" in v]
-    print(common.table(rows, ["mode", "frames", "keyframes", "path_length_m", "final_drift_pct",
-                              "ate_pct", "max_frame_error_m", "ms_per_frame", "nees_per_axis"],
-                       f"accuracy on {path}"))
+    print(common.table(rows, ["mode", "frames", "keyframes", "path_length_m", "final_drift_xy_m",
+                              "final_drift_xy_pct", "ate_xy_pct", "max_frame_error_xy_m",
+                              "max_error_xy_m", "final_drift_pct", "ate_pct", "max_frame_error_m",
+                              "ms_per_frame", "nees_per_axis"],
+                       f"accuracy on {path} (_xy = horizontal; the others 3-D, whose z mixes "
+                       "the VO's -AGL with the truth's NED z over the relief)"))
     return out
 
 
@@ -172,7 +201,8 @@ def run(args) -> dict:
     import json
     from companion.config import Config
     if args.evaluate:
-        return evaluate_flight(args.evaluate, None, json.loads(args.odometry), not args.no_baseline)
+        return evaluate_flight(args.evaluate, args.eval_frames, json.loads(args.odometry),
+                               not args.no_baseline)
     from companion.geometry import Camera
     common.single_thread()
     cfg = Config()

@@ -69,6 +69,7 @@ class _KeyFrame:
     var_chain: float = 0.0      # accumulated horizontal position variance of this keyframe, m^2
     frames: int = 0             # frames tracked against it
     stats: tuple = (0.0, 1.0)   # grey mean / std (exposure compensation)
+    track: np.ndarray | None = None   # the image KLT tracks from (band-passed if klt_highpass)
 
     def depth(self, prior_w: float) -> float:
         return (self.d_prior * self.d_prior_w + self.d_sum) / (self.d_prior_w + self.d_w)
@@ -87,6 +88,13 @@ class VOState:
     altitude: float
     keyframe_t: float
     last_status: Status
+
+
+def _highpass(image: np.ndarray, box: int) -> np.ndarray:
+    """(H, W) uint8 ``128 + 2 (image - box mean)``, saturated: the local-mean-free image KLT tracks
+    on (exposure steps and drift change the mean and the gain; this keeps LK unbiased)."""
+    b = cv2.blur(image, (box, box))
+    return cv2.addWeighted(image, 2.0, b, -2.0, 128.0)
 
 
 def _as_attitude(a) -> Attitude | None:
@@ -225,7 +233,10 @@ class VisualOdometry:
             feats = self.detector.detect_and_describe(image, mask, describe=not klt)
         if feats.n < oc.min_inliers:
             return None, feats
+        track = image
         if klt:
+            if oc.klt_highpass > 0:
+                track = _highpass(image, oc.klt_highpass)
             sel = self._select(feats, mask)
             pts = np.ascontiguousarray(feats.pts[sel], np.float32)
             des = None
@@ -237,7 +248,7 @@ class VisualOdometry:
         kf = _KeyFrame(self._n_kf, t, image, pyr, pts, des, feats.binary, feats.n, feats.threshold,
                        np.array(pos, float), float(d_prior), float(d_prior_w),
                        rho_prior=np.array(rho_prior, float), yaw_corr=float(yaw_corr),
-                       var_chain=float(var_chain), stats=stats)
+                       var_chain=float(var_chain), stats=stats, track=track)
         var_rho = math.radians(oc.tilt_sigma_deg) ** 2 if var_rho is None else var_rho
         Lam0 = np.diag([1.0 / var_rho, 1.0 / max(oc.tilt_relief, 1e-4) ** 2])
         kf.Lam = Lam0
@@ -363,7 +374,11 @@ class VisualOdometry:
             # exposure compensation to the keyframe's grey statistics
             sub = image[::4, ::4]
             valid = sub[sub > 0]
-            if valid.size > 100:
+            if oc.klt_highpass > 0:
+                # band-passed images: an exposure step or drift (gain, offset, clipping) leaves
+                # weak textures' LK biased; the local-mean-free image is insensitive to it
+                image_n = _highpass(image, oc.klt_highpass)
+            elif valid.size > 100:
                 mu, sd = float(valid.mean()), float(max(valid.std(), 1e-3))
                 a = kf.stats[1] / sd
                 b = kf.stats[0] - a * mu
@@ -373,9 +388,31 @@ class VisualOdometry:
                     image_n = image
             else:
                 image_n = image
-            pred = apply(M_pred if V is None else V @ M_pred, kf.pts)
-            tracked, ok = track_klt(kf.image, image_n, kf.pts, pred, oc.klt_window, oc.klt_levels,
-                                    oc.klt_fb_px, kf_pyramid=kf.pyramid)
+            Mp = M_pred if V is None else V @ M_pred
+            nc = oc.klt_coarse_points
+            if 0 < nc < len(kf.pts):
+                # coarse pass: a well-spread subset (kf.pts is ordered by rank within grid cells)
+                # with the full pyramid refines the prediction; the fine pass then tracks all
+                # points with few levels, whose small windows stay off the black border of the
+                # rectified view (it moves with the attitude, not with the ground, and drags
+                # coarse-level LK windows along: the first pass's "stripe sliding")
+                sub = kf.pts[:nc]
+                tr_c, ok_c = track_klt(kf.track, image_n, sub, apply(Mp, sub), oc.klt_window,
+                                       oc.klt_levels, oc.klt_fb_px)
+                if np.count_nonzero(ok_c) >= 8:
+                    fc = estimate(oc.estimator, sub[ok_c].astype(np.float64),
+                                  tr_c[ok_c].astype(np.float64), oc.inlier_px, Mp, 6)
+                    if fc.ok:
+                        Mp = fc.M
+                        if fc.n_inliers >= 16:    # projective terms: the residual tilt
+                            Hc = fit_homography_ls(sub[ok_c][fc.inliers], tr_c[ok_c][fc.inliers])
+                            if Hc is not None:
+                                Mp = Hc
+                tracked, ok = track_klt(kf.track, image_n, kf.pts, apply(Mp, kf.pts),
+                                        oc.klt_fine_window, oc.klt_fine_levels, oc.klt_fb_px)
+            else:
+                tracked, ok = track_klt(kf.track, image_n, kf.pts, apply(Mp, kf.pts), oc.klt_window,
+                                        oc.klt_levels, oc.klt_fb_px, kf_pyramid=kf.pyramid)
             src = kf.pts[ok].astype(np.float64)
             dst = tracked[ok].astype(np.float64)
             if V is not None:
@@ -418,10 +455,24 @@ class VisualOdometry:
         elif (oc.model == "homography" or oc.tilt_from_image) and n_inl >= 30:
             Hh = fit_homography_ls(si, di)
             if Hh is not None:
-                rh = np.sqrt(((apply(Hh, si) - di) ** 2).sum(1))
+                # re-gate all matches on the homography: a residual tilt of the telemetry moves
+                # the edge points by pixels off the similarity, and those are the very points
+                # that measure the tilt
+                inl_h = inl
+                for _ in range(oc.homography_regate):
+                    cand = np.sqrt(((apply(Hh, src) - dst) ** 2).sum(1)) < oc.inlier_px
+                    if np.count_nonzero(cand) < 30:
+                        break
+                    H2 = fit_homography_ls(src[cand], dst[cand])
+                    if H2 is None:
+                        break
+                    Hh, inl_h = H2, cand
+                rh = np.sqrt(((apply(Hh, src[inl_h]) - dst[inl_h]) ** 2).sum(1))
                 rms_h = float(np.sqrt(np.mean(rh ** 2)))
-                if rms_h <= rms * 1.05 + 1e-9:
+                n_h = int(np.count_nonzero(inl_h))
+                if (n_h >= n_inl and rms_h <= rms * 1.5 + 1e-9) or rms_h <= rms * 1.05 + 1e-9:
                     H, rms = Hh, rms_h
+                    inl, n_inl, si, di = inl_h, n_h, src[inl_h], dst[inl_h]
 
         # ---------------------------------------------------------------- 5. metric motion
         Kv, Kvi = self.warper.Kv, self.warper.Kv_inv
@@ -436,6 +487,8 @@ class VisualOdometry:
                 A, R_img, tt, lam = Kvi @ fit.M @ Kv, R_s, tt_s, lam_s
                 H = fit.M
                 rms = fit.residual_px
+                inl, n_inl = fit.inliers, fit.n_inliers
+                si, di = src[inl], dst[inl]
                 rv = rotvec(R_s)
             else:
                 pass  # rv[2] = rotvec(R_s)[2]
