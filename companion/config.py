@@ -162,8 +162,9 @@ class AdaptiveConfig:
 @dataclass(frozen=True)
 class OdometryConfig:
     """Keyframe visual odometry."""
-    tracker: str = param("surf", "features between keyframes: 'surf' (paper; the default: more "
-                         "accurate on the hard flights, docs/results.md) or 'klt' (faster)",
+    tracker: str = param("klt", "features between keyframes: 'klt' (the default: more accurate "
+                         "on the hard hover and +-30 deg flights and ~4x faster, docs/results.md) "
+                         "or 'surf' (the paper's SURF matching on every frame)",
                          choices=("surf", "klt"))
     estimator: str = param("clustered", "robust 2-D fit: 'clustered' RANSAC, 'ransac' "
                            "(cv2.estimateAffinePartial2D), 'magsac' (USAC_MAGSAC)",
@@ -215,6 +216,13 @@ class OdometryConfig:
     klt_highpass: int = param(9, "KLT: track on 128 + 2 (image - box mean of this side), "
                               "insensitive to exposure steps/drift; 0 = grey gain/offset "
                               "compensation instead", "px", min=0)
+    velocity_smoothing: float = param(0.5, "weight of the previous image velocity in the "
+                                      "motion prediction (exponential smoothing)", "", min=0.0,
+                                      max=0.95)
+    klt_keyframe_min_frac: float = param(0.5, "KLT: new keyframe when the inliers fall below "
+                                         "this fraction of the keyframe's points and the view "
+                                         "moved over half keyframe_max_shift", "", min=0.0,
+                                         max=1.0)
     homography_regate: int = param(2, "with the plane homography (tilt from the image): refits "
                                    "re-gating all matches on it (0 = keep the similarity's inliers)",
                                    "", min=0, max=5)

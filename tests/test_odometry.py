@@ -73,6 +73,23 @@ def test_hover_with_wobble_climb_and_noisy_late_attitude(world):
     assert np.sqrt(np.mean(np.square(errs))) < 0.6 * np.sqrt(np.mean(np.square(errs_off)))
 
 
+def test_klt_hover_through_exposure_steps_keeps_one_keyframe(world):
+    # exposure gain/offset steps with clipping (x1.15 + 8) biased LK on weak texture in the first
+    # pass (tracks lost, new keyframes in the hover); the band-passed images must keep them
+    c = cfg(detector="orb", tracker="klt")
+    cam = Camera.from_config(c.camera)
+    seq = make_flight("hover", 150, cam, world, seed=5, altitude=25.0, tilt_deg=5.0,
+                      att_noise_deg=0.25, att_lag_s=0.01, alt_noise=0.03, exposure_steps=True,
+                      pixel_noise=2.0)
+    res = run(VisualOdometry(c, cam), seq)
+    assert all(e.status.has_position for e, _ in res)
+    assert sum(e.keyframe for e, _ in res) == 1
+    inl = [e.inliers for e, _ in res[1:]]
+    assert min(inl) > 0.6 * max(inl)                    # no collapse at the steps
+    errs = [float(np.linalg.norm(e.position[:2] - t[:2])) for e, t in res]
+    assert max(errs) < 0.05
+
+
 def test_rangefinder_glitch_does_not_jump(world):
     c = cfg(detector="orb")
     cam = Camera.from_config(c.camera)

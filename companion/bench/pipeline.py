@@ -28,7 +28,7 @@ def add_arguments(p):
                    "overrides) and the baseline on this flight folder with ground truth, plus the "
                    "NEES of the VO's horizontal covariance")
     p.add_argument("--odometry", metavar="JSON", default="{}", help="[odometry] overrides for "
-                   "--evaluate, e.g. '{\"tracker\": \"klt\"}'")
+                   "--evaluate, e.g. '{\"tracker\": \"surf\"}' (the paper mode)")
     p.add_argument("--no-baseline", action="store_true", help="--evaluate: skip the baseline")
     p.add_argument("--eval-frames", type=int, default=None, help="--evaluate: only the first N frames")
 

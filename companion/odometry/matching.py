@@ -35,18 +35,23 @@ def match_descriptors(des_a: np.ndarray, des_b: np.ndarray, ratio: float = 0.8, 
             b = np.unpackbits(des_b, axis=1).astype(np.float32)
             D = a.sum(1)[:, None] + b.sum(1)[None, :] - 2.0 * (a @ b.T)
         else:
-            a = des_a.astype(np.float32)
-            b = des_b.astype(np.float32)
-            D = np.maximum((a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T), 0.0)
-            D = np.sqrt(D)
+            # squared L2 distances (no sqrt: the ratio test is applied to squared distances)
+            a = np.ascontiguousarray(des_a, np.float32)
+            b = np.ascontiguousarray(des_b, np.float32)
+            D = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T)
+        r2 = ratio if binary else ratio * ratio
         if allowed is not None:
-            D = np.where(allowed > 0, D, np.inf)
+            D[allowed == 0] = np.inf
         if D.shape[1] < 2:
             return np.zeros((0, 2), np.int64)
-        part = np.partition(D, 1, axis=1)
-        best_j = np.argmin(D, axis=1)
-        ok = np.isfinite(part[:, 0]) & (part[:, 0] < ratio * part[:, 1])
+        # best and second best per row without a partition: argmin, mask it, min again
         best_i = np.argmin(D, axis=0)
+        best_j = np.argmin(D, axis=1)
+        rows = np.arange(D.shape[0])
+        d1 = np.maximum(D[rows, best_j], 0.0)
+        D[rows, best_j] = np.inf
+        d2 = np.maximum(D.min(axis=1), 0.0)
+        ok = np.isfinite(d1) & (d1 < r2 * d2)
         i = np.nonzero(ok)[0]
         j = best_j[i]
         mutual = best_i[j] == i

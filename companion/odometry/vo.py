@@ -374,20 +374,16 @@ class VisualOdometry:
             # exposure compensation to the keyframe's grey statistics
             sub = image[::4, ::4]
             valid = sub[sub > 0]
-            if oc.klt_highpass > 0:
-                # band-passed images: an exposure step or drift (gain, offset, clipping) leaves
-                # weak textures' LK biased; the local-mean-free image is insensitive to it
-                image_n = _highpass(image, oc.klt_highpass)
-            elif valid.size > 100:
+            image_c = image
+            if valid.size > 100:
                 mu, sd = float(valid.mean()), float(max(valid.std(), 1e-3))
                 a = kf.stats[1] / sd
                 b = kf.stats[0] - a * mu
                 if abs(a - 1.0) > 0.02 or abs(b) > 2.0:
-                    image_n = cv2.convertScaleAbs(image, alpha=a, beta=b)
-                else:
-                    image_n = image
-            else:
-                image_n = image
+                    image_c = cv2.convertScaleAbs(image, alpha=a, beta=b)
+            # band-passed images for the precise pass: an exposure step or drift (gain, offset,
+            # clipping) leaves weak textures' LK biased; the local-mean-free image is not
+            image_n = _highpass(image, oc.klt_highpass) if oc.klt_highpass > 0 else image_c
             Mp = M_pred if V is None else V @ M_pred
             nc = oc.klt_coarse_points
             if 0 < nc < len(kf.pts):
@@ -396,9 +392,15 @@ class VisualOdometry:
                 # points with few levels, whose small windows stay off the black border of the
                 # rectified view (it moves with the attitude, not with the ground, and drags
                 # coarse-level LK windows along: the first pass's "stripe sliding")
+                # (grey images, gain/offset compensated: the band-passed ones have no signal at
+                # the coarse levels); if it fails, all points, then the fine pass
                 sub = kf.pts[:nc]
-                tr_c, ok_c = track_klt(kf.track, image_n, sub, apply(Mp, sub), oc.klt_window,
+                tr_c, ok_c = track_klt(kf.image, image_c, sub, apply(Mp, sub), oc.klt_window,
                                        oc.klt_levels, oc.klt_fb_px)
+                if np.count_nonzero(ok_c) < 16:
+                    sub = kf.pts
+                    tr_c, ok_c = track_klt(kf.image, image_c, sub, apply(Mp, sub), oc.klt_window,
+                                           oc.klt_levels, oc.klt_fb_px)
                 if np.count_nonzero(ok_c) >= 8:
                     fc = estimate(oc.estimator, sub[ok_c].astype(np.float64),
                                   tr_c[ok_c].astype(np.float64), oc.inlier_px, Mp, 6)
@@ -411,7 +413,7 @@ class VisualOdometry:
                 tracked, ok = track_klt(kf.track, image_n, kf.pts, apply(Mp, kf.pts),
                                         oc.klt_fine_window, oc.klt_fine_levels, oc.klt_fb_px)
             else:
-                tracked, ok = track_klt(kf.track, image_n, kf.pts, apply(Mp, kf.pts), oc.klt_window,
+                tracked, ok = track_klt(kf.image, image_c, kf.pts, apply(Mp, kf.pts), oc.klt_window,
                                         oc.klt_levels, oc.klt_fb_px, kf_pyramid=kf.pyramid)
             src = kf.pts[ok].astype(np.float64)
             dst = tracked[ok].astype(np.float64)
@@ -580,8 +582,13 @@ class VisualOdometry:
             new_kf = (shift > oc.keyframe_max_shift
                       or abs(math.log(max(fit.scale, 1e-6))) > oc.keyframe_max_scale
                       or abs(fit.angle) > math.radians(oc.keyframe_max_rot_deg)
-                      or n_inl < oc.keyframe_min_inliers)
-        vel_px = Ms[:2, 2] - self._M[:2, 2]
+                      or n_inl < oc.keyframe_min_inliers
+                      or (klt and n_inl < oc.klt_keyframe_min_frac * len(kf.pts)
+                          and shift > 0.5 * oc.keyframe_max_shift))
+        # image velocity for the prediction, smoothed: the telemetry's attitude noise makes the
+        # per-frame translation jitter by pixels (a raw difference doubles it)
+        a_v = oc.velocity_smoothing
+        vel_px = (1.0 - a_v) * (Ms[:2, 2] - self._M[:2, 2]) + a_v * self._vel_px
         made_kf = False
         if new_kf:
             img_kf = image if V is None else self.warper.warp(frame, att)
