@@ -165,6 +165,15 @@ def _stop_process(proc: subprocess.Popen, sig=signal.SIGTERM, wait_s: float = 5.
         return proc.wait(5.0)
 
 
+def _cpu_s(pid: int) -> float | None:
+    """CPU seconds (user + system) a child has used so far (Linux /proc), None if unknown."""
+    try:
+        f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return round((int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK"), 2)
+    except (OSError, IndexError, ValueError):
+        return None
+
+
 def _tail(path: Path, n: int = 8) -> str:
     try:
         lines = [ln for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
@@ -269,6 +278,9 @@ def run_demo(args) -> int:
         print("\ncompanion demo: interrupted -- stopping the sim (it writes what it has) and the "
               "companion", file=sys.stderr)
     finally:
+        cpu = {}
+        for name, p in zip(("sim", "companion"), procs):
+            cpu[name] = _cpu_s(p.pid)
         if procs:
             _stop_process(procs[0], signal.SIGINT, 20.0)      # sim: writes its outputs on SIGINT
         for p in procs[1:]:
@@ -283,6 +295,7 @@ def run_demo(args) -> int:
         return 130 if interrupted else 1
     metrics = json.loads(mpath.read_text())
     metrics["demo_wall_s"] = round(wall, 1)
+    metrics.setdefault("profile", {})["companion_cpu_s"] = cpu.get("companion")
     metrics["companion_cmd"] = " ".join(comp_cmd)
     mpath.write_text(json.dumps(metrics, indent=1))
     if args.json:
@@ -310,7 +323,9 @@ def format_table(m: dict) -> str:
         ("mission", f"{m.get('mission')} ({m.get('clock')}, {m.get('nav')}) -- {m.get('stop_reason')}"),
         ("waypoints reached", f"{m.get('waypoints_reached')}/{m.get('waypoints_total')}"),
         ("estimator error vs truth, m", f"mean {g(m, 'estimator_error_m', 'mean')}  max "
-                                         f"{g(m, 'estimator_error_m', 'max')}  final {g(m, 'estimator_error_m', 'final')}"),
+                                         f"{g(m, 'estimator_error_m', 'max')}  final {g(m, 'estimator_error_m', 'final')}  "
+                                         f"(horizontal mean {g(m, 'estimator_error_m', 'horizontal_mean')}  max "
+                                         f"{g(m, 'estimator_error_m', 'horizontal_max')})"),
         ("VO error vs truth, m", f"mean {g(m, 'vision', 'error_mean_m')}  max {g(m, 'vision', 'error_max_m')}"),
         ("EKF tilt error, deg", f"rms {g(m, 'attitude_error_deg', 'ekf_tilt_rms')}  max "
                                  f"{g(m, 'attitude_error_deg', 'ekf_tilt_max')}  (AHRS2 rms "
@@ -328,6 +343,10 @@ def format_table(m: dict) -> str:
         ("estimates malformed / non-monotonic / late", f"{g(m, 'link', 'malformed')} / "
                                                         f"{g(m, 'link', 'non_monotonic')} / {g(m, 'link', 'usec_late')}"),
         ("wall time, s", g(m, "demo_wall_s")),
+        ("sim loop: physics / render / waiting, s", f"{g(m, 'profile', 'physics_s')} / "
+                                                     f"{g(m, 'profile', 'render_s')} / {g(m, 'profile', 'wait_answer_s')}"),
+        ("CPU: sim / companion (VO), s", f"{g(m, 'profile', 'sim_cpu_s')} / {g(m, 'profile', 'companion_cpu_s')} "
+                                          f"({g(m, 'profile', 'vo_s')})"),
     ]
     w = max(len(r[0]) for r in rows)
     return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
@@ -339,9 +358,10 @@ def format_table(m: dict) -> str:
 
 VARIANTS = {
     "attitude": ("companion de-tilts with ATTITUDE (default)", []),
-    "ahrs2": ("companion de-tilts with AHRS2 (stand-in's DCM-like filter; lockstep: AHRS2 stamped by arrival)", ["--attitude-source", "AHRS2"]),
+    "ahrs2": ("companion de-tilts with AHRS2 (stand-in's DCM-like filter; stamped with the ATTITUDE sent with it)", ["--attitude-source", "AHRS2"]),
     "imu": ("companion's own IMU filter (SCALED_IMU)", ["--attitude-source", "IMU"]),
-    "orb": ("ORB features in place of SURF (odometry.detector=orb)", ["--set", "odometry.detector=orb"]),
+    "baseline": ("OpenCV ORB baseline VO (BaselineOdometry, output.estimator=baseline; no covariance: fallback_sigma_m + h x sigma_att)", ["--set", "output.estimator=baseline"]),
+    "orb": ("our VO with ORB features in place of SURF (odometry.detector=orb)", ["--set", "odometry.detector=orb"]),
     "nan-cov": ("covariance ignored by the stand-in: VISO_POS_M_NSE floor only", ["--vision-floor", "0.2", "--set", "attitude.sigma_deg=0.0"]),
     "open-loop": ("open loop: fly on truth, log the VO", ["--open-loop"]),
 }

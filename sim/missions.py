@@ -206,7 +206,9 @@ class MissionRunner:
         ff = np.array([0.0, 0.0, rate])
         # land detector: believed within 1 m of the ground and still, or the rangefinder reads
         # below its minimum range and the vehicle is still (ArduPilot also uses throttle-at-min)
-        if (pos[2] > -1.0 or near_ground) and abs(vz) < (0.3 if near_ground else 0.15):
+        # (below the rangefinder's minimum: |vz| < 1 m/s, ArduCopter's LAND_DETECTOR_VEL_Z_MAX --
+        # an estimate without range and vision aiding drifts by a few dm/s on the ground)
+        if (pos[2] > -1.0 or near_ground) and abs(vz) < (1.0 if near_ground else 0.15):
             if self._still_since is None:
                 self._still_since = t
             elif t - self._still_since > 1.0:

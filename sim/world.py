@@ -239,8 +239,14 @@ class SimCore:
             err = np.linalg.norm(es[:, 1:4] - tr[ti, 1:4], axis=1)
             air = -tr[ti, 3] > 1.0
             e_air = err[air] if air.any() else err
+            eh = np.linalg.norm(es[:, 1:3] - tr[ti, 1:3], axis=1)
+            eh_air = eh[air] if air.any() else eh
+            # 3-D (the issue's figure; its z part includes the terrain relief under the vehicle,
+            # since the EKF's height follows the rangefinder) and horizontal
             out["estimator_error_m"] = dict(mean=round(float(e_air.mean()), 3), max=round(float(e_air.max()), 3),
-                                            final=round(float(err[-1]), 3))
+                                            final=round(float(err[-1]), 3),
+                                            horizontal_mean=round(float(eh_air.mean()), 3),
+                                            horizontal_max=round(float(eh_air.max()), 3))
             att_err = np.degrees(np.abs(_wrap(es[:, 7:10] - tr[ti, 7:10])))
             ahrs_err = np.degrees(np.abs(_wrap(es[:, 10:13] - tr[ti, 7:10])))
             out["attitude_error_deg"] = dict(
@@ -297,17 +303,45 @@ class RunOptions:
     # ([mavlink] ahrs2_time = auto -> attitude under --lockstep) and measures stream rates in
     # autopilot time; only its TIMESYNC map (not used for clock-1 frames) assumes equal rates.
     render: bool = True
+    prewarm: bool = True               # render the mission path once before take-off (tiles)
 
 
 def _percentile(v, q):
     return round(float(np.percentile(v, q)), 2) if len(v) else None
 
 
+def prewarm_poses(mission, h_home: float = 0.0, step_m: float = 6.0) -> list:
+    """Camera positions (NED, m, z relative to the terrain's datum) along ``mission``: the
+    take-off and landing columns and every leg every ``step_m``, level. Rendering them before
+    take-off makes the terrain tiles the flight will need (tile generation costs ~30 ms per
+    tile and otherwise lands on the frames that first see a new place)."""
+    out = []
+    wps = [np.asarray(w.position, float) for w in mission.waypoints]
+    if not wps:
+        return out
+    for alt in (3.0, 8.0, 15.0, 25.0, -wps[0][2]):
+        out.append(np.array([0.0, 0.0, -alt]))
+    prev = wps[0]
+    for w in wps[1:]:
+        n = max(1, int(np.ceil(np.linalg.norm(w - prev) / step_m)))
+        for a in np.linspace(0.0, 1.0, n + 1)[1:]:
+            out.append(prev + a * (w - prev))
+        prev = w
+    last = wps[-1]
+    for alt in (25.0, 15.0, 8.0, 3.0):
+        if alt < -last[2]:
+            out.append(np.array([last[0], last[1], -alt]))
+    return [np.array([p[0], p[1], p[2] - h_home]) for p in out]
+
+
 def make_renderer(map_path: str | None = None, mpp: float = 0.05, seed: int = 0, preset: str = "hard"):
     """(renderer, terrain) over the procedural terrain or a user's orthophoto."""
     from sim.render import Renderer, RenderOptions
     from sim.terrain import OrthoTerrain, ProceduralTerrain
-    terrain = OrthoTerrain(map_path, mpp) if map_path else ProceduralTerrain(seed=seed, mpp=mpp)
+    # 512 tiles (~135 MB of atlas): the whole square mission's tiles at every level fit, so none
+    # is evicted and made again (the default 192 made ~290 tiles over the square, ~30 ms each)
+    terrain = (OrthoTerrain(map_path, mpp, cache_tiles=512) if map_path
+               else ProceduralTerrain(seed=seed, mpp=mpp, cache_tiles=512))
     opts = RenderOptions.hard(seed) if preset == "hard" else RenderOptions.clean()
     return Renderer(terrain, opts), terrain
 
@@ -376,17 +410,22 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
     info = dict(frames_published=0, frames_answered=0, frames_unanswered=0, render_ms=[],
                 latency_ms=[], usec_mismatch=0, usec_late=0, render_skipped=0, stop_reason="")
     pending: dict[int, tuple] = {}          # seq -> (t_capture, wall time published)
+    prof = dict(physics_s=0.0, mavlink_out_s=0.0, wait_answer_s=0.0)
     vpe_by_usec: dict[int, object] = {}
 
     async def heartbeat_task():
         while True:
-            link.send_heartbeat()
-            link.send_system_time(core.t)
+            link.send_heartbeat()          # wall clock: the link's liveness
             await asyncio.sleep(1.0)
 
     hb = asyncio.create_task(heartbeat_task())
 
+    next_systime = [0.0]
+
     def flush() -> None:
+        if core.t >= next_systime[0] or core.t < next_systime[0] - 1.0:
+            next_systime[0] = core.t + 1.0        # 1 Hz of sim time, like the other streams
+            link.send_system_time(core.t)
         for smp in core.outbox:
             if smp.kind == "attitude":
                 link.send_attitude(smp.t, *smp.data)
@@ -440,18 +479,49 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
         m["wall_s"] = round(time.monotonic() - wall0, 2)
         m["frames"] = dict(published=info["frames_published"], answered=info["frames_answered"],
                            unanswered=info["frames_unanswered"], render_skipped=info["render_skipped"],
-                           render_ms_p50=_percentile(info["render_ms"], 50))
+                           render_ms_p50=_percentile(info["render_ms"], 50),
+                           render_ms_p90=_percentile(info["render_ms"], 90),
+                           tiles_generated=getattr(getattr(terrain, "cache", None), "generated", None))
         m["latency_ms"] = dict(p50=_percentile(info["latency_ms"], 50), p99=_percentile(info["latency_ms"], 99))
         m["link"] = dict(link.stats, usec_mismatch=info["usec_mismatch"], usec_late=info["usec_late"],
                          malformed_examples=link.malformed_examples)
         m["stop_reason"] = reason
         m["vo"] = _vo_summary(vo_docs)
+        m["prewarm"] = info.get("prewarm")
+        import resource
+        ru = resource.getrusage(resource.RUSAGE_SELF)
+        m["profile"] = dict({k: round(v, 2) for k, v in prof.items()},
+                            render_s=round(sum(info["render_ms"]) / 1e3, 2),
+                            vo_s=round(sum((d.get("vo_ms") or 0) for d in vo_docs) / 1e3, 2),
+                            sim_cpu_s=round(ru.ru_utime + ru.ru_stime, 2),
+                            note="wall seconds in the sim's loop (physics = JSBSim + sensors + EKF; "
+                                 "wait_answer = lockstep wait for the companion); vo_s = the "
+                                 "companion's VO time from its telemetry")
         return m
 
     reason = "mission complete"
+    prewarm = None
     if renderer is not None and opts.render:
         # the first frame compiles the renderer's kernels (seconds): not inside the flight
         renderer.render(camera, np.array([0.0, 0.0, -20.0 - h_home]), Attitude(0.0, 0.0, 0.0))
+        if opts.prewarm:
+            # make the mission's terrain tiles while the companion starts (in a thread; the
+            # flight starts once both are done)
+            import concurrent.futures
+            poses = prewarm_poses(core.mission, h_home)
+
+            def _warm():
+                t0 = time.perf_counter()
+                g0 = getattr(getattr(terrain, "cache", None), "generated", 0)
+                for p in poses:
+                    if stop.is_set():
+                        break
+                    renderer.render(camera, p, Attitude(0.0, 0.0, 0.0))
+                g1 = getattr(getattr(terrain, "cache", None), "generated", 0)
+                return dict(poses=len(poses), tiles=g1 - g0, s=round(time.perf_counter() - t0, 2))
+            warm_ex = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="prewarm")
+            prewarm = loop.run_in_executor(warm_ex, _warm)
+            warm_ex.shutdown(wait=False)
     try:
         # ---- wait for the companion (HEARTBEAT on MAVLink, subscriber on the frame key)
         if opts.wait_companion:
@@ -471,6 +541,15 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
                 flush()
                 await asyncio.sleep(0.05)
             log(f"sim: companion connected (system {link.companion_ids}), flying {core.mission.name}")
+        if prewarm is not None:
+            t_w = time.monotonic()
+            while not prewarm.done():
+                if stop.is_set():
+                    raise WorldError("stopped while making the terrain tiles")
+                flush()
+                await asyncio.sleep(0.05)
+            info["prewarm"] = dict(prewarm.result(), waited_s=round(time.monotonic() - t_w, 2))
+            log(f"sim: terrain tiles made before take-off: {info['prewarm']}")
         if renderer is not None and opts.render:
             import concurrent.futures
             executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="render")
@@ -487,8 +566,12 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
             t_next = core.camera.next_t
             # physics up to the next frame, telemetry out every ~10 ms of sim time
             while core.t + 1e-9 < t_next and not core.finished:
+                tp0 = time.perf_counter()
                 core.advance_to(min(t_next, core.t + 0.01))
+                tp1 = time.perf_counter()
                 flush()
+                prof["physics_s"] += tp1 - tp0
+                prof["mavlink_out_s"] += time.perf_counter() - tp1
                 if opts.lockstep and opts.max_speed > 0:
                     ahead = core.t / opts.max_speed - (time.monotonic() - wall_fly0)
                     if ahead > 0.002:
@@ -524,7 +607,9 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
             if opts.lockstep and last_frame is not None:
                 # wait for the previous frame's answer (the VO ran while we rendered this one)
                 seq = last_frame[0]
+                tw0 = time.perf_counter()
                 ok = await _await_answer(seq, answers, vo_docs, link, opts.answer_timeout_s, stop)
+                prof["wait_answer_s"] += time.perf_counter() - tw0
                 if ok:
                     # the VPE may trail the telemetry message by a moment: wait for it briefly
                     doc = vo_docs[-1]

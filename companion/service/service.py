@@ -529,13 +529,21 @@ class Service:
         return sum(1 for t in q if 0.0 <= now - t <= window) / window
 
     async def _stream_loop(self) -> None:
-        last_check = time.monotonic()
+        def clock() -> float | None:
+            # lockstep: the autopilot's own time (it stands still while the simulator waits, so
+            # a paused sim is never taken for missing streams)
+            return self._ap_now if self.lockstep else time.monotonic()
+        last_check = clock()
         names = {mid: M.mavlink_map[mid].msgname for mid in M.mavlink_map}
         while True:
             await asyncio.sleep(0.1)
             if not self.target_found:
                 continue
-            now = time.monotonic()
+            now = clock()
+            if now is None:
+                continue
+            if last_check is None:
+                last_check = now
             if self._streams_due:
                 self._streams_due = False
                 n = self.request_streams()
