@@ -206,13 +206,13 @@ class OdometryConfig:
     klt_window: int = param(15, "KLT window side", "px", min=5)
     klt_levels: int = param(3, "KLT pyramid levels above the base", "", min=0, max=6)
     klt_fb_px: float = param(0.5, "KLT forward-backward error limit", "px", min=0.0, min_open=True)
-    klt_coarse_points: int = param(64, "KLT: this many keyframe points are first tracked with the "
+    klt_coarse_points: int = param(32, "KLT: this many keyframe points are first tracked with the "
                                    "full pyramid to refine the predicted motion; 0 = all points "
                                    "with the full pyramid (the first pass's way)", "", min=0)
-    klt_fine_levels: int = param(1, "KLT: pyramid levels of the fine pass (all points, from the "
+    klt_fine_levels: int = param(0, "KLT: pyramid levels of the fine pass (all points, from the "
                                  "refined prediction): few levels keep coarse-level windows off "
                                  "the moving black border of the rectified view", "", min=0, max=6)
-    klt_fine_window: int = param(11, "KLT: window side of the fine pass", "px", min=5)
+    klt_fine_window: int = param(9, "KLT: window side of the fine pass", "px", min=5)
     klt_highpass: int = param(9, "KLT: track on 128 + 2 (image - box mean of this side), "
                               "insensitive to exposure steps/drift; 0 = grey gain/offset "
                               "compensation instead", "px", min=0)
@@ -223,6 +223,9 @@ class OdometryConfig:
                                          "this fraction of the keyframe's points and the view "
                                          "moved over half keyframe_max_shift", "", min=0.0,
                                          max=1.0)
+    klt_keyframe_frac_shift: float = param(0.2, "KLT: the fraction rule applies once the view "
+                                           "moved over this share of keyframe_max_shift (0 = "
+                                           "always)", "", min=0.0, max=1.0)
     homography_regate: int = param(2, "with the plane homography (tilt from the image): refits "
                                    "re-gating all matches on it (0 = keep the similarity's inliers)",
                                    "", min=0, max=5)

@@ -584,7 +584,7 @@ class VisualOdometry:
                       or abs(fit.angle) > math.radians(oc.keyframe_max_rot_deg)
                       or n_inl < oc.keyframe_min_inliers
                       or (klt and n_inl < oc.klt_keyframe_min_frac * len(kf.pts)
-                          and shift > 0.5 * oc.keyframe_max_shift))
+                          and shift > oc.klt_keyframe_frac_shift * oc.keyframe_max_shift))
         # image velocity for the prediction, smoothed: the telemetry's attitude noise makes the
         # per-frame translation jitter by pixels (a raw difference doubles it)
         a_v = oc.velocity_smoothing
