@@ -23,6 +23,8 @@ def add_arguments(p):
     p.add_argument("--modes", default="paper,klt,default,fixed-low,baseline",
                    help="comma list of: paper, klt, default, fixed-low (SURF with a fixed low "
                    "threshold), baseline")
+    p.add_argument("--sequential", action="store_true", help="run the modes one after the other "
+                   "(default: interleaved frame by frame, fair ratios on a shared machine)")
     p.add_argument("--estimator-trials", type=int, default=30, help="match sets per estimator")
     p.add_argument("--evaluate", metavar="DIR", help="instead: accuracy of the VO (and --odometry "
                    "overrides) and the baseline on this flight folder with ground truth, plus the "
@@ -90,6 +92,39 @@ def _run_mode(mode, cfg, cam, frames):
             "p90_ms": float(np.percentile(ts, 90)), "fps": 1000.0 / float(ts.mean()),
             "tracked_pct": 100.0 * float(np.mean(stat)), "features_mean": float(np.mean(feats)),
             "stages_mean_ms": {k: float(np.sum(v)) / len(frames) for k, v in stages.items()}}
+
+
+def _run_interleaved(modes, cfg, cam, frames):
+    """All modes on the same frames, interleaved frame by frame (each frame: every mode once, the
+    order rotating), so that the load of a shared machine weighs on all modes alike."""
+    vos = {m: _make(m, cfg, cam) for m in modes}
+    for m in modes:                         # warm-up (numba compile, caches), throw-away instances
+        warm = _make(m, cfg, cam)
+        for f in frames[:3]:
+            warm.process(*f)
+    acc = {m: {"ts": [], "stat": [], "feats": [], "stages": {}} for m in modes}
+    for i, f in enumerate(frames):
+        k = i % len(modes)
+        for m in modes[k:] + modes[:k]:
+            t0 = time.perf_counter()
+            e = vos[m].process(*f)
+            a = acc[m]
+            a["ts"].append((time.perf_counter() - t0) * 1e3)
+            a["stat"].append(e.status.has_position)
+            a["feats"].append(e.features)
+            for key, v in e.timings.items():
+                a["stages"].setdefault(key, []).append(v)
+    rows = []
+    for m in modes:
+        a = acc[m]
+        ts = np.array(a["ts"])
+        rows.append({"mode": m, "median_ms": float(np.median(ts)), "mean_ms": float(ts.mean()),
+                     "p90_ms": float(np.percentile(ts, 90)), "fps": 1000.0 / float(ts.mean()),
+                     "tracked_pct": 100.0 * float(np.mean(a["stat"])),
+                     "features_mean": float(np.mean(a["feats"])),
+                     "stages_mean_ms": {k: float(np.sum(v)) / len(frames)
+                                        for k, v in a["stages"].items()}})
+    return rows
 
 
 def _estimators(trials):
@@ -209,7 +244,10 @@ def run(args) -> dict:
     cam = Camera.from_config(cfg.camera)
     frames, cam, source = _frames(args, cam)
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
-    rows = [_run_mode(m, cfg, cam, frames) for m in modes]
+    if args.sequential:
+        rows = [_run_mode(m, cfg, cam, frames) for m in modes]
+    else:
+        rows = _run_interleaved(modes, cfg, cam, frames)
     base = next((r for r in rows if r["mode"] == "baseline"), None)
     for r in rows:
         r["x_baseline_fps"] = r["fps"] / base["fps"] if base else float("nan")
