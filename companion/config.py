@@ -226,7 +226,7 @@ class OdometryConfig:
     klt_keyframe_frac_shift: float = param(0.2, "KLT: the fraction rule applies once the view "
                                            "moved over this share of keyframe_max_shift (0 = "
                                            "always)", "", min=0.0, max=1.0)
-    homography_regate: int = param(2, "with the plane homography (tilt from the image): refits "
+    homography_regate: int = param(1, "with the plane homography (tilt from the image): refits "
                                    "re-gating all matches on it (0 = keep the similarity's inliers)",
                                    "", min=0, max=5)
     guided_radius_px: float = param(0.0, "SURF mode: match only within this radius of the predicted "
