@@ -159,14 +159,7 @@ class SimCore:
             if self.rates["distance"] > 0 and t >= self._next["distance"]:
                 self._next["distance"] = t + 1.0 / self.rates["distance"]
                 self.outbox.append(Sample("distance", t, (r, self.rf.min_m, self.rf.max_m)))
-        if self.ekf.initialized:
-            for kind in ("attitude", "ahrs2"):
-                if self.rates[kind] > 0 and t >= self._next[kind]:
-                    self._next[kind] = t + 1.0 / self.rates[kind]
-                    if kind == "attitude":
-                        self.outbox.append(Sample(kind, t, (self.ekf.attitude, tuple(self.ekf.rates))))
-                    else:
-                        self.outbox.append(Sample(kind, t, (self.ahrs.attitude,)))
+        self.emit_attitude()
         if self.s.nav == "truth" and self.ekf.initialized and self.k % int(self.s.physics_hz / 10) == 0:
             # open loop: a GPS-aided autopilot (truth + 0.1 m noise at 10 Hz); the VO is only logged
             self.ekf.fuse_position(s.position + self._gps_rng.normal(0.0, 0.1, 3), 0.1)
@@ -193,6 +186,22 @@ class SimCore:
         self.truth = self.air.state()
         tr = self.truth
         self.log_truth.append((tr.t, *tr.position, *tr.velocity, *tr.attitude))
+
+    def emit_attitude(self, force: bool = False) -> None:
+        """Queue the ATTITUDE / AHRS2 samples due now (each stream at its rate). Also called by
+        the shell right before a frame is published, so that the sample at the frame's capture
+        time is on the wire before the frame (the companion then interpolates at an exact
+        sample instead of racing the next one: deterministic lockstep runs)."""
+        t = self.truth.t
+        if not self.ekf.initialized:
+            return
+        for kind in ("attitude", "ahrs2"):
+            if self.rates[kind] > 0 and (force or t >= self._next[kind] - 1e-9):
+                self._next[kind] = t + 1.0 / self.rates[kind]
+                if kind == "attitude":
+                    self.outbox.append(Sample(kind, t, (self.ekf.attitude, tuple(self.ekf.rates))))
+                else:
+                    self.outbox.append(Sample(kind, t, (self.ahrs.attitude,)))
 
     def advance_to(self, t_target: float) -> None:
         while self.air.t + 1e-9 < t_target and not self.finished:
@@ -635,6 +644,8 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
                 pending.pop(seq, None)
             take_vision()
             if img is not None:
+                core.emit_attitude(force=True)   # a sample at the capture time goes out first
+                flush()
                 bus.publish(img, t_cap, k)
                 info["frames_published"] += 1
                 pending[k] = (t_cap, time.monotonic())

@@ -22,6 +22,7 @@ step are accepted).
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 __all__ = ["AltitudeSource", "AltitudeUnavailable", "SOURCES", "MESSAGE_FOR_SOURCE"]
@@ -50,6 +51,7 @@ class AltitudeSource:
         self.min_m, self.max_m = float(min_m), float(max_m)
         self.timeout_s, self.max_rate_mps = float(timeout_s), float(max_rate_mps)
         self.last: _Reading | None = None
+        self._hist: deque = deque(maxlen=16)     # accepted readings, oldest first
         self._pending: _Reading | None = None
         self.rejected = 0
         self.last_reason = f"no {source} message received yet"
@@ -60,6 +62,7 @@ class AltitudeSource:
 
     def reset(self) -> None:
         self.last = None
+        self._hist.clear()
         self._pending = None
 
     def update(self, msg, t: float) -> bool:
@@ -99,12 +102,14 @@ class AltitudeSource:
                 if p is not None and abs(value - p.value) <= self.max_rate_mps * max(t - p.t, 1e-3):
                     self._pending = None
                     self.last = r
+                    self._hist.append(r)
                     return True
                 self._pending = r
                 return self._reject(f"{self.source} altitude jumped {self.last.value:.2f} -> "
                                     f"{value:.2f} m ({rate:.0f} m/s > {self.max_rate_mps:g} m/s)")
         self._pending = None
         self.last = r
+        self._hist.append(r)
         return True
 
     def _reject(self, why: str) -> bool:
@@ -116,8 +121,16 @@ class AltitudeSource:
         """Altitude (m) for a frame at time t; raises AltitudeUnavailable with the reason."""
         if self.last is None:
             raise AltitudeUnavailable(self.last_reason)
-        age = t - self.last.t
+        # the newest reading taken at or before the frame's time (one that arrived after the
+        # frame but was measured later is not used when an earlier one exists: the result then
+        # does not depend on which messages happened to arrive before the frame was processed)
+        r = self.last
+        for h in reversed(self._hist):
+            if h.t <= t + 1e-4:
+                r = h
+                break
+        age = t - r.t
         if age > self.timeout_s:
             raise AltitudeUnavailable(f"{self.source} altitude is {age:.2f} s old "
                                       f"(> {self.timeout_s:g} s); last problem: {self.last_reason}")
-        return self.last.value
+        return r.value
