@@ -176,12 +176,26 @@ def test_lost_is_silent_then_regained_with_statustext_and_reset_on_jump():
 
 
 def test_inflate_option_sends_last_position_with_huge_covariance():
+    first = []
+
     def script(t):
-        return dict(status=Status.LOST, position=NAN3) if (t - T0) % 2.0 > 1.0 else {}
+        # phases counted from the first estimate with attitude (not from import time): 1 s
+        # tracking, 1 s lost, ... so the lost phase always follows a good position
+        first.append(t) if not first else None
+        return dict(status=Status.LOST, position=NAN3) if (t - first[0]) % 2.0 > 1.0 else {}
     peer = Peer()
+
+    async def during(svc):
+        t_end = time.monotonic() + 10.0          # bounded: until both kinds were seen
+        while time.monotonic() < t_end:
+            covs = [m.covariance[0] for m in peer.msgs("VISION_POSITION_ESTIMATE")]
+            if any(c > 100 for c in covs) and any(c < 1 for c in covs):
+                break
+            await asyncio.sleep(0.05)
+        await asyncio.sleep(0.3)
     try:
         run_service(make_cfg(peer, output={"when_lost": "inflate", "lost_sigma_m": 50.0}),
-                    StandIn(script), sleeper(2.5))
+                    StandIn(script), during)
         vpe = peer.msgs("VISION_POSITION_ESTIMATE")
         inflated = [m for m in vpe if m.covariance[0] > 100]
         normal = [m for m in vpe if m.covariance[0] < 1]
@@ -354,7 +368,10 @@ def test_origin_resent_until_global_position_reported():
     peer = Peer(send_gpi=True)
 
     async def during(svc):
-        await asyncio.sleep(1.6)
+        # wait (bounded) for at least 3 re-sends, so a slow start under load cannot fail it
+        t_end = time.monotonic() + 10.0
+        while len(peer.timed("SET_GPS_GLOBAL_ORIGIN")) < 3 and time.monotonic() < t_end:
+            await asyncio.sleep(0.05)
         peer.gpi_lat = 473977420
         await asyncio.sleep(1.2)
     try:
