@@ -724,11 +724,15 @@ def _vo_summary(docs: list, band=(700, 1300)) -> dict:
         return {}
     st = [d.get("status") for d in docs]
     feats = np.array([d.get("features") or 0 for d in docs], float)
+    # the adaptive SURF band is about detections: with the KLT tracker the count between
+    # keyframes is the tracked points, so the share is taken over keyframes (all frames if none)
+    kf = np.array([bool(d.get("keyframe")) for d in docs])
+    det = feats[kf] if kf.any() else feats
     ok = [s in ("ok", "init") for s in st]
     return dict(results=len(docs), tracked=int(sum(ok)),
                 lost=int(sum(1 for s in st if s == "lost")),
                 keyframes=int(sum(1 for d in docs if d.get("keyframe"))),
-                features_in_band=round(float(np.mean((feats >= band[0]) & (feats <= band[1]))), 3),
+                features_in_band=round(float(np.mean((det >= band[0]) & (det <= band[1]))), 3),
                 vo_ms_p50=_percentile([d.get("vo_ms") or 0 for d in docs], 50),
                 dropped=int(max((d.get("dropped") or 0) for d in docs)),
                 statuses={s: st.count(s) for s in set(st) if s})
