@@ -263,7 +263,11 @@ class Service:
             self.notifier.stopping()
             for t in tasks:
                 t.cancel()
-            await asyncio.gather(*tasks, return_exceptions=True)
+            # bounded: a task stuck in a blocking call must not hold the stop (SIGTERM <= 2 s)
+            if tasks:
+                _, stuck = await asyncio.wait(tasks, timeout=1.5)
+                for t in stuck:
+                    log.warning("task %s did not stop within 1.5 s; leaving it", t.get_name())
             await self.close()
 
     async def close(self) -> None:
