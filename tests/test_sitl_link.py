@@ -16,15 +16,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 from companion import framewire
 from companion.zenoh_session import open_session
 from sim.autopilot import AutopilotLink
+from sim.demo import free_port
 from sim.framebus import FramePublisher, frame_key
-
-
-def free_port(kind=socket.SOCK_DGRAM) -> int:
-    s = socket.socket(socket.AF_INET, kind)
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
 
 
 class Client:
