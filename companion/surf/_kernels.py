@@ -914,12 +914,14 @@ def _grad_acc64(patch, DW, acc, out, k):
 
 
 @njit(fastmath=True, **_NB)
-def _sample_level(imf, H, W, sh, x0, y0, cc, cs, U, V, patch):
+def _sample_level(imf, H, W, sh, x0, y0, cc, cs, U, V, patch, O, FX, FY, P4):
     """patch (441,) = bilinear samples of one level (flat uint8/float ``imf``, H x W) at OpenCV's
     rotated patch-pixel centres ``(x0 + sh + U cc + V cs, y0 + sh - U cs + V cc)`` (U, V = patch
     column/row - 10; cc = c cos, cs = c sin of the descriptor direction), coordinates clamped to
-    the image (= border replication). float32, branch-free: LLVM vectorises the address and
-    interpolation arithmetic."""
+    the image (= border replication). float32. Three loops: addresses and weights (vectorised),
+    the four neighbour loads per sample (scalar, nothing else in the loop: ~2.5x faster than
+    one fused loop, which LLVM keeps scalar), interpolation (vectorised). Scratch: ``O`` (441,)
+    int64, ``FX``, ``FY`` (441,) float32, ``P4`` (4, 441) of imf's dtype."""
     f0 = np.float32(0.0)
     xmax = np.float32(W - 1)
     ymax = np.float32(H - 1)
@@ -930,9 +932,6 @@ def _sample_level(imf, H, W, sh, x0, y0, cc, cs, U, V, patch):
     wi = np.int32(W)
     w2 = np.int32(W - 2)
     h2 = np.int32(H - 2)
-    one = np.uint64(1)
-    wu = np.uint64(W)
-    wu1 = np.uint64(W + 1)
     for q in range(441):
         u = U[q]
         v = V[q]
@@ -940,16 +939,24 @@ def _sample_level(imf, H, W, sh, x0, y0, cc, cs, U, V, patch):
         y = min(max(by - u * csf + v * ccf, f0), ymax)
         ix = min(np.int32(x), w2)
         iy = min(np.int32(y), h2)
-        fx = x - np.float32(ix)
-        fy = y - np.float32(iy)
-        o = np.uint64(iy * wi + ix)          # flat unsigned: no negative-index handling
-        p00 = np.float32(imf[o])
-        p01 = np.float32(imf[o + one])
-        p10 = np.float32(imf[o + wu])
-        p11 = np.float32(imf[o + wu1])
+        FX[q] = x - np.float32(ix)
+        FY[q] = y - np.float32(iy)
+        O[q] = iy * wi + ix
+    for q in range(441):
+        o = O[q]
+        P4[0, q] = imf[o]
+        P4[1, q] = imf[o + 1]
+        P4[2, q] = imf[o + W]
+        P4[3, q] = imf[o + W + 1]
+    for q in range(441):
+        p00 = np.float32(P4[0, q])
+        p01 = np.float32(P4[1, q])
+        p10 = np.float32(P4[2, q])
+        p11 = np.float32(P4[3, q])
+        fx = FX[q]
         top = p00 + (p01 - p00) * fx
         bot = p10 + (p11 - p10) * fx
-        patch[q] = top + (bot - top) * fy
+        patch[q] = top + (bot - top) * FY[q]
 
 
 @njit(fastmath=True, **_NB)
@@ -976,6 +983,10 @@ def describe_levels_kernel(L, L2, S, xs, ys, sizes, angles, lev, upright, extend
     acc = np.empty((4, P), np.float32)
     U = UV[0]
     V = UV[1]
+    O = np.empty(441, np.int32)
+    FX = np.empty(441, np.float32)
+    FY = np.empty(441, np.float32)
+    P4 = np.empty((4, 441), L.dtype)
     for k in range(xs.shape[0]):
         s = np.float32(sizes[k]) * np.float32(1.2) / np.float32(9.0)
         ws = int((P + 1) * s)
@@ -1001,10 +1012,10 @@ def describe_levels_kernel(L, L2, S, xs, ys, sizes, angles, lev, upright, extend
                 cos_d = math.cos(d)
             sh = 0.5 if b % 2 == 0 else 0.0      # even boxes are centred half a pixel up-left
             if b > 0:
-                _sample_level(L[b - 1].ravel(), H, W, sh, x0, y0, c * cos_d, c * sin_d, U, V, pf)
+                _sample_level(L[b - 1].ravel(), H, W, sh, x0, y0, c * cos_d, c * sin_d, U, V, pf, O, FX, FY, P4)
             else:
                 _sample_level(L2[-b - 1].ravel(), H2, W2, sh, 0.5 * (x0 - 0.5), 0.5 * (y0 - 0.5),
-                              0.5 * c * cos_d, 0.5 * c * sin_d, U, V, pf)
+                              0.5 * c * cos_d, 0.5 * c * sin_d, U, V, pf, O, FX, FY, P4)
         if extended:
             _gradients(patch, DW, DXa, DYa)
             _accumulate(DXa, DYa, extended, out, k)

@@ -109,7 +109,7 @@ def describe(image, keypoints: Keypoints, upright: bool = False, extended: bool 
     S = integral(img) if sum_image is None else sum_image
     if exact:
         K.describe_kernel(img, *args, img.dtype == np.uint8, _DW, out)
-    elif min(img.shape) < 2:
+    elif min(img.shape) < 2 or img.size >= 2 ** 31:     # (the level sampler's int32 offsets)
         K.describe_fast_kernel(S, *args, _DW, out)
     else:
         # process keypoints grouped by box level and by row: better cache locality
