@@ -340,14 +340,14 @@ def test_heartbeat_loss_then_back_rerequests_streams_and_never_sends_stale_posit
     try:
         cfg = make_cfg(peer, mavlink={"timeout_s": 1.0})
         svc = run_service(cfg, StandIn(), during)
-        assert marks["lost"] == 1
-        assert len(peer.msgs("COMMAND_LONG")) > marks["n_req"]          # re-requested when back
+        assert marks["lost"] == 1, (marks, svc.stats)
+        assert len(peer.msgs("COMMAND_LONG")) > marks["n_req"], (marks, svc.stats)  # re-requested when back
         # while the autopilot was silent its attitude went stale: no estimate can be made
         vpe = peer.timed("VISION_POSITION_ESTIMATE")
-        assert len(vpe) > marks["vpe_during"]                            # flowing again after
+        assert len(vpe) > marks["vpe_during"], (marks, svc.stats)       # flowing again after
         usecs = [m.usec for _, m in vpe]
         gaps = np.diff(usecs) / 1e6
-        assert gaps.max() > 1.5                                          # the silent period
+        assert gaps.max() > 1.5, (sorted(gaps)[-3:], marks)            # the silent period
     finally:
         peer.close()
 

@@ -261,6 +261,12 @@ class Service:
             waiter.cancel()
         finally:
             self.notifier.stopping()
+            # Flag first, then cancel: on Python 3.11 asyncio.wait_for() returns the inner result
+            # instead of raising CancelledError when the inner future completes in the same loop
+            # iteration as the cancel (CPython gh-86296, fixed in 3.12). The frame loop waits on
+            # its frame event that way at 30 Hz, so a cancel could be swallowed and the loop run
+            # on; it also checks this flag, so it ends at its next iteration regardless.
+            self._stopping = True
             for t in tasks:
                 t.cancel()
             # bounded: a task stuck in a blocking call must not hold the stop (SIGTERM <= 2 s)
@@ -666,7 +672,7 @@ class Service:
     async def _frame_loop(self, stop: asyncio.Event) -> None:
         loop = asyncio.get_running_loop()
         ev = self._frame_event
-        while True:
+        while not self._stopping:       # see run(): a swallowed cancel must not keep us going
             try:
                 await asyncio.wait_for(ev.wait(), timeout=0.5)
             except asyncio.TimeoutError:
