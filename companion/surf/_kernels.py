@@ -444,6 +444,8 @@ def orientation(S, xs, ys, sizes, apt, aptw, angles, valid):
     hiy = np.zeros(72)
     lox = np.zeros(72)
     loy = np.zeros(72)
+    DX = np.zeros((5, 72))
+    DY = np.zeros((5, 72))
     X = np.empty(ns)
     Y = np.empty(ns)
     A = np.empty(ns, np.int64)
@@ -505,28 +507,24 @@ def orientation(S, xs, ys, sizes, apt, aptw, angles, valid):
         # 5b-2 .. 5b+2. The window at 5m (degrees 5m-29 .. 5m+29, OpenCV's |d| < 30 test on
         # whole degrees) = blocks m-5 .. m+5 + the top two degrees of block m-6 + the bottom
         # two of block m+6.
-        for q in range(72):
-            fx[q] = 0.0
-            fy[q] = 0.0
-            hix[q] = 0.0
-            hiy[q] = 0.0
-            lox[q] = 0.0
-            loy[q] = 0.0
+        # per degree offset r = -2 .. 2 within its block: 2 scattered adds per sample, the
+        # block / upper / lower partial sums then in vectorised loops over the 72 blocks
+        DX[:, :] = 0.0
+        DY[:, :] = 0.0
         for q in range(na):
             ia = A[q]
             bq = (ia + 2) // 5
-            r = ia - 5 * bq
+            r = ia - 5 * bq + 2
             bq -= 72 * (bq >= 72)
-            xq = X[q]
-            yq = Y[q]
-            fx[bq] += xq
-            fy[bq] += yq
-            hi = r >= 1
-            lo = r <= -1
-            hix[bq] += xq * hi
-            hiy[bq] += yq * hi
-            lox[bq] += xq * lo
-            loy[bq] += yq * lo
+            DX[r, bq] += X[q]
+            DY[r, bq] += Y[q]
+        for q in range(72):
+            lox[q] = DX[0, q] + DX[1, q]
+            loy[q] = DY[0, q] + DY[1, q]
+            hix[q] = DX[3, q] + DX[4, q]
+            hiy[q] = DY[3, q] + DY[4, q]
+            fx[q] = lox[q] + DX[2, q] + hix[q]
+            fy[q] = loy[q] + DY[2, q] + hiy[q]
         # window m (mod 72): full blocks m-5 .. m+5, the top part of block m-6 and the bottom
         # part of block m+6; slid by adding block m+5 and removing block m-6
         sx = 0.0
