@@ -10,9 +10,16 @@ dbg, dba]. The IMU drives the prediction; it fuses
   ``pos_noise_floor`` (VISO_POS_M_NSE). ``cov_mode='ardupilot'`` reduces the covariance the way
   ArduPilot's AP_VisualOdom does (posErr = cbrt(c0^2 + c6^2 + c11^2), clamped to
   [floor, 100] m, NaN -> floor); ``'diagonal'`` uses the x/y/z variances (PX4-like);
-* the downward rangefinder as height, assuming flat ground (like EK3_SRC1_POSZ=2), and a
-  barometer with a looser weight (so height stays bounded on the ground, below the
-  rangefinder's minimum range);
+* height from ``height_source`` (EK3_SRC1_POSZ): ``'baro'`` (1, the default, as in the
+  ArduCopter setup of the brief) fuses the barometer and neither the rangefinder nor the vision
+  z as height; ``'rangefinder'`` (2) fuses the downward range as height assuming flat ground
+  (plus the barometer with a looser weight, so height stays bounded on the ground, below the
+  rangefinder's minimum range); ``'vision'`` (6) fuses the vision z (plus the loose barometer).
+  Over relief the flat-ground range height contradicts the accelerometers (the ground moves,
+  not the vehicle); through the velocity-tilt coupling during accelerations that conflict
+  alone gave 0.9 deg rms tilt error with GPS aiding over the hard terrain (0.2 deg with baro
+  height), which is why ArduPilot recommends the rangefinder as height source only over flat
+  ground (EK3_RNG_USE_HGT switches to it low and slow);
 * a compass heading (EK3_SRC1_YAW=1);
 * when no position source is fused for a while, a fake "last known position" measurement
   (EKF3's constant-position mode, AID_NONE), so it stays bounded on the ground.
@@ -91,7 +98,11 @@ class EkfParams:
     pos_noise_floor: float = 0.2      # VISO_POS_M_NSE, m
     cov_mode: str = "ardupilot"
     range_noise: float = 0.1          # m
-    baro_noise: float = 0.5           # m (lets the rangefinder dominate when it is valid)
+    baro_noise: float = 0.5           # m (the sim's baro: 0.15 m white + 1 cm/sqrt(s) drift;
+    #                                   EK3_ALT_M_NSE is 2 m on real copters, for prop wash)
+    height_source: str = "baro"       # EK3_SRC1_POSZ: 'baro' (1), 'rangefinder' (2), 'vision' (6)
+    gps_vel_noise: float = 0.3        # m/s, EK3_VELNE_M_NSE (open-loop GPS aiding)
+    gps_pos_noise: float = 0.5        # m, EK3_POSNE_M_NSE
     yaw_noise: float = math.radians(3.0)
     gate: float = 5.0                 # innovation gate, sigma
     reset_after_s: float = 3.0
@@ -242,7 +253,10 @@ class InsEkf:
         self._reset_counter = reset_counter
         pos = pos + self.vision_offset
         innov = pos - self._pos_at(t_meas)
-        ok = self._fuse(innov, np.eye(3, 15), sigma, self.p.gate)
+        if self.p.height_source == "vision":
+            ok = self._fuse(innov, np.eye(3, 15), sigma, self.p.gate)
+        else:   # EKF3 fuses external-nav height only with EK3_SRC1_POSZ=6
+            ok = self._fuse(innov[:2], np.eye(2, 15), sigma[:2], self.p.gate)
         self.last_aid_t = self.t
         if ok:
             self.aiding = True
@@ -258,11 +272,13 @@ class InsEkf:
         return "rejected"
 
     def _reset_pos(self, pos: np.ndarray, sigma: np.ndarray) -> str:
-        """Innovations failed for too long: jump the position to the vision (EKF3 does this)."""
-        self.pos = pos.copy()
-        self.P[0:3, :] = 0.0
-        self.P[:, 0:3] = 0.0
-        self.P[0:3, 0:3] = np.diag(sigma ** 2)
+        """Innovations failed for too long: jump the position to the vision (EKF3 does this;
+        the height only when the vision is the height source)."""
+        n = 3 if self.p.height_source == "vision" else 2
+        self.pos[:n] = pos[:n]
+        self.P[0:n, :] = 0.0
+        self.P[:, 0:n] = 0.0
+        self.P[0:n, 0:n] = np.diag(sigma[:n] ** 2)
         self._hist.clear()
         self._corr = np.zeros(3)
         self.stats["vision_resets"] += 1
@@ -272,7 +288,7 @@ class InsEkf:
     def fuse_range(self, rng: float) -> bool:
         """Height from a downward range (m) along body z, flat-ground assumption."""
         c = self.R[2, 2]
-        if c < 0.5:
+        if c < 0.5 or self.p.height_source != "rangefinder":
             return False
         h = rng * c
         ok = self._fuse(np.array([-h - self.pos[2]]), np.eye(1, 15, 2),
@@ -281,10 +297,28 @@ class InsEkf:
         return ok
 
     def fuse_position(self, pos: np.ndarray, sigma: float) -> bool:
-        """A GPS-like position (NED m, 1-sigma m), fused now. Used by the open-loop mode, where
-        the stand-in's EKF is aided by the truth + noise so that its ATTITUDE is that of a
-        well-aided autopilot while the VO is only logged."""
-        ok = self._fuse(np.asarray(pos, float) - self.pos, np.eye(3, 15), np.full(3, sigma), self.p.gate)
+        """A GPS-like position (NED m, 1-sigma m), fused now (horizontal only unless the height
+        source is not the barometer). Used by the open-loop mode, where the stand-in's EKF is
+        aided by a GPS so that its ATTITUDE is that of a well-aided autopilot while the VO is
+        only logged."""
+        n = 2 if self.p.height_source == "baro" else 3
+        ok = self._fuse((np.asarray(pos, float) - self.pos)[:n], np.eye(n, 15), np.full(n, sigma), self.p.gate)
+        if ok:
+            self.last_aid_t = self.t
+            self.aiding = True
+        return ok
+
+    def fuse_gps(self, pos: np.ndarray, vel: np.ndarray) -> bool:
+        """A GPS fix: NE position and NED velocity (m, m/s), fused now with EKF3's default
+        noises (EK3_POSNE_M_NSE, EK3_VELNE_M_NSE; GPS height is not used with baro height).
+        The receiver's delay (EK3 corrects it with GPS_DELAY) is not modelled: the fix is
+        taken as of now."""
+        p = self.p
+        innov = np.concatenate([(np.asarray(pos, float) - self.pos)[:2], np.asarray(vel, float) - self.vel])
+        H = np.zeros((5, 15))
+        H[0:2, 0:2] = np.eye(2)
+        H[2:5, 3:6] = np.eye(3)
+        ok = self._fuse(innov, H, np.array([p.gps_pos_noise] * 2 + [p.gps_vel_noise] * 3), p.gate)
         if ok:
             self.last_aid_t = self.t
             self.aiding = True

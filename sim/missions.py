@@ -47,6 +47,12 @@ class Mission:
     description: str = ""
     land_rate_high: float = 0.0   # m/s above land_alt_low (WPNAV_SPEED_DN-like); 0 = land_rate all the way
     land_alt_low: float = 10.0    # m, below it land_rate (LAND_ALT_LOW-like)
+    # along-leg speed profile: 0 = the carrot starts and stops at the leg speed at once (hard
+    # stops, the vehicle then tilts to the controller's limit); > 0 = a jerk-limited S-curve
+    # that starts and stops each leg with at most wp_accel (m/s^2) and wp_jerk (m/s^3), like
+    # ArduCopter's WPNAV_ACCEL (2.5 m/s^2) and WPNAV_JERK (1 m/s^3) defaults
+    wp_accel: float = 0.0
+    wp_jerk: float = 0.0
 
     @property
     def home(self) -> np.ndarray:
@@ -60,10 +66,59 @@ class Mission:
             p = np.array(wp.position, float)
             t += float(np.linalg.norm(p - prev)) / wp.speed + wp.hold + 1.0
             prev = p
+        if self.wp_accel > 0 and self.wp_jerk > 0:
+            t += sum(scurve_time(float(np.linalg.norm(np.subtract(b.position, a.position))), b.speed,
+                                 self.wp_accel, self.wp_jerk)
+                     - float(np.linalg.norm(np.subtract(b.position, a.position))) / b.speed
+                     for a, b in zip(self.waypoints[:-1], self.waypoints[1:]))
         h = -prev[2]
         if self.land_rate_high > 0 and h > self.land_alt_low:
             return t + (h - self.land_alt_low) / self.land_rate_high + self.land_alt_low / self.land_rate + 3.0
         return t + h / self.land_rate + 3.0
+
+
+def _ramp(v: float, a: float, j: float, t: np.ndarray) -> np.ndarray:
+    """Speed (m/s) at times ``t`` (s) of a jerk-limited ramp from 0 to ``v``: jerk ``j`` up to
+    acceleration ``a`` (or less, if ``v`` is reached first), constant ``a``, jerk down."""
+    ta = min(a / j, math.sqrt(v / j))          # jerk phase duration
+    am = j * ta                                # peak acceleration
+    tc = max(v / am - ta, 0.0)                 # constant-acceleration phase
+    t = np.clip(t, 0.0, 2 * ta + tc)
+    v1 = 0.5 * j * ta * ta
+    return np.where(t < ta, 0.5 * j * t * t,
+                    np.where(t < ta + tc, v1 + am * (t - ta),
+                             v - 0.5 * j * np.square(np.maximum(2 * ta + tc - t, 0.0))))
+
+
+def scurve_profile(L: float, v: float, a: float, j: float, dt: float = 0.005):
+    """(times, distances, speeds) sampled every ``dt`` of a rest-to-rest S-curve over a leg of
+    length ``L`` m at cruise speed ``v`` (lowered when the leg is too short to reach it),
+    acceleration <= ``a``, jerk <= ``j``. Like ArduCopter's SCurve (symmetric, stop at the end)."""
+    def ramp_len(vv):
+        ta = min(a / j, math.sqrt(vv / j))
+        tr = 2 * ta + max(vv / (j * ta) - ta, 0.0)
+        tt = np.arange(0.0, tr + dt, dt)
+        return tr, float(np.trapezoid(_ramp(vv, a, j, tt), tt))
+    tr, dr = ramp_len(v)
+    if 2 * dr > L:                             # short leg: the highest speed that fits
+        lo, hi = 0.0, v
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if 2 * ramp_len(mid)[1] <= L else (lo, mid)
+        v = max(lo, 1e-3)
+        tr, dr = ramp_len(v)
+    tcru = max(L - 2 * dr, 0.0) / v
+    T = 2 * tr + tcru
+    t = np.arange(0.0, T + dt, dt)
+    sp = np.where(t < tr, _ramp(v, a, j, t), np.where(t < tr + tcru, v, _ramp(v, a, j, T - t)))
+    d = np.concatenate([[0.0], np.cumsum(0.5 * (sp[1:] + sp[:-1]) * dt)])
+    d *= L / max(d[-1], 1e-9)
+    return t, d, sp
+
+
+def scurve_time(L: float, v: float, a: float, j: float) -> float:
+    """Duration (s) of :func:`scurve_profile`."""
+    return float(scurve_profile(L, v, a, j)[0][-1])
 
 
 def _square(alt: float = 40.0, side: float = 60.0, speed: float = 5.0) -> Mission:
@@ -72,8 +127,9 @@ def _square(alt: float = 40.0, side: float = 60.0, speed: float = 5.0) -> Missio
     wps = tuple(Waypoint(p, speed, hold=2.0 if i in (0, len(pts) - 1) else 0.0) for i, p in enumerate(pts))
     # take-off at 2.5 m/s, descent at 2 m/s down to 10 m, then 0.8 m/s (ArduCopter-like
     # WPNAV_SPEED_UP / WPNAV_SPEED_DN / LAND_SPEED): about 105 s of flight
+    # legs start and stop with ArduCopter's default WPNAV_ACCEL / WPNAV_JERK S-curve
     return Mission("square", wps, climb_rate=2.5, land_rate=0.8, land_rate_high=2.0, land_alt_low=10.0,
-                   description=f"{side:.0f} m square at {alt:.0f} m, {speed} m/s")
+                   description=f"{side:.0f} m square at {alt:.0f} m, {speed} m/s", wp_accel=2.5, wp_jerk=1.0)
 
 
 def _urban() -> Mission:
@@ -140,6 +196,7 @@ class MissionRunner:
         self.land_z = 0.0
         self._still_since: float | None = None
         self._last_t = 0.0
+        self._prof = None           # (leg index, times, distances, speeds) of the S-curve
 
     @property
     def done(self) -> bool:
@@ -175,16 +232,28 @@ class MissionRunner:
             d = tgt - self.leg_start
             L = float(np.linalg.norm(d))
             if L > 1e-6:
-                s = min(wp.speed * (t - self.leg_t0), L)
+                if m.wp_accel > 0 and m.wp_jerk > 0:
+                    if self._prof is None or self._prof[0] != self.index:
+                        self._prof = (self.index, *scurve_profile(L, wp.speed, m.wp_accel, m.wp_jerk))
+                    _, pt, pd, pv = self._prof
+                    tl = t - self.leg_t0
+                    s = float(np.interp(tl, pt, pd))
+                    ff = d / L * float(np.interp(tl, pt, pv)) if tl < pt[-1] else zero
+                else:
+                    s = min(wp.speed * (t - self.leg_t0), L)
+                    ff = d / L * wp.speed if s < L else zero
                 sp = self.leg_start + d * (s / L)
-                ff = d / L * wp.speed if s < L else zero
                 if wp.yaw is None and math.hypot(d[0], d[1]) > 1.0:
                     self.yaw = math.atan2(d[1], d[0])
             else:
                 sp, ff = tgt, zero
             if wp.yaw is not None:
                 self.yaw = wp.yaw
-            if self.hold_until is None and np.linalg.norm(pos - tgt) <= wp.radius:
+            # with an S-curve the waypoint counts once the profile has arrived too (ArduCopter's
+            # reached_wp_destination: the target point at the end and the vehicle within radius)
+            arrived = (self._prof is None or self._prof[0] != self.index
+                       or t - self.leg_t0 >= self._prof[1][-1])
+            if self.hold_until is None and arrived and np.linalg.norm(pos - tgt) <= wp.radius:
                 self.reached.append((self.index, t))
                 self.hold_until = t + wp.hold
             if self.hold_until is not None and t >= self.hold_until:

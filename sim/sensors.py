@@ -24,7 +24,7 @@ import numpy as np
 
 from sim.airframe import TrueState
 
-__all__ = ["ImuSpec", "Imu", "ImuSample", "Rangefinder", "Compass", "Baro", "CameraClock"]
+__all__ = ["ImuSpec", "Imu", "ImuSample", "Rangefinder", "Compass", "Baro", "Gps", "CameraClock"]
 
 
 @dataclass(frozen=True)
@@ -110,6 +110,33 @@ class Baro:
         self.t = s.t
         self.bias += self.rng.normal(0.0, self.drift_rw * math.sqrt(dt))
         return float(-s.position[2] + self.bias + self.rng.normal(0.0, self.noise))
+
+
+class Gps:
+    """A u-blox M8/M9-class GPS (no RTK) for the open-loop mode's aiding, at ``rate_hz`` (5 Hz):
+    position = truth + a first-order Gauss-Markov wander (``pos_wander_m`` 1 sigma, time constant
+    ``tau_s``; the slow multipath/atmosphere error that dominates a single-frequency fix) + white
+    ``pos_noise_m``; velocity (Doppler) = truth + white ``vel_noise_mps`` (datasheet speed
+    accuracy 0.05 m/s; 0.1 m/s here for vibration and dynamics). No latency is modelled."""
+
+    def __init__(self, rate_hz: float = 5.0, pos_wander_m: float = 0.4, tau_s: float = 30.0,
+                 pos_noise_m: float = 0.05, vel_noise_mps: float = 0.1,
+                 rng: np.random.Generator | None = None):
+        self.rate_hz, self.wander, self.tau = rate_hz, pos_wander_m, tau_s
+        self.pos_noise, self.vel_noise = pos_noise_m, vel_noise_mps
+        self.rng = rng or np.random.default_rng(6)
+        self.err = self.rng.normal(0.0, pos_wander_m, 3)
+        self.t = None
+
+    def sample(self, s: TrueState) -> tuple[np.ndarray, np.ndarray]:
+        """(position NED m, velocity NED m/s) of one fix at the true state ``s``."""
+        r = self.rng
+        if self.t is not None:
+            a = math.exp(-max(s.t - self.t, 0.0) / self.tau)
+            self.err = a * self.err + math.sqrt(1.0 - a * a) * r.normal(0.0, self.wander, 3)
+        self.t = s.t
+        return (s.position + self.err + r.normal(0.0, self.pos_noise, 3),
+                s.velocity + r.normal(0.0, self.vel_noise, 3))
 
 
 class CameraClock:

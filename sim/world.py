@@ -32,7 +32,7 @@ import numpy as np
 from sim.airframe import CascadedController, F450, NavState, TrueState, nav_from_truth
 from sim.ekf import AttitudeFilter, EkfParams, InsEkf
 from sim.missions import MissionRunner, get_mission, waypoints_reached
-from sim.sensors import Baro, CameraClock, Compass, Imu, ImuSpec, Rangefinder
+from sim.sensors import Baro, CameraClock, Compass, Gps, Imu, ImuSpec, Rangefinder
 
 __all__ = ["SimSettings", "SimCore", "run_world"]
 
@@ -59,6 +59,9 @@ class SimSettings:
     rangefinder_glitch: float = 0.005
     relief: bool = True                # rangefinder sees the terrain's relief
     failsafe_s: float = 3.0            # no vision fused this long during the mission -> land
+    height_source: str = "baro"        # the stand-in EKF's EK3_SRC1_POSZ: baro, rangefinder, vision
+    open_loop_aid: str = "gps"         # open loop: 'gps' (u-blox-class, 5 Hz pos + vel) or
+    #                                    'precise' (truth + 0.1 m white at 10 Hz, RTK-like)
 
 
 @dataclass
@@ -86,8 +89,12 @@ class SimCore:
         self.compass = Compass(rng=np.random.default_rng(rng.integers(1 << 31)))
         self.baro = Baro(rng=np.random.default_rng(rng.integers(1 << 31)))
         self.camera = CameraClock(s.fps)
+        if s.height_source not in ("baro", "rangefinder", "vision"):
+            raise ValueError(f"height_source = {s.height_source!r}: choose baro, rangefinder or vision")
+        if s.open_loop_aid not in ("gps", "precise"):
+            raise ValueError(f"open_loop_aid = {s.open_loop_aid!r}: choose gps or precise")
         self.ekf = InsEkf(EkfParams(imu_dt=1.0 / s.imu_hz, pos_noise_floor=s.vision_floor_m,
-                                    cov_mode=s.cov_mode))
+                                    cov_mode=s.cov_mode, height_source=s.height_source))
         self.ahrs = AttitudeFilter()
         self.k = 0
         self.imu_every = max(1, int(round(s.physics_hz / s.imu_hz)))
@@ -107,6 +114,7 @@ class SimCore:
         self._acc0: list = []
         self.failsafe = ""
         self._gps_rng = np.random.default_rng(rng.integers(1 << 31))
+        self.gps = Gps(rng=np.random.default_rng(rng.integers(1 << 31)))
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -160,9 +168,13 @@ class SimCore:
                 self._next["distance"] = t + 1.0 / self.rates["distance"]
                 self.outbox.append(Sample("distance", t, (r, self.rf.min_m, self.rf.max_m)))
         self.emit_attitude()
-        if self.s.nav == "truth" and self.ekf.initialized and self.k % int(self.s.physics_hz / 10) == 0:
-            # open loop: a GPS-aided autopilot (truth + 0.1 m noise at 10 Hz); the VO is only logged
-            self.ekf.fuse_position(s.position + self._gps_rng.normal(0.0, 0.1, 3), 0.1)
+        if self.s.nav == "truth" and self.ekf.initialized:
+            # open loop: a GPS-aided autopilot; the VO is only logged
+            if self.s.open_loop_aid == "gps":
+                if self.k % int(round(self.s.physics_hz / self.gps.rate_hz)) == 0:
+                    self.ekf.fuse_gps(*self.gps.sample(s))
+            elif self.k % int(self.s.physics_hz / 10) == 0:
+                self.ekf.fuse_position(s.position + self._gps_rng.normal(0.0, 0.1, 3), 0.1)
         if self.ground is not None and self.k % 20 == 0:
             self.air.set_ground_height(self.ground(s.position[0], s.position[1]))
         nav = self.nav()
