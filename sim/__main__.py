@@ -46,6 +46,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot")
     p.add_argument("--vision-floor", type=float, default=0.2, help="VISO_POS_M_NSE, m")
     p.add_argument("--cov-mode", choices=("ardupilot", "diagonal"), default="ardupilot")
+    p.add_argument("--height-source", choices=("baro", "rangefinder", "vision"), default="baro",
+                   help="the stand-in EKF's height source, like EK3_SRC1_POSZ (default baro; "
+                   "rangefinder = flat-ground range height, wrong over relief)")
+    p.add_argument("--hard-stops", action="store_true", help="legs start and stop at full speed "
+                   "(no WPNAV_ACCEL/WPNAV_JERK-like S-curve)")
+    p.add_argument("--ekf-noise", choices=("matched", "ek3"), default="matched",
+                   help="the stand-in EKF's process noise: matched to the simulated IMU (default) "
+                   "or EKF3's defaults (EK3_ACC_P_NSE 0.35 m/s^2, EK3_GYRO_P_NSE 0.015 rad/s)")
+    p.add_argument("--open-loop-aid", choices=("gps", "precise"), default="gps",
+                   help="--open-loop: the EKF's aiding (gps = u-blox-class 5 Hz position + "
+                   "velocity; precise = truth + 0.1 m at 10 Hz)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jpeg", type=int, metavar="QUALITY", help="JPEG frames on the bus (default raw gray8)")
     p.add_argument("--connect-timeout", type=float, default=60.0, help="s to wait for the companion")
@@ -65,7 +76,9 @@ def main(argv=None) -> int:
     from sim.demo import write_outputs
     settings = SimSettings(mission=args.mission, t_max=args.seconds, fps=args.fps, seed=args.seed,
                            nav="truth" if args.open_loop else "ekf", autopilot=args.autopilot,
-                           vision_floor_m=args.vision_floor, cov_mode=args.cov_mode)
+                           vision_floor_m=args.vision_floor, cov_mode=args.cov_mode,
+                           height_source=args.height_source, hard_stops=args.hard_stops,
+                           open_loop_aid=args.open_loop_aid, ekf_noise=args.ekf_noise)
     listen = args.zenoh_listen or f"tcp/127.0.0.1:{args.zenoh_port}"
     opts = RunOptions(mavlink_port=args.mavlink_port, mavlink_host=args.mavlink_listen, zenoh_listen=(listen,), vehicle=args.vehicle,
                       lockstep=not args.realtime, connect_timeout_s=args.connect_timeout,

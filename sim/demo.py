@@ -142,6 +142,11 @@ def add_demo_arguments(p) -> None:
     p.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[],
                    help="companion config override, passed to `companion run --set`")
     p.add_argument("--vision-floor", type=float, default=0.2, help="stand-in's VISO_POS_M_NSE, m")
+    p.add_argument("--height-source", choices=("baro", "rangefinder", "vision"), default="baro",
+                   help="stand-in EKF's height source (EK3_SRC1_POSZ-like; default baro)")
+    p.add_argument("--hard-stops", action="store_true", help="legs without the WPNAV_ACCEL/JERK-like S-curve")
+    p.add_argument("--ekf-noise", choices=("matched", "ek3"), default="matched",
+                   help="stand-in EKF's process noise: matched to the simulated IMU, or EKF3's defaults")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="output folder (default out/)")
     p.add_argument("--json", action="store_true", help="print metrics.json instead of the table")
@@ -196,6 +201,12 @@ def build_commands(args, out: Path, pm: int, pz: int) -> tuple[list, list]:
         sim_cmd.append("--realtime")
     if args.open_loop:
         sim_cmd.append("--open-loop")
+    if getattr(args, "height_source", "baro") != "baro":
+        sim_cmd += ["--height-source", args.height_source]
+    if getattr(args, "hard_stops", False):
+        sim_cmd.append("--hard-stops")
+    if getattr(args, "ekf_noise", "matched") != "matched":
+        sim_cmd += ["--ekf-noise", args.ekf_noise]
     if args.config:
         sim_cmd += ["--camera-config", args.config]
     comp_cmd = [py, "-m", "companion.cli", "run", "--mavlink", f"udpout:127.0.0.1:{pm}",
@@ -326,7 +337,9 @@ def format_table(m: dict) -> str:
                                          f"{g(m, 'estimator_error_m', 'max')}  final {g(m, 'estimator_error_m', 'final')}  "
                                          f"(horizontal mean {g(m, 'estimator_error_m', 'horizontal_mean')}  max "
                                          f"{g(m, 'estimator_error_m', 'horizontal_max')})"),
-        ("VO error vs truth, m", f"mean {g(m, 'vision', 'error_mean_m')}  max {g(m, 'vision', 'error_max_m')}"),
+        ("VO error vs truth, m", f"mean {g(m, 'vision', 'error_mean_m')}  max {g(m, 'vision', 'error_max_m')}  "
+                                  f"(horizontal mean {g(m, 'vision', 'error_horizontal_mean_m')}  max "
+                                  f"{g(m, 'vision', 'error_horizontal_max_m')})"),
         ("EKF tilt error, deg", f"rms {g(m, 'attitude_error_deg', 'ekf_tilt_rms')}  max "
                                  f"{g(m, 'attitude_error_deg', 'ekf_tilt_max')}  (AHRS2 rms "
                                  f"{g(m, 'attitude_error_deg', 'ahrs2_tilt_rms')})"),
@@ -363,26 +376,36 @@ VARIANTS = {
     "baseline": ("OpenCV ORB baseline VO (BaselineOdometry, output.estimator=baseline; no covariance: fallback_sigma_m + h x sigma_att)", ["--set", "output.estimator=baseline"]),
     "orb": ("our VO with ORB features in place of SURF (odometry.detector=orb)", ["--set", "odometry.detector=orb"]),
     "nan-cov": ("covariance ignored by the stand-in: VISO_POS_M_NSE floor only", ["--vision-floor", "0.2", "--set", "attitude.sigma_deg=0.0"]),
-    "open-loop": ("open loop: fly on truth, log the VO", ["--open-loop"]),
+    "open-loop": ("open loop: fly on truth (EKF GPS-aided), log the VO", ["--open-loop"]),
+    "range-height": ("stand-in EKF height from the flat-ground rangefinder (EK3_SRC1_POSZ=2; before 2026-12-13 22:15)", ["--height-source", "rangefinder"]),
+    "hard-stops": ("legs at full speed from the start, hard stops at the corners (before 22:15)", ["--hard-stops"]),
+    "before": ("range height + hard stops: the stand-in as it was before 2026-12-13 22:15", ["--height-source", "rangefinder", "--hard-stops"]),
+    "ek3-noise": ("stand-in EKF with EKF3's default process noises (EK3_ACC_P_NSE 0.35, EK3_GYRO_P_NSE 0.015)", ["--ekf-noise", "ek3"]),
+    "fps15": ("camera at 15 fps", ["--fps", "15"]),
+    "fps20": ("camera at 20 fps", ["--fps", "20"]),
+    "fps30": ("camera at 30 fps", ["--fps", "30"]),
 }
 
 
-def compare(mission: str, variants: list[str], out_root: Path, extra: list[str]) -> list[dict]:
+def compare(mission: str, variants: list[str], out_root: Path, extra: list[str], repeat: int = 1) -> list[dict]:
+    """Run each variant ``repeat`` times (out_root/VARIANT, VARIANT-2, ...), one at a time."""
     import argparse
     rows = []
     for v in variants:
         desc, flags = VARIANTS[v]
-        p = argparse.ArgumentParser()
-        add_demo_arguments(p)
-        args = p.parse_args(["--mission", mission, "--out", str(out_root / v), "--json", *flags, *extra])
-        print(f"--- {v}: {desc}", file=sys.stderr, flush=True)
-        rc = run_demo(args)
-        mp = out_root / v / "metrics.json"
-        m = json.loads(mp.read_text()) if mp.exists() else {}
-        m["variant"], m["description"], m["rc"] = v, desc, rc
-        rows.append(m)
-        if rc == 130:               # Ctrl-C stops the whole comparison
-            break
+        for r in range(repeat):
+            name = v if r == 0 else f"{v}-{r + 1}"
+            p = argparse.ArgumentParser()
+            add_demo_arguments(p)
+            args = p.parse_args(["--mission", mission, "--out", str(out_root / name), "--json", *flags, *extra])
+            print(f"--- {name}: {desc}", file=sys.stderr, flush=True)
+            rc = run_demo(args)
+            mp = out_root / name / "metrics.json"
+            m = json.loads(mp.read_text()) if mp.exists() else {}
+            m["variant"], m["description"], m["rc"] = name, desc, rc
+            rows.append(m)
+            if rc == 130:               # Ctrl-C stops the whole comparison
+                return rows
     return rows
 
 
@@ -393,12 +416,13 @@ def markdown_table(rows: list[dict]) -> str:
                 return "-"
             d = d[k]
         return d
-    out = ["| variant | waypoints | EKF err mean / max, m | VO err mean / max, m | EKF tilt rms / max, deg | landing, m | fused / resets | frames | wall, s |",
-           "|---|---|---|---|---|---|---|---|---|"]
+    out = ["| variant | waypoints | EKF err mean / max, m | VO err mean / max, m | VO horiz. mean / max, m | EKF tilt rms / max, deg | landing, m | fused / resets | frames | wall, s |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
     for m in rows:
         out.append(f"| {m['variant']}: {m['description']} | {g(m, 'waypoints_reached')}/{g(m, 'waypoints_total')} | "
                    f"{g(m, 'estimator_error_m', 'mean')} / {g(m, 'estimator_error_m', 'max')} | "
                    f"{g(m, 'vision', 'error_mean_m')} / {g(m, 'vision', 'error_max_m')} | "
+                   f"{g(m, 'vision', 'error_horizontal_mean_m')} / {g(m, 'vision', 'error_horizontal_max_m')} | "
                    f"{g(m, 'attitude_error_deg', 'ekf_tilt_rms')} / {g(m, 'attitude_error_deg', 'ekf_tilt_max')} | "
                    f"{g(m, 'landing_error_m')} | {g(m, 'vision', 'fused')} / {g(m, 'vision', 'resets')} | "
                    f"{g(m, 'frames', 'answered')} | {g(m, 'demo_wall_s')} |")
@@ -410,13 +434,30 @@ def markdown_table(rows: list[dict]) -> str:
 # vision, to separate the EKF / timing part of the closed-loop error from the VO's
 # ------------------------------------------------------------------------------------------------
 
+_GROUND = {}
+
+
+def _terrain_ground(seed: int = 0):
+    """Height (m, up) of the SITL's procedural terrain relative to home, as world.run_world
+    gives the rangefinder and the gear (so the budget flies over the same relief)."""
+    if seed not in _GROUND:
+        from sim.terrain import ProceduralTerrain
+        t = ProceduralTerrain(seed=seed, mpp=0.05, cache_tiles=16)
+        h0 = float(np.asarray(t.height(np.array([0.0]), np.array([0.0]))).reshape(-1)[0])
+        _GROUND[seed] = lambda n, e: float(np.asarray(t.height(np.array([n]), np.array([e]))).reshape(-1)[0]) - h0
+    return _GROUND[seed]
+
+
 def _budget_fly(mission: str, vision, delay_frames: int = 1, fps: float = 10.0, seed: int = 0,
-                at_arrival: bool = False) -> dict:
+                at_arrival: bool = False, relief: bool = True, **settings) -> dict:
     """Fly ``mission`` on the stand-in EKF fed by ``vision(core, rng, state) -> (pos, cov21)``
     at the camera rate, each estimate fused ``delay_frames`` frames after its capture, at its
-    capture time (``at_arrival=False``, as the lockstep SITL does) or as if captured at arrival."""
+    capture time (``at_arrival=False``, as the lockstep SITL does) or as if captured at arrival.
+    ``relief``: over the SITL's procedural terrain (rangefinder and gear see it); ``settings``:
+    more SimSettings fields (height_source, hard_stops, ...)."""
     from sim.world import SimCore, SimSettings
-    c = SimCore(SimSettings(mission=mission, t_max=200.0, seed=seed, fps=fps))
+    c = SimCore(SimSettings(mission=mission, t_max=200.0, seed=seed, fps=fps, **settings),
+                ground=_terrain_ground(0) if relief else None)
     rng = np.random.default_rng(seed + 5)
     state = dict(drift=np.zeros(2))
     queue: list = []
@@ -461,6 +502,16 @@ def error_budget(mission: str = "square") -> str:
         ("truth + 5 cm, no delay", _budget_vision(), dict(delay_frames=0)),
         ("de-tilted with the EKF's attitude, honest covariance", _budget_vision(detilt=True), {}),
         ("de-tilted + random-walk drift 3 cm/frame", _budget_vision(detilt=True, drift=0.03), {}),
+        ("truth + 5 cm, stand-in as before 22:15 (range height, hard stops)", _budget_vision(),
+         dict(height_source="rangefinder", hard_stops=True)),
+        ("de-tilted, stand-in as before 22:15 (range height, hard stops)", _budget_vision(detilt=True),
+         dict(height_source="rangefinder", hard_stops=True)),
+        ("de-tilted, range height (S-curve legs)", _budget_vision(detilt=True), dict(height_source="rangefinder")),
+        ("de-tilted, hard stops (baro height)", _budget_vision(detilt=True), dict(hard_stops=True)),
+        ("de-tilted, no relief (flat ground)", _budget_vision(detilt=True), dict(relief=False)),
+        ("de-tilted, EKF3's default process noises", _budget_vision(detilt=True), dict(ekf_noise="ek3")),
+        ("de-tilted + drift 3 cm/frame, EKF3's default process noises", _budget_vision(detilt=True, drift=0.03),
+         dict(ekf_noise="ek3")),
     ]
     out = ["| vision | waypoints | EKF err mean / max, m | vision err mean, m | EKF tilt rms / max, deg | landing, m |",
            "|---|---|---|---|---|---|"]
@@ -481,6 +532,8 @@ def main(argv=None) -> int:
                    help=f"variants: {', '.join(VARIANTS)}")
     p.add_argument("--mission", default="square")
     p.add_argument("--out", default="out/compare")
+    p.add_argument("--repeat", type=int, default=1, help="--compare: runs per variant (single runs "
+                   "vary by +-1 waypoint and +-0.4 m)")
     p.add_argument("--budget", action="store_true", help="error budget of the EKF / timing with "
                    "synthetic vision (in-process, no MAVLink, no rendering)")
     args, extra = p.parse_known_args(argv)
@@ -491,7 +544,7 @@ def main(argv=None) -> int:
         q = argparse.ArgumentParser(prog="python -m sim.demo")
         add_demo_arguments(q)
         return run_demo(q.parse_args(argv))
-    rows = compare(args.mission, args.compare, Path(args.out), extra)
+    rows = compare(args.mission, args.compare, Path(args.out), extra, max(1, args.repeat))
     table = markdown_table(rows)
     Path(args.out).mkdir(parents=True, exist_ok=True)
     (Path(args.out) / "compare.md").write_text(table + "\n")

@@ -54,7 +54,7 @@ import numpy as np
 
 from companion.geometry import euler_from_rotation, rotation_ned_body
 
-__all__ = ["EkfParams", "InsEkf", "AttitudeFilter", "vision_sigma"]
+__all__ = ["EkfParams", "InsEkf", "AttitudeFilter", "vision_sigma", "EK3_PROCESS_NOISE"]
 
 G_NED = np.array([0.0, 0.0, 9.80665])
 
@@ -86,6 +86,12 @@ def vision_sigma(cov21: np.ndarray, floor: float, mode: str = "ardupilot") -> np
     var = np.array([c[0], c[6], c[11]]) if c.size >= 12 else np.full(3, np.nan)
     s = np.sqrt(np.where(np.isfinite(var) & (var > 0), var, floor * floor))
     return np.maximum(s, floor)
+
+
+# EKF3's default process noises (ArduCopter 4.x: EK3_GYRO_P_NSE, EK3_ACC_P_NSE, EK3_GBIAS_P_NSE,
+# EK3_ABIAS_P_NSE), inflated over a real IMU's noise for vibration and unmodelled errors;
+# ``EkfParams(**EK3_PROCESS_NOISE)`` / ``--ekf-noise ek3``
+EK3_PROCESS_NOISE = dict(gyro_noise=0.015, accel_noise=0.35, gyro_bias_rw=1e-3, accel_bias_rw=2e-2)
 
 
 @dataclass(frozen=True)

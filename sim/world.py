@@ -62,6 +62,9 @@ class SimSettings:
     height_source: str = "baro"        # the stand-in EKF's EK3_SRC1_POSZ: baro, rangefinder, vision
     open_loop_aid: str = "gps"         # open loop: 'gps' (u-blox-class, 5 Hz pos + vel) or
     #                                    'precise' (truth + 0.1 m white at 10 Hz, RTK-like)
+    hard_stops: bool = False           # True: no S-curve on the legs (the mission's wp_accel = 0)
+    ekf_noise: str = "matched"         # the EKF's process noise: 'matched' to the simulated IMU,
+    #                                    or 'ek3' = EKF3's defaults (EK3_ACC_P_NSE 0.35 m/s^2, ...)
 
 
 @dataclass
@@ -77,6 +80,9 @@ class SimCore:
         self.s = s
         self.ground = ground if s.relief else None
         self.mission = get_mission(s.mission)
+        if s.hard_stops:
+            import dataclasses
+            self.mission = dataclasses.replace(self.mission, wp_accel=0.0, wp_jerk=0.0)
         dt = 1.0 / s.physics_hz
         self.air = F450(dt=dt)
         self.ctrl = CascadedController(dt=dt)
@@ -93,8 +99,12 @@ class SimCore:
             raise ValueError(f"height_source = {s.height_source!r}: choose baro, rangefinder or vision")
         if s.open_loop_aid not in ("gps", "precise"):
             raise ValueError(f"open_loop_aid = {s.open_loop_aid!r}: choose gps or precise")
+        if s.ekf_noise not in ("matched", "ek3"):
+            raise ValueError(f"ekf_noise = {s.ekf_noise!r}: choose matched or ek3")
+        from sim.ekf import EK3_PROCESS_NOISE
         self.ekf = InsEkf(EkfParams(imu_dt=1.0 / s.imu_hz, pos_noise_floor=s.vision_floor_m,
-                                    cov_mode=s.cov_mode, height_source=s.height_source))
+                                    cov_mode=s.cov_mode, height_source=s.height_source,
+                                    **(EK3_PROCESS_NOISE if s.ekf_noise == "ek3" else {})))
         self.ahrs = AttitudeFilter()
         self.k = 0
         self.imu_every = max(1, int(round(s.physics_hz / s.imu_hz)))
@@ -279,10 +289,14 @@ class SimCore:
             v = np.array([row[:6] for row in self.log_vision], float)
             ti = np.clip(np.searchsorted(tr[:, 0], v[:, 0]), 0, len(tr) - 1)
             verr = np.linalg.norm(v[:, 2:5] - tr[ti, 1:4], axis=1)
+            vh = np.linalg.norm(v[:, 2:4] - tr[ti, 1:3], axis=1)
+            vh = vh[-tr[ti, 3] > 1.0] if (-tr[ti, 3] > 1.0).any() else vh
             res = [row[6] for row in self.log_vision]
             out["vision"] = dict(received=len(v), fused=res.count("fused"), rejected=res.count("rejected"),
                                  resets=res.count("reset"),
                                  error_mean_m=round(float(verr.mean()), 3), error_max_m=round(float(verr.max()), 3),
+                                 error_horizontal_mean_m=round(float(vh.mean()), 3),
+                                 error_horizontal_max_m=round(float(vh.max()), 3),
                                  sigma_used_median_m=round(float(np.median(v[:, 5])), 3))
         out["ekf"] = dict(self.ekf.stats)
         out["failsafe"] = self.failsafe

@@ -7,7 +7,7 @@ import pytest
 pytest.importorskip("jsbsim")
 
 from sim.airframe import F450, CascadedController, nav_from_truth
-from sim.missions import MissionRunner, get_mission, waypoints_reached
+from sim.missions import MissionRunner, get_mission, scurve_profile, waypoints_reached
 
 
 def _fly(mission_name, t_max=200.0):
@@ -67,6 +67,26 @@ def test_square_mission_on_truth_reaches_all_waypoints_and_lands_home():
     # 40 m cruise altitude held within 1 m along the square's legs
     legs = (t > t[np.argmax(-pos[:, 2] > 39.5)] + 3) & (r.reached[-1][1] > t)
     assert np.max(np.abs(pos[legs, 2] + 40.0)) < 1.0
+    # the legs' S-curve (WPNAV_ACCEL 2.5 m/s^2) keeps the tilt near atan(2.5 / g) = 14.3 deg,
+    # well below the controller's 25 deg limit that hard stops run into
+    assert np.degrees(np.hypot(att[:, 0], att[:, 1])).max() < 17.0
+
+
+def test_scurve_profile_keeps_its_limits_and_covers_the_leg():
+    for L, v in ((60.0, 5.0), (3.0, 5.0), (200.0, 8.0)):
+        t, d, sp = scurve_profile(L, v, 2.5, 1.0)
+        dt = t[1] - t[0]
+        acc = np.diff(sp) / dt
+        jerk = np.diff(acc) / dt
+        assert d[0] == 0.0 and d[-1] == pytest.approx(L) and np.all(np.diff(d) >= 0)
+        assert sp[0] == pytest.approx(0.0) and sp[-1] == pytest.approx(0.0, abs=1e-6)
+        assert sp.max() <= v + 1e-9 and np.abs(acc).max() <= 2.5 + 1e-6
+        assert np.abs(jerk).max() <= 1.0 + 1e-3
+        # distance is the integral of the speed (self-consistent to the 5 ms sampling)
+        assert np.sum(0.5 * (sp[1:] + sp[:-1]) * dt) == pytest.approx(L, rel=5e-3)
+    t, d, sp = scurve_profile(60.0, 5.0, 2.5, 1.0)
+    assert sp.max() == pytest.approx(5.0)                  # a 60 m leg reaches its speed
+    assert scurve_profile(3.0, 5.0, 2.5, 1.0)[2].max() < 5.0  # a 3 m leg cannot
 
 
 def test_urban_route_turns_heading_and_climbs():

@@ -131,3 +131,28 @@ def test_attitude_filter_converges_from_a_wrong_start():
         af.update(k / 200, np.zeros(3), f, 0.0 if k % 20 == 0 else None)
     r, p, _ = af.attitude
     assert abs(math.degrees(r) - 10) < 1.0 and abs(math.degrees(p) + 5) < 1.0
+
+
+def _relief(n, e):
+    """Smooth hills of +-1.5 m (the SITL's procedural terrain has +-1.6 m along the square)."""
+    return 1.5 * math.sin(n / 7.0) * math.cos(e / 9.0 + 0.5)
+
+
+def _fly_open_loop(height_source, ground, seed=0):
+    c = SimCore(SimSettings(mission="short", t_max=60.0, seed=seed, nav="truth",
+                            height_source=height_source), ground=ground)
+    while not c.finished:
+        c.advance_to(c.t + 1.0)
+        c.outbox.clear()
+    return c.metrics()
+
+
+def test_flat_ground_range_height_over_relief_costs_tilt_and_baro_height_does_not():
+    """GPS-aided, no vision: the rangefinder as height source over hills contradicts the
+    accelerometers and the EKF takes part of it as tilt (the 0.9 deg of docs/sitl.md); with the
+    baro as height source (EK3_SRC1_POSZ=1, the default) the tilt stays at a few tenths."""
+    rng_h = _fly_open_loop("rangefinder", _relief)["attitude_error_deg"]
+    baro = _fly_open_loop("baro", _relief)["attitude_error_deg"]
+    flat = _fly_open_loop("rangefinder", None)["attitude_error_deg"]
+    assert baro["ekf_tilt_rms"] < 0.5 and flat["ekf_tilt_rms"] < 0.5
+    assert rng_h["ekf_tilt_rms"] > 3.0 * baro["ekf_tilt_rms"]
