@@ -49,19 +49,61 @@ def test_keypoints_container(img):
 def test_pyramid_rethreshold_without_recompute(img):
     pyr = responses(img)
     assert isinstance(pyr, HessianPyramid)
-    dets_before = [d.copy() for d in pyr.dets]
     k_low = pyr.keypoints(300)
     passes = pyr.nms_passes
+    dets_before = [d.copy() for d in pyr.dets]
     for thr in (400, 1000, 3000):            # higher thresholds: no new NMS, same as detect()
         k = pyr.keypoints(thr)
         assert pyr.nms_passes == passes
         assert pyr.count(thr) == len(k)
         ref = detect(img, thr)
         assert np.array_equal(k.x, ref.x) and np.array_equal(k.angle, ref.angle)
-    assert all(np.array_equal(a, b) for a, b in zip(dets_before, pyr.dets))
+    assert all(np.array_equal(a, b, equal_nan=True) for a, b in zip(dets_before, pyr.dets))
     assert pyr.count(300) == len(k_low) >= pyr.count(1000)
     pyr.keypoints(100)                       # lower than ever asked: one more NMS, same Hessian
     assert pyr.nms_passes == passes + 1
+    # the middle layers are untouched; of the lazy outer layers only not-yet-computed (NaN)
+    # entries were filled in (memoised)
+    for a, b in zip(dets_before, pyr.dets):
+        assert np.array_equal(a[1:-1], b[1:-1])
+        done = ~np.isnan(a)
+        assert np.array_equal(a[done], b[done])
+
+
+def _full_pyramid(img, monkeypatch, octaves=4, layers=3):
+    import sys
+    monkeypatch.setattr(sys.modules["companion.surf.detect"], "_LAZY", False)
+    full = HessianPyramid(img, octaves, layers)
+    monkeypatch.undo()
+    return full
+
+
+@pytest.mark.parametrize("layers,thr", [(3, 300), (1, 300), (3, 0.0)])
+def test_lazy_outer_layers_equal_full_computation(img, monkeypatch, layers, thr):
+    """Outer layers computed entry by entry at the NMS candidates (memoised) give bit-identical
+    responses and the same keypoints as the whole-layer computation; at threshold 0 on noise
+    (candidates everywhere) the layers are computed whole."""
+    src = img if thr > 0 else np.random.default_rng(3).integers(0, 256, (240, 320), dtype=np.uint8)
+    full = _full_pyramid(src, monkeypatch, layers=layers)
+    lazy = HessianPyramid(src, 4, layers)
+    assert all(np.isnan(d[0]).all() and np.isnan(d[-1]).all() for d in lazy.dets)
+    kl, kf = lazy.keypoints(thr), full.keypoints(thr)
+    assert len(kl) == len(kf) > 0
+    for f in ("x", "y", "size", "response", "angle", "laplacian", "octave"):
+        assert np.array_equal(getattr(kl, f), getattr(kf, f)), f
+    computed = sum(int((~np.isnan(d)).sum()) for d in lazy.dets)
+    total = sum(d.size for d in lazy.dets)
+    for a, b in zip(lazy.dets, full.dets):
+        done = ~np.isnan(a)
+        assert np.array_equal(a[done], b[done])
+        assert np.array_equal(a[1:-1], b[1:-1])
+    if thr > 0:
+        assert lazy.lazy_stats[0] > 0 and lazy.lazy_stats[1] == 0
+        assert computed < 0.75 * total             # the outer layers stayed mostly uncomputed
+    else:
+        assert lazy.lazy_stats[1] > 0              # low threshold: whole layers
+    lazy.complete()
+    assert all(np.array_equal(a, b) for a, b in zip(lazy.dets, full.dets))
 
 
 def test_mask(img):

@@ -90,15 +90,23 @@ def test_exact_descriptor_reproduces_reference():
     assert np.median(dl2) <= 0.01 and np.percentile(dl2, 90) <= 0.02
 
 
-def correct_match_rate(pa, da, pb, db, H, shape_b, tol=3.0):
-    """Nearest-neighbour (L2) matching A -> B; share of A's keypoints that project inside B whose
-    match lies within ``tol`` px of the projection H @ a."""
+def correct_matches(pa, da, pb, db, H, shape_b, tol=3.0):
+    """Nearest-neighbour (L2) matching A -> B: for each of A's keypoints, whether it projects
+    inside B (H @ a) and, if so, whether its match lies within ``tol`` px of the projection.
+    Returns (inside (NA,) bool, correct (NA,) bool)."""
     proj = cv2.perspectiveTransform(pa.reshape(-1, 1, 2).astype(np.float64), H).reshape(-1, 2)
     inside = ((proj[:, 0] >= 0) & (proj[:, 0] < shape_b[1]) & (proj[:, 1] >= 0)
               & (proj[:, 1] < shape_b[0]))
+    correct = np.zeros(len(pa), np.bool_)
     nn = nearest(da[inside], db)
-    err = np.linalg.norm(pb[nn] - proj[inside], axis=1)
-    return float(np.mean(err <= tol)), int(inside.sum())
+    correct[inside] = np.linalg.norm(pb[nn] - proj[inside], axis=1) <= tol
+    return inside, correct
+
+
+def correct_match_rate(pa, da, pb, db, H, shape_b, tol=3.0):
+    """Share of A's keypoints that project inside B whose NN match is correct, and their number."""
+    inside, correct = correct_matches(pa, da, pb, db, H, shape_b, tol)
+    return float(correct[inside].mean()), int(inside.sum())
 
 
 def two_views(img, angle=25.0, scale=0.85):
@@ -110,27 +118,43 @@ def two_views(img, angle=25.0, scale=0.85):
     return warped, H
 
 
+VIEWS = [(25.0, 0.85), (10.0, 1.0), (40.0, 0.7), (60.0, 1.2), (90.0, 0.9), (140.0, 0.8)]
+
+
 @pytest.mark.parametrize("name", ["aukerman_park", "naip_farmland_2020", "brighton_beach_uav",
                                   "opencv_aero1_oblique"])
 def test_two_view_matching_at_least_reference(name):
-    """Fair comparison: view A is the reference image, view B a known homography of it.
-    The reference's rate uses OpenCV's own keypoints/descriptors for A and the exact OpenCV
-    procedure (reproduced to median L2 0.001, test above) for B, since OpenCV's SURF cannot run
-    here; ours uses our fast descriptors on both views. Same keypoints detector, same threshold,
-    same matcher."""
+    """Fair comparison: view A is the reference image, views B known homographies of it
+    (rotation 10-140 deg, scale 0.7-1.2, a little perspective). The reference's outcome uses
+    OpenCV's own keypoints/descriptors for A and the exact OpenCV procedure (reproduced to
+    median L2 0.001, test above) for B, since OpenCV's SURF cannot run here; ours uses our fast
+    descriptors on both views. Same keypoints (ours are OpenCV's, matched 1:1), same threshold,
+    same matcher. Over the 6 views, our correct-match rate must be at least the reference's
+    minus one standard error of the paired difference (per keypoint and view: ours correct -
+    reference correct), measured here (~0.3-0.5 points)."""
     load = _ref()
     thr = 1000
     img = cv2.imread(load.image_path(name), cv2.IMREAD_GRAYSCALE)
     ref = load.load(name, thr)
-    warped, H = two_views(img)
-    kb = detect(warped, thr)
-    db_exact = describe(warped, kb, exact=True)
-    db_fast = describe(warped, kb)
-    pa_ref = np.stack([ref["x"], ref["y"]], 1)
-    rate_ref, n_ref = correct_match_rate(pa_ref, ref["descriptors"], kb.pts, db_exact, H, warped.shape)
     ka = detect(img, thr)
-    rate_ours, n_ours = correct_match_rate(ka.pts, describe(img, ka), kb.pts, db_fast, H, warped.shape)
-    assert n_ref > 100 and n_ours > 100
+    m = match_reference(ka, ref)
+    assert (m >= 0).all()                  # ours = the reference keypoints, paired 1:1
+    pa_ref = np.stack([ref["x"], ref["y"]], 1)
+    da = describe(img, ka)
+    diffs, n_ref, rates = [], 0, []
+    for angle, scale in VIEWS:
+        warped, H = two_views(img, angle, scale)
+        kb = detect(warped, thr)
+        in_r, ok_r = correct_matches(pa_ref, ref["descriptors"], kb.pts, describe(warped, kb, exact=True),
+                                     H, warped.shape)
+        in_o, ok_o = correct_matches(ka.pts[m], da[m], kb.pts, describe(warped, kb), H, warped.shape)
+        assert np.array_equal(in_r, in_o)
+        diffs.append(ok_o[in_o].astype(float) - ok_r[in_r])
+        rates.append((ok_r[in_r].mean(), ok_o[in_o].mean()))
+        n_ref += int(in_r.sum())
+    d = np.concatenate(diffs)
+    se = d.std(ddof=1) / np.sqrt(len(d))
+    rate_ref, rate_ours = np.mean(rates, axis=0)
+    assert n_ref > 600
     assert rate_ref > 0.3                  # the comparison is meaningful
-    # "at least the reference": within one standard error of the rate (~1.5 points at n ~ 1000)
-    assert rate_ours >= rate_ref - 0.015, (rate_ours, rate_ref)
+    assert d.mean() >= -se, (rate_ours, rate_ref, d.mean(), se, rates)

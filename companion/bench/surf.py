@@ -3,7 +3,8 @@
 Measured in one run (ratios against ORB from the same run, interleaved round by round because
 the machines are shared and noisy):
 - per image, at the threshold that gives ~N keypoints: detect (pyramid + NMS + orientation),
-  describe, total, and the stages; ORB(1000) detectAndCompute; exact (OpenCV-procedure)
+  describe, total, and the stages (NMS = pyramid+NMS minus pyramid, as the NMS computes the
+  lazy outer-layer entries it needs); ORB(1000) detectAndCompute; exact (OpenCV-procedure)
   descriptor for comparison;
 - the in-frame adaptive loop's cost over one detection (from a far-off start and in steady state);
 - all adaptive modes on a sequence of warped aerial views: ms/frame, share of frames with N in
@@ -103,7 +104,7 @@ def run(args) -> dict:
     from companion.config import AdaptiveConfig, SurfConfig
     from companion.surf import HessianPyramid, SurfDetector, describe, detect
     from companion.surf import _kernels as K
-    from companion.surf.describe import _DW, box_levels, level_choice
+    from companion.surf.describe import smoothed_levels
     from companion.surf.detect import _APT, _APTW
 
     common.single_thread()
@@ -122,10 +123,10 @@ def run(args) -> dict:
         def stage_pyr():
             return HessianPyramid(img)
 
-        def stage_nms():
-            p = HessianPyramid.__new__(HessianPyramid)
-            p.__dict__.update(pyr.__dict__)
-            p._floor = np.inf
+        def stage_pyr_nms():
+            # a fresh pyramid each time: the NMS computes the lazy outer-layer entries it needs
+            # (memoised in the pyramid), so re-running it on one pyramid would not count them
+            p = HessianPyramid(img)
             p._ensure(thr)
 
         def stage_ori():
@@ -145,19 +146,21 @@ def run(args) -> dict:
             "describe": lambda: describe(img, kp),
             "total": ours_total,
             "pyramid": stage_pyr,
-            "nms": stage_nms,
+            "pyramid_nms": stage_pyr_nms,
             "orientation": stage_ori,
-            "levels": lambda: box_levels(img, level_choice(kp.size, False)),
+            "levels": lambda: smoothed_levels(img, kp.size, False),
             "describe_exact": lambda: describe(img, kp, exact=True),
         }, repeat)
         rows.append({"image": name, "threshold": round(thr, 1), "keypoints": len(kp),
                      "orb1000_ms": t["orb1000"], "detect_ms": t["detect"],
                      "describe_ms": t["describe"], "total_ms": t["total"],
                      "ratio_to_orb": t["total"] / t["orb1000"],
-                     "pyramid_ms": t["pyramid"], "nms_ms": t["nms"],
-                     "orientation_ms": t["orientation"], "box_levels_ms": t["levels"],
+                     "pyramid_ms": t["pyramid"], "nms_ms": t["pyramid_nms"] - t["pyramid"],
+                     "lazy_entries": int(pyr.lazy_stats[0]),
+                     "orientation_ms": t["orientation"], "smoothed_levels_ms": t["levels"],
                      "describe_exact_ms": t["describe_exact"],
-                     "pyramid_MiB": (sum(d.nbytes for d in pyr.dets) + pyr.sum.nbytes) / 2 ** 20})
+                     "pyramid_MiB": (sum(d.nbytes for d in pyr.dets) + pyr.sum.nbytes
+                                     + sum(P.nbytes for P in pyr._phases[1:])) / 2 ** 20})
     print(common.table(rows, ["image", "threshold", "keypoints", "orb1000_ms", "detect_ms",
                               "describe_ms", "total_ms", "ratio_to_orb", "pyramid_ms", "nms_ms",
                               "orientation_ms", "describe_exact_ms"],

@@ -54,7 +54,7 @@ def phase_split(S: np.ndarray, step: int) -> np.ndarray:
     return P
 
 
-@njit(fastmath=True, **_NB)
+@njit(**_NB)
 def hessian_layer(P, H1, W1, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_xy, out):
     """Fill ``out`` (H//step, W//step) float32 with det(H) = Dxx*Dyy - 0.81*Dxy**2 of one layer;
     entries whose filter does not fit in the image are set to 0.
@@ -64,6 +64,8 @@ def hessian_layer(P, H1, W1, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_
     area as OpenCV does); Dyy likewise transposed; Dxy = 4 boxes +1,-1,-1,+1 / box area.
     The inner loop runs along a row with flat unsigned offsets (contiguous per column phase)
     and keeps the box sums in int32 (exact: a box sum is < 2**31) so LLVM vectorises it.
+    No fastmath (no FMA contraction), so that :func:`_det_at` (the same entry alone) gives
+    bit-identical values; the speed is the same.
     """
     R, C = out.shape
     if size > H1 - 1 or size > W1 - 1:
@@ -132,14 +134,72 @@ def hessian_layer(P, H1, W1, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_
 
 
 @njit(**_NB)
-def hessian_octave(P, H1, W1, step, geom, fgeom, out):
+def hessian_octave(P, H1, W1, step, geom, fgeom, out, lazy):
     """All layers of one octave: ``out[l]`` = :func:`hessian_layer` with ``geom[l]`` = (size, t,
     y0, y1, a1, a4, a5, a8) int64 and ``fgeom[l]`` = (inv_xx, inv_xy) (one call instead of one
-    per layer)."""
-    for l in range(out.shape[0]):
+    per layer). ``lazy``: the outer layers (0 and L+1), which the NMS only reads as neighbours of
+    the middle layers' candidates, are set to NaN (= not computed yet) instead; ``find_maxima``
+    computes their entries where needed (:func:`_det_at`)."""
+    nl = out.shape[0]
+    for l in range(nl):
+        if lazy and (l == 0 or l == nl - 1):
+            out[l] = np.nan
+            continue
         g = geom[l]
         hessian_layer(P, H1, W1, g[0], step, g[1], g[2], g[3], g[4], g[5], g[6], g[7],
                       fgeom[l, 0], fgeom[l, 1], out[l])
+
+
+@njit(**_NB)
+def _corner_offsets(g, W1):
+    """(32,) uint64 flat offsets in the (., W1) integral image of the 32 box corners of the
+    layer geometry ``g`` = (size, t, y0, y1, a1, a4, a5, a8), relative to the filter's top-left
+    (the same corners, in the same order, as :func:`hessian_layer`)."""
+    size, t, y0, y1, a1, a4, a5, a8 = g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7]
+    t2 = 2 * t
+    rc = ((y0, 0), (y1, size), (y1, 0), (y0, size), (y0, t), (y1, t2), (y1, t), (y0, t2),
+          (0, y0), (size, y1), (size, y0), (0, y1), (t, y0), (t2, y1), (t2, y0), (t, y1),
+          (a1, a1), (a4, a4), (a4, a1), (a1, a4), (a1, a5), (a4, a8), (a4, a5), (a1, a8),
+          (a5, a1), (a8, a4), (a8, a1), (a5, a4), (a5, a5), (a8, a8), (a8, a5), (a5, a8))
+    off = np.empty(32, np.uint64)
+    for k in range(32):
+        off[k] = np.uint64(rc[k][0] * W1 + rc[k][1])
+    return off
+
+
+@njit(**_NB)
+def _det_at(Sf, H1, W1, i, j, step, size, off, inv_xx, inv_xy):
+    """Entry (i, j) of the layer of filter ``size`` sampled every ``step`` px (``off`` =
+    :func:`_corner_offsets`), computed alone from the flat integral image ``Sf`` (H1 x W1)
+    exactly as :func:`hessian_layer` computes it (same integer sums, same float32 operations:
+    bit-identical); 0 where the filter does not fit."""
+    if size > H1 - 1 or size > W1 - 1:
+        return np.float32(0.0)
+    m = (size // 2) // step
+    ii = i - m
+    jj = j - m
+    if ii < 0 or jj < 0 or ii > (H1 - 1 - size) // step or jj > (W1 - 1 - size) // step:
+        return np.float32(0.0)
+    q = np.uint64(ii * step * W1 + jj * step)
+    dxx = np.float32(_narrow(_narrow(Sf[q + off[0]] + Sf[q + off[1]] - Sf[q + off[2]] - Sf[q + off[3]], Sf) - 3 * _narrow(Sf[q + off[4]] + Sf[q + off[5]] - Sf[q + off[6]] - Sf[q + off[7]], Sf), Sf)) * np.float32(inv_xx)
+    dyy = np.float32(_narrow(_narrow(Sf[q + off[8]] + Sf[q + off[9]] - Sf[q + off[10]] - Sf[q + off[11]], Sf) - 3 * _narrow(Sf[q + off[12]] + Sf[q + off[13]] - Sf[q + off[14]] - Sf[q + off[15]], Sf), Sf)) * np.float32(inv_xx)
+    dxy = np.float32(_narrow(_narrow(Sf[q + off[16]] + Sf[q + off[17]] - Sf[q + off[18]] - Sf[q + off[19]], Sf) - _narrow(Sf[q + off[20]] + Sf[q + off[21]] - Sf[q + off[22]] - Sf[q + off[23]], Sf)
+                             - _narrow(Sf[q + off[24]] + Sf[q + off[25]] - Sf[q + off[26]] - Sf[q + off[27]], Sf) + _narrow(Sf[q + off[28]] + Sf[q + off[29]] - Sf[q + off[30]] - Sf[q + off[31]], Sf), Sf)) * np.float32(inv_xy)
+    return dxx * dyy - np.float32(0.81) * dxy * dxy
+
+
+@njit(**_NB)
+def _fill3x3(D, Sf, H1, W1, i, j, step, size, off, inv_xx, inv_xy):
+    """Compute the not-yet-computed (NaN) entries of the 3x3 neighbourhood of (i, j) of a lazy
+    layer (memoised in ``D`` itself); returns how many were computed."""
+    n = 0
+    for di in range(-1, 2):
+        for dj in range(-1, 2):
+            v = D[i + di, j + dj]
+            if v != v:
+                D[i + di, j + dj] = _det_at(Sf, H1, W1, i + di, j + dj, step, size, off, inv_xx, inv_xy)
+                n += 1
+    return n
 
 
 @njit(inline="always", **_NB)
@@ -245,16 +305,34 @@ def _nms_candidates(D1, margin, thr, flag, cand):
 
 
 @njit(**_NB)
-def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0):
+def _whole_layer(P, H1, W1, step, g, fg, out):
+    hessian_layer(P, H1, W1, g[0], step, g[1], g[2], g[3], g[4], g[5], g[6], g[7], fg[0], fg[1], out)
+
+
+@njit(**_NB)
+def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0, S, P, geom, fgeom, lazy,
+                full_factor, stats):
     """3x3x3 non-maximum suppression + Brown-Lowe interpolation over the middle layers of one octave.
 
     ``dets`` (L+2, R, C) float32. Writes candidates from row ``n0`` on: ``out_f[n] = (x, y, size,
     response)``, ``out_i[n] = (octave, layer size, sum_i, sum_j)`` (filter top-left for the mask
     test). Returns the new row count, or -1 when the output arrays are full.
+
+    Lazy outer layers: ``lazy[l]`` (int64) >= 0 means layer l may hold NaN (not computed)
+    entries, and counts the entries computed so far; -1 = complete. A candidate is tested
+    against its own layer and the computed neighbour layer first; only if it survives are the
+    3x3 entries it needs in a lazy layer computed (:func:`_fill3x3`, memoised in ``dets``).
+    Once more than ``full_factor`` x (entries of the layer) have been computed one by one (low
+    thresholds: one entry alone costs ~20x its share of the vectorised layer), the rest of the
+    layer is computed whole (:func:`hessian_layer` on ``P``, the column phases of ``S``) and
+    ``lazy[l]`` set to -1. ``stats`` (2,) int64: += entries computed one by one, layers
+    computed whole.
     """
     nl = dets.shape[0]
     R = dets.shape[1]
     C = dets.shape[2]
+    H1, W1 = S.shape
+    Sf = S.ravel()
     n = n0
     cap = out_f.shape[0]
     A = np.empty((3, 3))
@@ -273,6 +351,13 @@ def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0):
             continue
         # vectorised pre-pass: above threshold and above its 4 neighbours in the layer
         nc = _nms_candidates(D1, margin, thr, flag, cand)
+        lz0 = lazy[l - 1] >= 0
+        lz2 = lazy[l + 1] >= 0
+        budget = full_factor * (R * C)
+        off0 = _corner_offsets(geom[l - 1], W1)
+        off2 = _corner_offsets(geom[l + 1], W1)
+        sz0 = geom[l - 1, 0]
+        sz2 = geom[l + 1, 0]
         for ic in range(nc):
             i = cand[ic] // C
             j = cand[ic] - i * C
@@ -281,16 +366,46 @@ def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0):
                     and v > D1[i + 1, j - 1] and v > D1[i + 1, j + 1]):
                 continue
             ismax = True
-            for di in range(-1, 2):
-                for dj in range(-1, 2):
-                    ismax &= v > D0[i + di, j + dj]
-            if not ismax:
-                continue
-            for di in range(-1, 2):
-                for dj in range(-1, 2):
-                    ismax &= v > D2[i + di, j + dj]
-            if not ismax:
-                continue
+            if not lz0:
+                for di in range(-1, 2):
+                    for dj in range(-1, 2):
+                        ismax &= v > D0[i + di, j + dj]
+                if not ismax:
+                    continue
+            if not lz2:
+                for di in range(-1, 2):
+                    for dj in range(-1, 2):
+                        ismax &= v > D2[i + di, j + dj]
+                if not ismax:
+                    continue
+            if lz0:
+                nf = _fill3x3(D0, Sf, H1, W1, i, j, step, sz0, off0, fgeom[l - 1, 0], fgeom[l - 1, 1])
+                stats[0] += nf
+                lazy[l - 1] += nf
+                if lazy[l - 1] > budget:
+                    _whole_layer(P, H1, W1, step, geom[l - 1], fgeom[l - 1], D0)
+                    lazy[l - 1] = -1
+                    lz0 = False
+                    stats[1] += 1
+                for di in range(-1, 2):
+                    for dj in range(-1, 2):
+                        ismax &= v > D0[i + di, j + dj]
+                if not ismax:
+                    continue
+            if lz2:
+                nf = _fill3x3(D2, Sf, H1, W1, i, j, step, sz2, off2, fgeom[l + 1, 0], fgeom[l + 1, 1])
+                stats[0] += nf
+                lazy[l + 1] += nf
+                if lazy[l + 1] > budget:
+                    _whole_layer(P, H1, W1, step, geom[l + 1], fgeom[l + 1], D2)
+                    lazy[l + 1] = -1
+                    lz2 = False
+                    stats[1] += 1
+                for di in range(-1, 2):
+                    for dj in range(-1, 2):
+                        ismax &= v > D2[i + di, j + dj]
+                if not ismax:
+                    continue
             # Brown & Lowe: one Newton step on a 3D quadratic (central differences)
             b[0] = -(D1[i, j + 1] - D1[i, j - 1]) / 2.0
             b[1] = -(D1[i + 1, j] - D1[i - 1, j]) / 2.0
@@ -958,21 +1073,16 @@ def _sample_level(imf, H, W, sh, x0, y0, cc, cs, U, V, patch, O, FX, FY, P4):
 
 
 @njit(fastmath=True, **_NB)
-def describe_levels_kernel(L, L2, S, xs, ys, sizes, angles, lev, upright, extended, DW, UV, out):
+def describe_levels_kernel(buf, lv, li, S, xs, ys, sizes, angles, upright, extended, DW, UV, out):
     """SURF descriptor, fast approximation of OpenCV's (see ``describe_kernel``), constant cost
-    per keypoint. OpenCV's patch pixel is (up to uint8 rounding) the image convolved with its
-    bilinear tent and then averaged over a c x c cell (c = window/patch ratio ~ s), rotated.
-    Here: bilinear samples, at the same 21x21 rotated centres, of the box-filtered image
-    ``L[lev[k]-1]`` = box_b * image, i.e. box_b * tent, b chosen by ``describe.level_choice`` so
-    that the kernel's second moment is nearest OpenCV's; ``lev[k] < 0``: the same on the
-    half-resolution image (2x2 means) ``L2[-lev[k]-1]`` (pixel k there is centred at full-res
-    2k + 0.5). ``lev[k] == 0``: the cell is larger than the largest level;
-    :func:`_patch_integral` is used. ``UV`` (2, 441) float32 = patch column/row
-    offsets from the centre. Needs H, W >= 2."""
-    H = L.shape[1]
-    W = L.shape[2]
-    H2 = L2.shape[1]
-    W2 = L2.shape[2]
+    per keypoint: the 21x21 patch pixels are bilinear samples, at OpenCV's rotated patch-pixel
+    centres, of one pre-smoothed level of the image (``describe.smoothed_levels``).
+
+    Levels are packed in the flat ``buf``; ``lv[j]`` = (offset, H, W, r): level j is an H x W
+    image at resolution 1/r (r x r block means, pixel k centred at full-res r k + (r-1)/2),
+    Gaussian-smoothed. ``li[k]`` = level of keypoint k, or -1: exact box means from the
+    integral image ``S`` (:func:`_patch_integral`; images too small for a level). ``UV`` (2, 441)
+    float32 = patch column/row offsets from the centre. Levels need H, W >= 2."""
     P = 20
     patch = np.empty((P + 1, P + 1), np.float32)
     pf = patch.ravel()
@@ -984,15 +1094,15 @@ def describe_levels_kernel(L, L2, S, xs, ys, sizes, angles, lev, upright, extend
     O = np.empty(441, np.int32)
     FX = np.empty(441, np.float32)
     FY = np.empty(441, np.float32)
-    P4 = np.empty((4, 441), L.dtype)
+    P4 = np.empty((4, 441), buf.dtype)
     for k in range(xs.shape[0]):
         s = np.float32(sizes[k]) * np.float32(1.2) / np.float32(9.0)
         ws = int((P + 1) * s)
         if ws < 1:
             ws = 1
         c = ws / float(P + 1)
-        b = lev[k]
-        if b == 0:
+        j = li[k]
+        if j < 0:
             _patch_integral(S, xs[k], ys[k], angles[k], c, upright, patch)
         else:
             x0 = xs[k]
@@ -1008,12 +1118,13 @@ def describe_levels_kernel(L, L2, S, xs, ys, sizes, angles, lev, upright, extend
                 d = angles[k] * (math.pi / 180.0)
                 sin_d = -math.sin(d)
                 cos_d = math.cos(d)
-            sh = 0.5 if b % 2 == 0 else 0.0      # even boxes are centred half a pixel up-left
-            if b > 0:
-                _sample_level(L[b - 1].ravel(), H, W, sh, x0, y0, c * cos_d, c * sin_d, U, V, pf, O, FX, FY, P4)
-            else:
-                _sample_level(L2[-b - 1].ravel(), H2, W2, sh, 0.5 * (x0 - 0.5), 0.5 * (y0 - 0.5),
-                              0.5 * c * cos_d, 0.5 * c * sin_d, U, V, pf, O, FX, FY, P4)
+            o = lv[j, 0]
+            h = lv[j, 1]
+            w = lv[j, 2]
+            r = float(lv[j, 3])
+            sh = -(r - 1.0) / (2.0 * r)
+            _sample_level(buf[o:o + h * w], h, w, sh, x0 / r, y0 / r, c * cos_d / r,
+                          c * sin_d / r, U, V, pf, O, FX, FY, P4)
         if extended:
             _gradients(patch, DW, DXa, DYa)
             _accumulate(DXa, DYa, extended, out, k)

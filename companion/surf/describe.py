@@ -17,63 +17,94 @@ _PATCH = 20
 _DESC_SIGMA = 3.3
 _g = cv2.getGaussianKernel(_PATCH, _DESC_SIGMA, ktype=cv2.CV_32F)[:, 0]
 _DW = np.outer(_g, _g).astype(np.float32)
-_MAX_LEVEL = 4      # full-resolution box levels 1..4 px
-_MAX_HALF = 16      # half-resolution box levels 1..16 (= 2..32 px); larger cells: integral image
+# Fast descriptor smoothing (see level_plan): total variance 1.35 x OpenCV's + 1/12 px^2,
+# Gaussian levels spaced 2^(1/3) in sigma, coarser resolutions where their sigma >= 0.35.
+_SMOOTH_FAC = 1.35
+_SMOOTH_ADD = 1.0 / 12.0
+_SIGMA_BASE = 0.5
+_SIGMA_STEPS = 3          # levels per octave of sigma
+_SIGMA_SWITCH = 0.35       # a coarser resolution is used when its sigma would be >= this
+_MAX_RES = 16
 
-
+_NO_SUM = np.zeros((2, 2), np.int32)
 _UV = np.stack([np.tile(np.arange(21) - 10, 21), np.repeat(np.arange(21) - 10, 21)]).astype(np.float32)
 
 
-def level_choice(sizes: np.ndarray, upright: bool, half: bool = True) -> np.ndarray:
-    """Box level the fast descriptor samples per keypoint: b > 0 = box side b px of the full
-    image (1 .. ``_MAX_LEVEL``), b < 0 = box side -b px of the half-resolution image (2x2 means;
-    1 .. ``_MAX_HALF``), 0 = patch cell too large (integral-image path).
+def level_plan(sizes: np.ndarray, upright: bool, shape: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """Which smoothed level the fast descriptor samples per keypoint: (res, k) int64 arrays,
+    level = the image at resolution 1/res (res x res block means), Gaussian sigma
+    0.5 * 2**(k/3) px of that resolution (k = -99: no smoothing).
 
-    The variance model: OpenCV's rotated kernel has c**2/12 + 1/6 (c = window/patch ratio ~
-    1.2 size/9), a full-resolution box b sampled bilinearly (b**2 - 1)/12 + 1/6, so b**2 should
-    be t = c**2 + 1 (upright, sampled by nearest pixel as OpenCV's upright window: c**2 - 2);
-    a half-resolution box b' is a full box 2b' and its bilinear tent has twice the width:
-    (4b'**2 - 1)/12 + 4/6, so 4b'**2 should be t - 6. The level whose variance is nearest is
-    taken (an approximation: off by at most half a level step)."""
+    Model (second moments, full-res px^2): OpenCV's patch pixel is the image convolved with
+    its bilinear tent (1/6) and averaged over a rotated c x c cell (c**2/12), c = window/patch
+    ratio ~ 1.2 size/9: v = c**2/12 + 1/6 (upright: OpenCV samples by nearest pixel,
+    (c**2 - 1)/12). We aim at T = 1.35 v + 1/12 with a Gaussian: a little more, and smoother,
+    smoothing than OpenCV's box-like cell, which matches at least as well between views (the
+    nearest-variance box levels matched ~0.3 points worse than OpenCV; measured in
+    docs/results.md) while the descriptors stay within median L2 <= 0.045 of OpenCV's. A level
+    at resolution 1/r has r x r means ((r**2 - 1)/12), its bilinear tent (r**2/6) and the
+    Gaussian (r**2 sigma**2): the coarsest r whose sigma is >= 0.35 is taken (cheap levels),
+    sigma snapped to the nearest of 0.5 * 2**(k/3) (for r >= 4, few large keypoints: of
+    0.5 * 2**k). An approximation: the snapping is off by up to 1/6 octave in sigma."""
     s32 = np.asarray(sizes, np.float32) * np.float32(1.2) / np.float32(9.0)
     c = np.maximum(np.floor(21 * s32.astype(np.float64)), 1) / 21
-    t = np.maximum(c * c + (-2.0 if upright else 1.0), 1.0)
-    lo = np.floor(np.sqrt(t))
-    lev = np.where(t <= lo * lo + lo + 0.5, lo, lo + 1).astype(np.int64)
-    big = lev > _MAX_LEVEL
-    if not half:
-        lev[big] = 0
-        return lev
-    th = np.maximum(t[big] - 6.0, 4.0) / 4.0
-    lo = np.floor(np.sqrt(th))
-    bh = np.where(th <= lo * lo + lo + 0.5, lo, lo + 1).astype(np.int64)
-    lev[big] = np.where(bh <= _MAX_HALF, -bh, 0)
-    return lev
+    v = np.maximum((c * c - 1.0) / 12.0, 0.0) if upright else c * c / 12.0 + 1.0 / 6.0
+    T = _SMOOTH_FAC * v + _SMOOTH_ADD
+    H, W = shape
+    res = np.ones(len(T), np.int64)
+    sig2 = np.maximum(T - 1.0 / 6.0, 0.0)
+    r = 2
+    while r <= _MAX_RES and H // r >= 2 and W // r >= 2:
+        s2 = (T - (r * r - 1) / 12.0 - r * r / 6.0) / (r * r)
+        ok = s2 >= _SIGMA_SWITCH ** 2
+        res[ok] = r
+        sig2[ok] = s2[ok]
+        r *= 2
+    sig = np.sqrt(sig2)
+    lg = np.log2(np.maximum(sig, 1e-6) / _SIGMA_BASE)
+    k = np.rint(_SIGMA_STEPS * lg).astype(np.int64)
+    few = res >= 4                 # few, large keypoints: one level per octave of sigma
+    k[few] = _SIGMA_STEPS * np.rint(lg[few]).astype(np.int64)
+    k[sig < 0.3] = -99
+    return res, k
 
 
-def box_levels(img: np.ndarray, lev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Box-filtered copies of ``img`` for the fast descriptor (cv2.blur, border replicated):
-    (B, H, W) full resolution, box side 1 .. B = max(lev), and (B2, H//2, W//2) of the
-    half-resolution image (exact 2x2 means), B2 = max(-lev); only the levels in ``lev`` are
-    computed (the others stay unset)."""
-    nb = int(max(1, lev.max() if len(lev) else 1))
-    L = np.empty((nb,) + img.shape, img.dtype)
-    L[0] = img
-    for b in np.unique(lev):
-        if b >= 2:
-            cv2.blur(img, (int(b), int(b)), dst=L[b - 1], borderType=cv2.BORDER_REPLICATE)
-    nh = int(-lev.min()) if len(lev) and lev.min() < 0 else 0
-    if nh == 0:
-        return L, np.zeros((1, 2, 2), img.dtype)
-    H2, W2 = img.shape[0] // 2, img.shape[1] // 2
-    h = cv2.resize(img[:2 * H2, :2 * W2], (W2, H2), interpolation=cv2.INTER_AREA)
-    L2 = np.empty((nh, H2, W2), img.dtype)
-    for b in np.unique(-lev[lev < 0]):
-        if b == 1:
-            L2[0] = h
+def smoothed_levels(img: np.ndarray, sizes: np.ndarray, upright: bool
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The levels of :func:`level_plan` that some keypoint needs, packed for
+    ``describe_levels_kernel``: (buf flat, lv (J, 4) int64 = (offset, H, W, res), li (N,) level
+    per keypoint). Coarser resolutions are exact 2x2 means of the previous one (cv2.INTER_AREA),
+    smoothing is cv2.GaussianBlur (kernel 2 ceil(2.5 sigma) + 1, border replicated)."""
+    res, k = level_plan(sizes, upright, img.shape)
+    key = res * 1000 + k + 100
+    uk, li = np.unique(key, return_inverse=True)
+    shapes = []
+    base = {1: img}
+    for kk in uk:
+        r = int(kk // 1000)
+        while r not in base:
+            q = max(b for b in base if b < r)
+            src = base[q]
+            h2, w2 = src.shape[0] // 2, src.shape[1] // 2
+            base[2 * q] = cv2.resize(src[:2 * h2, :2 * w2], (w2, h2), interpolation=cv2.INTER_AREA)
+        shapes.append(base[r].shape)
+    sz = [h * w for h, w in shapes]
+    offs = np.concatenate([[0], np.cumsum(sz)]).astype(np.int64)
+    buf = np.empty(int(offs[-1]), img.dtype)
+    lv = np.empty((len(uk), 4), np.int64)
+    for j, kk in enumerate(uk):
+        r = int(kk // 1000)
+        kk = int(kk % 1000) - 100
+        h, w = shapes[j]
+        dst = buf[offs[j]:offs[j + 1]].reshape(h, w)
+        if kk == -99:
+            dst[...] = base[r]
         else:
-            cv2.blur(h, (int(b), int(b)), dst=L2[b - 1], borderType=cv2.BORDER_REPLICATE)
-    return L, L2
+            sg = _SIGMA_BASE * 2.0 ** (kk / _SIGMA_STEPS)
+            ks = 2 * int(np.ceil(2.5 * sg)) + 1
+            cv2.GaussianBlur(base[r], (ks, ks), sg, dst=dst, borderType=cv2.BORDER_REPLICATE)
+        lv[j] = (offs[j], h, w, r)
+    return buf, lv, li.astype(np.int64).reshape(-1)
 
 
 def describe(image, keypoints: Keypoints, upright: bool = False, extended: bool = False, *,
@@ -84,9 +115,10 @@ def describe(image, keypoints: Keypoints, upright: bool = False, extended: bool 
     the axis-aligned window OpenCV's U-SURF uses. ``image`` as for detect (uint8, or float32 on
     the 0-255 scale).
 
-    ``exact=False`` (default, fast): each patch pixel is a bilinear sample of a box-filtered
-    copy of the image (full or half resolution) whose kernel has OpenCV's second moment
-    (constant cost per keypoint; an approximation of OpenCV's resampling, see docs/surf.md). ``exact=True``: OpenCV's procedure (rotated bilinear window of 21s x 21s
+    ``exact=False`` (default, fast): each patch pixel is a bilinear sample of a Gaussian-smoothed
+    copy of the image (full or reduced resolution) whose kernel has ~1.35x OpenCV's second moment
+    (constant cost per keypoint; an approximation of OpenCV's resampling that matches better
+    between views, see docs/surf.md). ``exact=True``: OpenCV's procedure (rotated bilinear window of 21s x 21s
     pixels, INTER_AREA to 21x21, uint8 rounding for uint8 input); cost grows with s**2.
     ``sum_image``: the integral image of ``image`` if already computed (HessianPyramid.sum).
     """
@@ -106,19 +138,19 @@ def describe(image, keypoints: Keypoints, upright: bool = False, extended: bool 
     args = (keypoints.x.astype(np.float64), keypoints.y.astype(np.float64),
             keypoints.size.astype(np.float64), keypoints.angle.astype(np.float64),
             bool(upright), bool(extended))
-    S = integral(img) if sum_image is None else sum_image
     if exact:
         K.describe_kernel(img, *args, img.dtype == np.uint8, _DW, out)
     elif min(img.shape) < 2 or img.size >= 2 ** 31:     # (the level sampler's int32 offsets)
+        S = integral(img) if sum_image is None else sum_image
         K.describe_fast_kernel(S, *args, _DW, out)
     else:
-        # process keypoints grouped by box level and by row: better cache locality
-        lev = level_choice(keypoints.size, upright, half=min(img.shape) >= 4)
-        order = np.lexsort((keypoints.y, lev))
+        # process keypoints grouped by level and by row: better cache locality
+        buf, lv, li = smoothed_levels(img, keypoints.size, bool(upright))
+        order = np.lexsort((keypoints.y, li))
         x, y, size, angle = (a[order] for a in args[:4])
         tmp = np.empty_like(out)
-        L, L2 = box_levels(img, lev)
-        K.describe_levels_kernel(L, L2, S, x, y, size, angle, lev[order],
+        S = _NO_SUM if sum_image is None else sum_image    # only for level -1 (not planned)
+        K.describe_levels_kernel(buf, lv, li[order], S, x, y, size, angle,
                                  bool(upright), bool(extended), _DW, _UV, tmp)
         out[order] = tmp
     return out

@@ -20,6 +20,12 @@ __all__ = ["HessianPyramid", "responses", "detect", "check_image", "check_pyrami
 _ORI_RADIUS = 6
 _ORI_SIGMA = 2.5
 _INT32_LIMIT = (2 ** 31 - 1) // 255
+# Outer layers (0 and L+1 of each octave) are only neighbours in the NMS: computed lazily, at
+# the 3x3 neighbourhoods of the middle layers' surviving candidates (memoised). Once more than
+# _LAZY_FULL x (its entries) of a layer were computed one by one, the rest is computed whole
+# (low thresholds; one entry alone costs ~20x its share of the vectorised layer).
+_LAZY = True
+_LAZY_FULL = 1.0 / 16
 
 
 def check_image(image, name: str = "image") -> np.ndarray:
@@ -124,6 +130,10 @@ class HessianPyramid:
         H, W = self.shape
         self.dets: list[np.ndarray] = []
         self.sizes: list[np.ndarray] = []
+        self._phases: list[np.ndarray] = []
+        self._geom: list[tuple] = []
+        self._lazy: list[np.ndarray] = []
+        self.lazy_stats = np.zeros(2, np.int64)   # entries computed one by one, whole layers
         H1, W1 = self.sum.shape
         for o in range(self.octaves):
             step = 1 << o
@@ -131,9 +141,15 @@ class HessianPyramid:
             d = np.empty((self.layers + 2, H // step, W // step), np.float32)
             P = self.sum[None] if step == 1 else K.phase_split(self.sum, step)
             geom, fgeom = _octave_geometry(tuple(int(v) for v in sizes))
-            K.hessian_octave(P, H1, W1, step, geom, fgeom, d)
+            K.hessian_octave(P, H1, W1, step, geom, fgeom, d, _LAZY)
+            lz = np.full(self.layers + 2, -1, np.int64)     # -1: complete, >= 0: lazy
+            if _LAZY:
+                lz[0] = lz[-1] = 0
             self.dets.append(d)
             self.sizes.append(sizes)
+            self._phases.append(P)
+            self._geom.append((geom, fgeom))
+            self._lazy.append(lz)
         self._floor = np.inf          # candidates cached for responses > _floor
         self._cf = np.zeros((0, 4), np.float32)
         self._ci = np.zeros((0, 4), np.int64)
@@ -141,6 +157,18 @@ class HessianPyramid:
         self._neg_resp = np.zeros(0, np.float32)
         self._mask_cache: tuple | None = None
         self.nms_passes = 0           # how often the NMS ran (tests/benchmarks)
+
+    def complete(self) -> None:
+        """Compute the still lazy (NaN) entries of the outer layers, so that ``dets`` holds the
+        whole pyramid (tests, inspection; detection does not need it)."""
+        H1, W1 = self.sum.shape
+        for o in range(self.octaves):
+            geom, fgeom = self._geom[o]
+            for l in np.flatnonzero(self._lazy[o] >= 0):
+                g = geom[l]
+                K.hessian_layer(self._phases[o], H1, W1, g[0], 1 << o, g[1], g[2], g[3], g[4],
+                                g[5], g[6], g[7], fgeom[l, 0], fgeom[l, 1], self.dets[o][l])
+                self._lazy[o][l] = -1
 
     # ------------------------------------------------------------------------------------
     def _ensure(self, thr: float) -> None:
@@ -154,7 +182,9 @@ class HessianPyramid:
             for o in range(self.octaves):
                 if self.dets[o].shape[1] < 3 or self.dets[o].shape[2] < 3:
                     continue
-                n = K.find_maxima(self.dets[o], self.sizes[o], 1 << o, o, np.float32(thr), cf, ci, n)
+                n = K.find_maxima(self.dets[o], self.sizes[o], 1 << o, o, np.float32(thr), cf, ci, n,
+                                  self.sum, self._phases[o], *self._geom[o], self._lazy[o],
+                                  _LAZY_FULL, self.lazy_stats)
                 if n < 0:
                     break
             if n >= 0:
