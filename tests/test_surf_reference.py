@@ -131,7 +131,7 @@ def test_two_view_matching_at_least_reference(name):
     descriptors on both views. Same keypoints (ours are OpenCV's, matched 1:1), same threshold,
     same matcher. Over the 6 views, our correct-match rate must be at least the reference's
     minus one standard error of the paired difference (per keypoint and view: ours correct -
-    reference correct), measured here (~0.3-0.5 points)."""
+    reference correct), measured here (0.11-0.18 points on the four images)."""
     load = _ref()
     thr = 1000
     img = cv2.imread(load.image_path(name), cv2.IMREAD_GRAYSCALE)

@@ -159,8 +159,7 @@ def run(args) -> dict:
                      "lazy_entries": int(pyr.lazy_stats[0]),
                      "orientation_ms": t["orientation"], "smoothed_levels_ms": t["levels"],
                      "describe_exact_ms": t["describe_exact"],
-                     "pyramid_MiB": (sum(d.nbytes for d in pyr.dets) + pyr.sum.nbytes
-                                     + sum(P.nbytes for P in pyr._phases[1:])) / 2 ** 20})
+                     "pyramid_MiB": (sum(d.nbytes for d in pyr.dets) + pyr.sum.nbytes) / 2 ** 20})
     print(common.table(rows, ["image", "threshold", "keypoints", "orb1000_ms", "detect_ms",
                               "describe_ms", "total_ms", "ratio_to_orb", "pyramid_ms", "nms_ms",
                               "orientation_ms", "describe_exact_ms"],

@@ -268,11 +268,11 @@ def _solve3(A, b, M):
 
 
 @njit(**_NB)
-def _nms_candidates(D1, margin, thr, flag, cand):
-    """Flat indices into ``D1`` (R, C) of the entries in rows/columns margin .. -margin-1 that
-    are above ``thr`` and above their 4 neighbours in the layer, in row-major order, into
-    ``cand`` (capacity >= R*C/2 + 1: strict maxima of 4-neighbourhoods cannot be adjacent);
-    returns their number. Per row: a branch-free (vectorised) flag pass with flat unsigned
+def _nms_candidates(D1, margin, i0, i1, thr, flag, cand):
+    """Flat indices into ``D1`` (R, C) of the entries in rows i0 .. i1-1 and columns
+    margin .. -margin-1 that are above ``thr`` and above their 4 neighbours in the layer, in
+    row-major order, into ``cand`` (capacity >= (i1-i0)*C/2 + 1: strict maxima of
+    4-neighbourhoods cannot be adjacent); returns their number. Per row: a branch-free (vectorised) flag pass with flat unsigned
     indices, then a scan of the flags 8 at a time (``flag`` uint8, a multiple of 8 long)."""
     R, C = D1.shape
     D1f = D1.ravel()
@@ -287,7 +287,7 @@ def _nms_candidates(D1, margin, thr, flag, cand):
     cu = np.uint64(C)
     nju = np.uint64(nj)
     n = 0
-    for i in range(margin, R - margin):
+    for i in range(i0, i1):
         rb = np.uint64(i * C + margin)
         for q in range(nju):
             pq = rb + q
@@ -305,12 +305,23 @@ def _nms_candidates(D1, margin, thr, flag, cand):
 
 
 @njit(**_NB)
-def _whole_layer(P, H1, W1, step, g, fg, out):
+def _whole_layer(S, step, g, fg, out):
+    """One whole layer (:func:`hessian_layer`) from the integral image, column phases made here
+    (the lazy NMS's fallback at low thresholds)."""
+    H1, W1 = S.shape
+    if step == 1:
+        P = S.reshape((1, H1, W1))
+    else:
+        wp = (W1 + step - 1) // step
+        P = np.zeros((step, H1, wp), S.dtype)
+        for r in range(H1):
+            for c in range(W1):
+                P[c % step, r, c // step] = S[r, c]
     hessian_layer(P, H1, W1, g[0], step, g[1], g[2], g[3], g[4], g[5], g[6], g[7], fg[0], fg[1], out)
 
 
 @njit(**_NB)
-def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0, S, P, geom, fgeom, lazy,
+def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0, S, geom, fgeom, lazy,
                 full_factor, stats):
     """3x3x3 non-maximum suppression + Brown-Lowe interpolation over the middle layers of one octave.
 
@@ -324,7 +335,7 @@ def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0, S, P, geom, fg
     3x3 entries it needs in a lazy layer computed (:func:`_fill3x3`, memoised in ``dets``).
     Once more than ``full_factor`` x (entries of the layer) have been computed one by one (low
     thresholds: one entry alone costs ~20x its share of the vectorised layer), the rest of the
-    layer is computed whole (:func:`hessian_layer` on ``P``, the column phases of ``S``) and
+    layer is computed whole (:func:`_whole_layer`) and
     ``lazy[l]`` set to -1. ``stats`` (2,) int64: += entries computed one by one, layers
     computed whole.
     """
@@ -339,7 +350,8 @@ def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0, S, P, geom, fg
     b = np.empty(3)
     M = np.empty((3, 4))
     flag = np.zeros(8 * ((max(C, 1) + 7) // 8), np.uint8)
-    cand = np.empty(R * C // 2 + 1, np.int64)
+    band = 32                       # rows per candidate batch (small scratch, no big allocation)
+    cand = np.empty(band * C // 2 + 1, np.int64)
     for l in range(1, nl - 1):
         size = sizes[l]
         margin = (sizes[l + 1] // 2) // step + 1
@@ -349,8 +361,6 @@ def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0, S, P, geom, fg
         nj = C - 2 * margin
         if nj <= 0:
             continue
-        # vectorised pre-pass: above threshold and above its 4 neighbours in the layer
-        nc = _nms_candidates(D1, margin, thr, flag, cand)
         lz0 = lazy[l - 1] >= 0
         lz2 = lazy[l + 1] >= 0
         budget = full_factor * (R * C)
@@ -358,89 +368,92 @@ def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0, S, P, geom, fg
         off2 = _corner_offsets(geom[l + 1], W1)
         sz0 = geom[l - 1, 0]
         sz2 = geom[l + 1, 0]
-        for ic in range(nc):
-            i = cand[ic] // C
-            j = cand[ic] - i * C
-            v = D1[i, j]
-            if not (v > D1[i - 1, j - 1] and v > D1[i - 1, j + 1]
-                    and v > D1[i + 1, j - 1] and v > D1[i + 1, j + 1]):
-                continue
-            ismax = True
-            if not lz0:
-                for di in range(-1, 2):
-                    for dj in range(-1, 2):
-                        ismax &= v > D0[i + di, j + dj]
-                if not ismax:
+        for i0 in range(margin, R - margin, band):
+            # vectorised pre-pass: above threshold and above its 4 neighbours in the layer
+            nc = _nms_candidates(D1, margin, i0, min(i0 + band, R - margin), thr, flag, cand)
+            for ic in range(nc):
+                i = cand[ic] // C
+                j = cand[ic] - i * C
+                v = D1[i, j]
+                if not (v > D1[i - 1, j - 1] and v > D1[i - 1, j + 1]
+                        and v > D1[i + 1, j - 1] and v > D1[i + 1, j + 1]):
                     continue
-            if not lz2:
-                for di in range(-1, 2):
-                    for dj in range(-1, 2):
-                        ismax &= v > D2[i + di, j + dj]
-                if not ismax:
+                ismax = True
+                if not lz0:
+                    for di in range(-1, 2):
+                        for dj in range(-1, 2):
+                            ismax &= v > D0[i + di, j + dj]
+                    if not ismax:
+                        continue
+                if not lz2:
+                    for di in range(-1, 2):
+                        for dj in range(-1, 2):
+                            ismax &= v > D2[i + di, j + dj]
+                    if not ismax:
+                        continue
+                if lz0:
+                    nf = _fill3x3(D0, Sf, H1, W1, i, j, step, sz0, off0, fgeom[l - 1, 0], fgeom[l - 1, 1])
+                    stats[0] += nf
+                    lazy[l - 1] += nf
+                    if lazy[l - 1] > budget:
+                        _whole_layer(S, step, geom[l - 1], fgeom[l - 1], D0)
+                        lazy[l - 1] = -1
+                        lz0 = False
+                        stats[1] += 1
+                    for di in range(-1, 2):
+                        for dj in range(-1, 2):
+                            ismax &= v > D0[i + di, j + dj]
+                    if not ismax:
+                        continue
+                if lz2:
+                    nf = _fill3x3(D2, Sf, H1, W1, i, j, step, sz2, off2, fgeom[l + 1, 0], fgeom[l + 1, 1])
+                    stats[0] += nf
+                    lazy[l + 1] += nf
+                    if lazy[l + 1] > budget:
+                        _whole_layer(S, step, geom[l + 1], fgeom[l + 1], D2)
+                        lazy[l + 1] = -1
+                        lz2 = False
+                        stats[1] += 1
+                    for di in range(-1, 2):
+                        for dj in range(-1, 2):
+                            ismax &= v > D2[i + di, j + dj]
+                    if not ismax:
+                        continue
+                # Brown & Lowe: one Newton step on a 3D quadratic (central differences)
+                b[0] = -(D1[i, j + 1] - D1[i, j - 1]) / 2.0
+                b[1] = -(D1[i + 1, j] - D1[i - 1, j]) / 2.0
+                b[2] = -(D2[i, j] - D0[i, j]) / 2.0
+                dxy = (D1[i + 1, j + 1] - D1[i + 1, j - 1] - D1[i - 1, j + 1] + D1[i - 1, j - 1]) / 4.0
+                dxs = (D2[i, j + 1] - D2[i, j - 1] - D0[i, j + 1] + D0[i, j - 1]) / 4.0
+                dys = (D2[i + 1, j] - D2[i - 1, j] - D0[i + 1, j] + D0[i - 1, j]) / 4.0
+                A[0, 0] = D1[i, j - 1] - 2.0 * v + D1[i, j + 1]
+                A[1, 1] = D1[i - 1, j] - 2.0 * v + D1[i + 1, j]
+                A[2, 2] = D0[i, j] - 2.0 * v + D2[i, j]
+                A[0, 1] = dxy
+                A[1, 0] = dxy
+                A[0, 2] = dxs
+                A[2, 0] = dxs
+                A[1, 2] = dys
+                A[2, 1] = dys
+                ok, x0, x1, x2 = _solve3(A, b, M)
+                if not ok or (x0 == 0.0 and x1 == 0.0 and x2 == 0.0):
                     continue
-            if lz0:
-                nf = _fill3x3(D0, Sf, H1, W1, i, j, step, sz0, off0, fgeom[l - 1, 0], fgeom[l - 1, 1])
-                stats[0] += nf
-                lazy[l - 1] += nf
-                if lazy[l - 1] > budget:
-                    _whole_layer(P, H1, W1, step, geom[l - 1], fgeom[l - 1], D0)
-                    lazy[l - 1] = -1
-                    lz0 = False
-                    stats[1] += 1
-                for di in range(-1, 2):
-                    for dj in range(-1, 2):
-                        ismax &= v > D0[i + di, j + dj]
-                if not ismax:
+                if abs(x0) > 1.0 or abs(x1) > 1.0 or abs(x2) > 1.0:
                     continue
-            if lz2:
-                nf = _fill3x3(D2, Sf, H1, W1, i, j, step, sz2, off2, fgeom[l + 1, 0], fgeom[l + 1, 1])
-                stats[0] += nf
-                lazy[l + 1] += nf
-                if lazy[l + 1] > budget:
-                    _whole_layer(P, H1, W1, step, geom[l + 1], fgeom[l + 1], D2)
-                    lazy[l + 1] = -1
-                    lz2 = False
-                    stats[1] += 1
-                for di in range(-1, 2):
-                    for dj in range(-1, 2):
-                        ismax &= v > D2[i + di, j + dj]
-                if not ismax:
-                    continue
-            # Brown & Lowe: one Newton step on a 3D quadratic (central differences)
-            b[0] = -(D1[i, j + 1] - D1[i, j - 1]) / 2.0
-            b[1] = -(D1[i + 1, j] - D1[i - 1, j]) / 2.0
-            b[2] = -(D2[i, j] - D0[i, j]) / 2.0
-            dxy = (D1[i + 1, j + 1] - D1[i + 1, j - 1] - D1[i - 1, j + 1] + D1[i - 1, j - 1]) / 4.0
-            dxs = (D2[i, j + 1] - D2[i, j - 1] - D0[i, j + 1] + D0[i, j - 1]) / 4.0
-            dys = (D2[i + 1, j] - D2[i - 1, j] - D0[i + 1, j] + D0[i - 1, j]) / 4.0
-            A[0, 0] = D1[i, j - 1] - 2.0 * v + D1[i, j + 1]
-            A[1, 1] = D1[i - 1, j] - 2.0 * v + D1[i + 1, j]
-            A[2, 2] = D0[i, j] - 2.0 * v + D2[i, j]
-            A[0, 1] = dxy
-            A[1, 0] = dxy
-            A[0, 2] = dxs
-            A[2, 0] = dxs
-            A[1, 2] = dys
-            A[2, 1] = dys
-            ok, x0, x1, x2 = _solve3(A, b, M)
-            if not ok or (x0 == 0.0 and x1 == 0.0 and x2 == 0.0):
-                continue
-            if abs(x0) > 1.0 or abs(x1) > 1.0 or abs(x2) > 1.0:
-                continue
-            if n >= cap:
-                return -1
-            sum_i = step * (i - (size // 2) // step)
-            sum_j = step * (j - (size // 2) // step)
-            ds = size - sizes[l - 1]
-            out_f[n, 0] = sum_j + (size - 1) * 0.5 + x0 * step
-            out_f[n, 1] = sum_i + (size - 1) * 0.5 + x1 * step
-            out_f[n, 2] = np.rint(size + x2 * ds)
-            out_f[n, 3] = v
-            out_i[n, 0] = octave
-            out_i[n, 1] = size
-            out_i[n, 2] = sum_i
-            out_i[n, 3] = sum_j
-            n += 1
+                if n >= cap:
+                    return -1
+                sum_i = step * (i - (size // 2) // step)
+                sum_j = step * (j - (size // 2) // step)
+                ds = size - sizes[l - 1]
+                out_f[n, 0] = sum_j + (size - 1) * 0.5 + x0 * step
+                out_f[n, 1] = sum_i + (size - 1) * 0.5 + x1 * step
+                out_f[n, 2] = np.rint(size + x2 * ds)
+                out_f[n, 3] = v
+                out_i[n, 0] = octave
+                out_i[n, 1] = size
+                out_i[n, 2] = sum_i
+                out_i[n, 3] = sum_j
+                n += 1
     return n
 
 

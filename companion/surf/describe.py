@@ -4,6 +4,8 @@ Pure: no I/O, no clocks.
 """
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
@@ -18,12 +20,12 @@ _DESC_SIGMA = 3.3
 _g = cv2.getGaussianKernel(_PATCH, _DESC_SIGMA, ktype=cv2.CV_32F)[:, 0]
 _DW = np.outer(_g, _g).astype(np.float32)
 # Fast descriptor smoothing (see level_plan): total variance 1.35 x OpenCV's + 1/12 px^2,
-# Gaussian levels spaced 2^(1/3) in sigma, coarser resolutions where their sigma >= 0.35.
+# Gaussian levels spaced 2^(1/3) in sigma, coarser resolutions where their sigma >= 0.5.
 _SMOOTH_FAC = 1.35
 _SMOOTH_ADD = 1.0 / 12.0
 _SIGMA_BASE = 0.5
 _SIGMA_STEPS = 3          # levels per octave of sigma
-_SIGMA_SWITCH = 0.35       # a coarser resolution is used when its sigma would be >= this
+_SIGMA_SWITCH = 0.5       # a coarser resolution is used when its sigma would be >= this
 _MAX_RES = 16
 
 _NO_SUM = np.zeros((2, 2), np.int32)
@@ -43,7 +45,7 @@ def level_plan(sizes: np.ndarray, upright: bool, shape: tuple) -> tuple[np.ndarr
     nearest-variance box levels matched ~0.3 points worse than OpenCV; measured in
     docs/results.md) while the descriptors stay within median L2 <= 0.045 of OpenCV's. A level
     at resolution 1/r has r x r means ((r**2 - 1)/12), its bilinear tent (r**2/6) and the
-    Gaussian (r**2 sigma**2): the coarsest r whose sigma is >= 0.35 is taken (cheap levels),
+    Gaussian (r**2 sigma**2): the coarsest r whose sigma is >= 0.5 is taken (cheap levels),
     sigma snapped to the nearest of 0.5 * 2**(k/3) (for r >= 4, few large keypoints: of
     0.5 * 2**k). An approximation: the snapping is off by up to 1/6 octave in sigma."""
     s32 = np.asarray(sizes, np.float32) * np.float32(1.2) / np.float32(9.0)
@@ -77,7 +79,10 @@ def smoothed_levels(img: np.ndarray, sizes: np.ndarray, upright: bool
     smoothing is cv2.GaussianBlur (kernel 2 ceil(2.5 sigma) + 1, border replicated)."""
     res, k = level_plan(sizes, upright, img.shape)
     key = res * 1000 + k + 100
-    uk, li = np.unique(key, return_inverse=True)
+    present = np.zeros(int(key.max()) + 1, np.int64)
+    present[key] = 1
+    uk = np.flatnonzero(present)
+    li = (np.cumsum(present) - 1)[key]
     shapes = []
     base = {1: img}
     for kk in uk:
@@ -100,11 +105,13 @@ def smoothed_levels(img: np.ndarray, sizes: np.ndarray, upright: bool
         if kk == -99:
             dst[...] = base[r]
         else:
+            # (a cascade from the previous level with the incremental sigma is cheaper, but its
+            # repeated uint8 rounding measurably lost matching: not used)
             sg = _SIGMA_BASE * 2.0 ** (kk / _SIGMA_STEPS)
-            ks = 2 * int(np.ceil(2.5 * sg)) + 1
+            ks = 2 * math.ceil(2.5 * sg) + 1
             cv2.GaussianBlur(base[r], (ks, ks), sg, dst=dst, borderType=cv2.BORDER_REPLICATE)
         lv[j] = (offs[j], h, w, r)
-    return buf, lv, li.astype(np.int64).reshape(-1)
+    return buf, lv, li
 
 
 def describe(image, keypoints: Keypoints, upright: bool = False, extended: bool = False, *,

@@ -130,7 +130,6 @@ class HessianPyramid:
         H, W = self.shape
         self.dets: list[np.ndarray] = []
         self.sizes: list[np.ndarray] = []
-        self._phases: list[np.ndarray] = []
         self._geom: list[tuple] = []
         self._lazy: list[np.ndarray] = []
         self.lazy_stats = np.zeros(2, np.int64)   # entries computed one by one, whole layers
@@ -147,7 +146,6 @@ class HessianPyramid:
                 lz[0] = lz[-1] = 0
             self.dets.append(d)
             self.sizes.append(sizes)
-            self._phases.append(P)
             self._geom.append((geom, fgeom))
             self._lazy.append(lz)
         self._floor = np.inf          # candidates cached for responses > _floor
@@ -165,9 +163,7 @@ class HessianPyramid:
         for o in range(self.octaves):
             geom, fgeom = self._geom[o]
             for l in np.flatnonzero(self._lazy[o] >= 0):
-                g = geom[l]
-                K.hessian_layer(self._phases[o], H1, W1, g[0], 1 << o, g[1], g[2], g[3], g[4],
-                                g[5], g[6], g[7], fgeom[l, 0], fgeom[l, 1], self.dets[o][l])
+                K._whole_layer(self.sum, 1 << o, geom[l], fgeom[l], self.dets[o][l])
                 self._lazy[o][l] = -1
 
     # ------------------------------------------------------------------------------------
@@ -183,7 +179,7 @@ class HessianPyramid:
                 if self.dets[o].shape[1] < 3 or self.dets[o].shape[2] < 3:
                     continue
                 n = K.find_maxima(self.dets[o], self.sizes[o], 1 << o, o, np.float32(thr), cf, ci, n,
-                                  self.sum, self._phases[o], *self._geom[o], self._lazy[o],
+                                  self.sum, *self._geom[o], self._lazy[o],
                                   _LAZY_FULL, self.lazy_stats)
                 if n < 0:
                     break
