@@ -202,12 +202,6 @@ def _fill3x3(D, Sf, H1, W1, i, j, step, size, off, inv_xx, inv_xy):
     return n
 
 
-@njit(inline="always", **_NB)
-def _cv(P, r, c, step):
-    """Contiguous view of integral row r from column c on, sampled every ``step`` columns."""
-    return P[c % step, r, c // step:]
-
-
 def _narrow(v, like):
     """int32 arrays: keep the sum in int32 (lets LLVM use 32-bit lanes); float: unchanged."""
 
@@ -217,24 +211,6 @@ def _narrow_ov(v, like):
     if isinstance(like, types.Array) and like.dtype == types.int32:
         return lambda v, like: np.int32(v)
     return lambda v, like: v
-
-
-@njit(fastmath=True, inline="always", **_NB)
-def _box(a, b, c, d, k):
-    return _narrow(a[k] + b[k] - c[k] - d[k], a)
-
-
-@njit(fastmath=True, **_NB)
-def _hrow(A0, A1, A2, A3, B0, B1, B2, B3, C0, C1, C2, C3, D0, D1, D2, D3,
-          E0, E1, E2, E3, F0, F1, F2, F3, G0, G1, G2, G3, Q0, Q1, Q2, Q3,
-          nj, fxx, fxy, orow):
-    k081 = np.float32(0.81)
-    for j in range(nj):
-        dxx = np.float32(_box(A0, A1, A2, A3, j) - 3 * _box(B0, B1, B2, B3, j)) * fxx
-        dyy = np.float32(_box(C0, C1, C2, C3, j) - 3 * _box(D0, D1, D2, D3, j)) * fxx
-        dxy = np.float32(_box(E0, E1, E2, E3, j) - _box(F0, F1, F2, F3, j)
-                         - _box(G0, G1, G2, G3, j) + _box(Q0, Q1, Q2, Q3, j)) * fxy
-        orow[j] = dxx * dyy - k081 * dxy * dxy
 
 
 @njit(**_NB)
@@ -721,7 +697,6 @@ def describe_kernel(img, xs, ys, sizes, angles, upright, extended, round8, DW, o
     Upright: the axis-aligned window OpenCV uses for U-SURF (direction 270 deg)."""
     H, W = img.shape
     P = 20
-    dsize = out.shape[1]
     maxwin = 1
     for k in range(xs.shape[0]):
         s = np.float32(sizes[k]) * np.float32(1.2) / np.float32(9.0)
@@ -801,74 +776,8 @@ def describe_kernel(img, xs, ys, sizes, angles, upright, extended, round8, DW, o
                     elif acc > 255:
                         acc = 255.0
                 patch[dy, dx] = acc
-        for i in range(P):
-            for j in range(P):
-                dw = DW[i, j]
-                DXa[i, j] = (patch[i, j + 1] - patch[i, j] + patch[i + 1, j + 1] - patch[i + 1, j]) * dw
-                DYa[i, j] = (patch[i + 1, j] - patch[i, j] + patch[i + 1, j + 1] - patch[i, j + 1]) * dw
-        for q in range(dsize):
-            out[k, q] = 0.0
-        sq = 0.0
-        o = 0
-        for i in range(4):
-            for j in range(4):
-                if extended:
-                    v0 = 0.0
-                    v1 = 0.0
-                    v2 = 0.0
-                    v3 = 0.0
-                    v4 = 0.0
-                    v5 = 0.0
-                    v6 = 0.0
-                    v7 = 0.0
-                    for y in range(i * 5, i * 5 + 5):
-                        for x in range(j * 5, j * 5 + 5):
-                            tx = DXa[y, x]
-                            ty = DYa[y, x]
-                            if ty >= 0:
-                                v0 += tx
-                                v1 += abs(tx)
-                            else:
-                                v2 += tx
-                                v3 += abs(tx)
-                            if tx >= 0:
-                                v4 += ty
-                                v5 += abs(ty)
-                            else:
-                                v6 += ty
-                                v7 += abs(ty)
-                    out[k, o] = v0
-                    out[k, o + 1] = v1
-                    out[k, o + 2] = v2
-                    out[k, o + 3] = v3
-                    out[k, o + 4] = v4
-                    out[k, o + 5] = v5
-                    out[k, o + 6] = v6
-                    out[k, o + 7] = v7
-                    sq += v0 * v0 + v1 * v1 + v2 * v2 + v3 * v3 + v4 * v4 + v5 * v5 + v6 * v6 + v7 * v7
-                    o += 8
-                else:
-                    v0 = 0.0
-                    v1 = 0.0
-                    v2 = 0.0
-                    v3 = 0.0
-                    for y in range(i * 5, i * 5 + 5):
-                        for x in range(j * 5, j * 5 + 5):
-                            tx = DXa[y, x]
-                            ty = DYa[y, x]
-                            v0 += tx
-                            v1 += ty
-                            v2 += abs(tx)
-                            v3 += abs(ty)
-                    out[k, o] = v0
-                    out[k, o + 1] = v1
-                    out[k, o + 2] = v2
-                    out[k, o + 3] = v3
-                    sq += v0 * v0 + v1 * v1 + v2 * v2 + v3 * v3
-                    o += 4
-        sc = 1.0 / (math.sqrt(sq) + 1.1920929e-07)
-        for q in range(dsize):
-            out[k, q] *= sc
+        _gradients(patch, DW, DXa, DYa)
+        _accumulate(DXa, DYa, extended, out, k)
 
 
 @njit(fastmath=True, inline="always", **_NB)
@@ -1145,10 +1054,12 @@ def describe_levels_kernel(buf, lv, li, S, xs, ys, sizes, angles, upright, exten
             _grad_acc64(patch, DW, acc, out, k)
 
 
-@njit(fastmath=True, **_NB)
+@njit(fastmath=True, inline="always", **_NB)
 def _accumulate(DXa, DYa, extended, out, k):
     """4x4 sub-regions of 5x5 gradients -> (sum dx, sum dy, sum |dx|, sum |dy|) per region
-    (extended: sums split by the sign of the other component), unit length."""
+    (extended: sums split by the sign of the other component), unit length. The one helper
+    of the exact, integral and level descriptor kernels (64-d level path: the fused
+    :func:`_grad_acc64`)."""
     dsize = out.shape[1]
     sq = 0.0
     o = 0
