@@ -196,6 +196,8 @@ class OdometryConfig:
                              "telemetry", "", min=0.0, max=1.0)
     yaw_gain: float = param(1.0, "per keyframe, pull of the chained yaw estimate toward the "
                             "telemetry yaw", "", min=0.0, max=1.0)
+    yaw_from_similarity: bool = param(False, "yaw change keyframe -> frame from the robust "
+                                      "similarity instead of the plane homography's rotation")
     sigma_yaw_deg: float = param(0.5, "1-sigma yaw error of a keyframe, for the covariance", "deg",
                                  min=0.0)
     klt_max_points: int = param(300, "KLT: keyframe points tracked at most (spread on a grid)", "",
@@ -226,6 +228,16 @@ class OdometryConfig:
     klt_keyframe_frac_shift: float = param(0.2, "KLT: the fraction rule applies once the view "
                                            "moved over this share of keyframe_max_shift (0 = "
                                            "always)", "", min=0.0, max=1.0)
+    klt_coarse_fb_px: float = param(0.5, "KLT: forward-backward error limit of the full-pyramid "
+                                    "passes (coarse pass, retry), which only refine the "
+                                    "prediction for the fine pass", "px", min=0.0, min_open=True)
+    klt_coarse_highpass: int = param(31, "KLT: the full-pyramid passes track on 128 + 2 (image - "
+                                     "box mean of this side); 0 = grey gain/offset compensated",
+                                     "px", min=0)
+    klt_retry_frac: float = param(0.25, "KLT: when the fine pass tracks fewer than this fraction "
+                                  "of the keyframe's points, all points are tracked again with "
+                                  "the full pyramid from the motion prediction", "", min=0.0,
+                                  max=1.0)
     homography_regate: int = param(1, "with the plane homography (tilt from the image): refits "
                                    "re-gating all matches on it (0 = keep the similarity's inliers)",
                                    "", min=0, max=5)
@@ -239,6 +251,19 @@ class OdometryConfig:
                                     "of a new keyframe", "samples", min=0.0)
     alt_max_rejects: int = param(8, "accept the rangefinder again after this many rejections in a "
                                  "row (a real step of the ground)", "samples", min=1)
+    alt_filter: bool = param(True, "fuse the range readings with the image-predicted altitude "
+                             "(1-D Kalman filter); False = take each accepted reading as is")
+    alt_gate_sigma: float = param(5.0, "also reject a range reading further than this many "
+                                  "innovation sigmas from the prediction (0 = only alt_gate)", "",
+                                  min=0.0)
+    alt_noise_m: float = param(0.05, "rangefinder 1-sigma noise, constant part", "m", min=0.0)
+    alt_noise_frac: float = param(0.01, "rangefinder 1-sigma noise, proportional part", "",
+                                  min=0.0)
+    alt_relief: float = param(0.1, "altitude filter process noise: 1-sigma change of the height "
+                              "above ground per metre of horizontal motion that the plane model "
+                              "does not predict (relief)", "", min=0.0)
+    alt_scale_noise: float = param(0.002, "altitude filter process noise per frame: 1-sigma "
+                                   "relative error of the image depth ratio", "", min=0.0)
     timings: bool = param(True, "measure per-stage times (the only clock use of the core)")
 
 

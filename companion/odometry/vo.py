@@ -70,6 +70,7 @@ class _KeyFrame:
     frames: int = 0             # frames tracked against it
     stats: tuple = (0.0, 1.0)   # grey mean / std (exposure compensation)
     track: np.ndarray | None = None   # the image KLT tracks from (band-passed if klt_highpass)
+    coarse: np.ndarray | None = None  # the image the full-pyramid passes track from
 
     def depth(self, prior_w: float) -> float:
         return (self.d_prior * self.d_prior_w + self.d_sum) / (self.d_prior_w + self.d_w)
@@ -148,6 +149,8 @@ class VisualOdometry:
         self._prev_t: float | None = None
         self._pos = np.zeros(2)
         self._alt = float("nan")
+        self._alt_var = float("nan")     # variance of _alt (m^2)
+        self._alt_var_new = float("nan")
         self._yaw = 0.0
         self._cov = np.full(21, np.nan)
         self._M = np.eye(3)              # last similarity keyframe -> frame (nominal px)
@@ -248,13 +251,51 @@ class VisualOdometry:
         kf = _KeyFrame(self._n_kf, t, image, pyr, pts, des, feats.binary, feats.n, feats.threshold,
                        np.array(pos, float), float(d_prior), float(d_prior_w),
                        rho_prior=np.array(rho_prior, float), yaw_corr=float(yaw_corr),
-                       var_chain=float(var_chain), stats=stats, track=track)
+                       var_chain=float(var_chain), stats=stats, track=track,
+                       coarse=_highpass(image, oc.klt_coarse_highpass) if klt and oc.klt_coarse_highpass > 0 else image)
         var_rho = math.radians(oc.tilt_sigma_deg) ** 2 if var_rho is None else var_rho
         Lam0 = np.diag([1.0 / var_rho, 1.0 / max(oc.tilt_relief, 1e-4) ** 2])
         kf.Lam = Lam0
         kf.b = Lam0 @ np.stack([kf.rho_prior, np.zeros(2)])
         self._n_kf += 1
         return kf, feats
+
+    def _range_var(self, r: float) -> float:
+        oc = self.oc
+        return (oc.alt_noise_m + oc.alt_noise_frac * r) ** 2
+
+    def _altitude(self, reading: float, pred: float, dxy: float) -> tuple[float, bool]:
+        """Height above the ground at this frame (m) and whether the reading was rejected.
+
+        A 1-D Kalman filter: the prediction is the last frame's height through the image's
+        depth ratio (``pred``), with process noise ``alt_relief`` x the horizontal step ``dxy``
+        (m; the relief the plane model does not predict) and ``alt_scale_noise`` x h (the
+        fit's depth ratio); the reading has the rangefinder noise (``alt_noise_m`` +
+        ``alt_noise_frac`` x h). A reading off by more than ``alt_gate_sigma`` innovation
+        sigmas or ``alt_gate`` (fraction) is a glitch (also a partial one, e.g. a glitch
+        sample interpolated with a good one) and replaced by the prediction; after
+        ``alt_max_rejects`` rejections in a row the filter restarts on the reading (a real
+        step of the ground)."""
+        oc = self.oc
+        var_r = self._range_var(reading)
+        var_p = self._alt_var + (oc.alt_relief * dxy) ** 2 + (oc.alt_scale_noise * pred) ** 2
+        if not math.isfinite(var_p):
+            var_p = var_r
+        nu = reading - pred
+        S = var_p + var_r
+        bad = (abs(nu) > oc.alt_gate * pred
+               or (oc.alt_gate_sigma > 0 and nu * nu > oc.alt_gate_sigma ** 2 * S))
+        if bad and self._glitches < oc.alt_max_rejects:
+            self._glitches += 1
+            self._alt_var_new = var_p
+            return pred, True
+        self._glitches = 0
+        if bad:                       # a real step: restart on the reading
+            self._alt_var_new = var_r
+            return reading, False
+        k = var_p / S if oc.alt_filter else 1.0
+        self._alt_var_new = (1.0 - k) * var_p if oc.alt_filter else var_r
+        return pred + k * nu, False
 
     def _covariance(self, h, tilt_frac, rms, n_inl, dist, dh, var_chain):
         oc = self.oc
@@ -341,6 +382,7 @@ class VisualOdometry:
                 self.reset_counter += 1
                 self._need_reset = False
             self._alt = altitude
+            self._alt_var = self._range_var(altitude)
             self._yaw = att.yaw
             self._M = np.eye(3)
             self._vel_px = np.zeros(2)
@@ -386,6 +428,8 @@ class VisualOdometry:
             image_n = _highpass(image, oc.klt_highpass) if oc.klt_highpass > 0 else image_c
             Mp = M_pred if V is None else V @ M_pred
             nc = oc.klt_coarse_points
+            image_g = (_highpass(image, oc.klt_coarse_highpass) if oc.klt_coarse_highpass > 0
+                       else image_c)
             if 0 < nc < len(kf.pts):
                 # coarse pass: a well-spread subset (kf.pts is ordered by rank within grid cells)
                 # with the full pyramid refines the prediction; the fine pass then tracks all
@@ -395,12 +439,12 @@ class VisualOdometry:
                 # (grey images, gain/offset compensated: the band-passed ones have no signal at
                 # the coarse levels); if it fails, all points, then the fine pass
                 sub = kf.pts[:nc]
-                tr_c, ok_c = track_klt(kf.image, image_c, sub, apply(Mp, sub), oc.klt_window,
-                                       oc.klt_levels, oc.klt_fb_px)
+                tr_c, ok_c = track_klt(kf.coarse, image_g, sub, apply(Mp, sub), oc.klt_window,
+                                       oc.klt_levels, oc.klt_coarse_fb_px)
                 if np.count_nonzero(ok_c) < 16:
                     sub = kf.pts
-                    tr_c, ok_c = track_klt(kf.image, image_c, sub, apply(Mp, sub), oc.klt_window,
-                                           oc.klt_levels, oc.klt_fb_px)
+                    tr_c, ok_c = track_klt(kf.coarse, image_g, sub, apply(Mp, sub), oc.klt_window,
+                                           oc.klt_levels, oc.klt_coarse_fb_px)
                 if np.count_nonzero(ok_c) >= 8:
                     fc = estimate(oc.estimator, sub[ok_c].astype(np.float64),
                                   tr_c[ok_c].astype(np.float64), oc.inlier_px, Mp, 6)
@@ -412,6 +456,15 @@ class VisualOdometry:
                                 Mp = Hc
                 tracked, ok = track_klt(kf.track, image_n, kf.pts, apply(Mp, kf.pts),
                                         oc.klt_fine_window, oc.klt_fine_levels, oc.klt_fb_px)
+                if np.count_nonzero(ok) < oc.klt_retry_frac * len(kf.pts):
+                    # the fine pass lost most points (a bad refined prediction, a sudden
+                    # attitude/velocity change): all points with the full pyramid from the
+                    # motion prediction, kept if it tracks more
+                    Mr = M_pred if V is None else V @ M_pred
+                    tr_r, ok_r = track_klt(kf.coarse, image_g, kf.pts, apply(Mr, kf.pts),
+                                           oc.klt_window, oc.klt_levels, oc.klt_coarse_fb_px)
+                    if np.count_nonzero(ok_r) > np.count_nonzero(ok):
+                        tracked, ok = tr_r, ok_r
             else:
                 tracked, ok = track_klt(kf.image, image_c, kf.pts, apply(Mp, kf.pts), oc.klt_window,
                                         oc.klt_levels, oc.klt_fb_px, kf_pyramid=kf.pyramid)
@@ -493,7 +546,7 @@ class VisualOdometry:
                 si, di = src[inl], dst[inl]
                 rv = rotvec(R_s)
             else:
-                pass  # rv[2] = rotvec(R_s)[2]
+                if self.oc.yaw_from_similarity: rv[2] = rotvec(R_s)[2]
         var_tel = math.radians(oc.tilt_sigma_deg) ** 2
         use_tilt = oc.tilt_from_image and H[2, 0] != 0.0
         if use_tilt:
@@ -540,16 +593,10 @@ class VisualOdometry:
         x_k = apply(np.linalg.inv(Hn), c_nad[None])[0]
         wk = float(Hn[2, 0] * x_k[0] + Hn[2, 1] * x_k[1] + Hn[2, 2])
         s_loc = math.sqrt(abs(float(np.linalg.det(Hn))) / abs(wk) ** 3)
-        # the range reading, gated against the image-predicted altitude (glitches)
+        # the range reading, gated against and fused with the image-predicted altitude
         pred = self._alt * self._s_loc / s_loc if math.isfinite(self._alt) else altitude
-        glitch = False
-        if abs(altitude / pred - 1.0) > oc.alt_gate and self._glitches < oc.alt_max_rejects:
-            self._glitches += 1
-            glitch = True
-            h = pred
-        else:
-            self._glitches = 0
-            h = altitude
+        step_px = float(np.linalg.norm(fit.M[:2, 2] - self._M[:2, 2]))
+        h, glitch = self._altitude(altitude, pred, step_px * pred / self.f)
         ray = R_BC_DEFAULT @ D_kf @ np.array([(x_k[0] - self.c[0]) / self.f,
                                              (x_k[1] - self.c[1]) / self.f, 1.0])
         depth_k = h * s_loc                                     # vertical drop C_kf -> G
@@ -612,6 +659,7 @@ class VisualOdometry:
         else:
             self._s_loc = 1.0
         self._pos, self._alt, self._yaw, self._cov = pos, h, yaw, cov
+        self._alt_var = self._alt_var_new
         self._last_good_t = t
         msg = "rangefinder reading rejected (glitch)" if glitch else ""
         return self._result(t, Status.OK, msg, sw, keyframe=made_kf, features=features,
