@@ -41,12 +41,22 @@ def hessian_geometry(size: int) -> tuple:
     return (t, y0, y1, a1, a4, a5, a8, 1.0 / (t * (y1 - y0)), 1.0 / ((a4 - a1) * (a4 - a1)))
 
 
-def phase_split(S: np.ndarray, step: int) -> np.ndarray:
+def phase_split_size(shape: tuple, step: int) -> int:
+    """Number of elements of :func:`phase_split` of an integral image of ``shape``."""
+    H1, W1 = shape
+    return step * H1 * (-(-W1 // step))
+
+
+def phase_split(S: np.ndarray, step: int, scratch: np.ndarray | None = None) -> np.ndarray:
     """(step, H+1, ceil((W+1)/step)) column phases of ``S``: ``P[p, r, k] = S[r, p + k*step]``,
-    so a filter sampled every ``step`` columns reads contiguous memory (vectorisable)."""
+    so a filter sampled every ``step`` columns reads contiguous memory (vectorisable).
+    ``scratch``: a flat array of S's dtype with at least :func:`phase_split_size` elements to
+    fill instead of allocating."""
     H1, W1 = S.shape
     wp = -(-W1 // step)
-    P = np.empty((step, H1, wp), S.dtype)
+    n = step * H1 * wp
+    P = (np.empty((step, H1, wp), S.dtype) if scratch is None
+         else scratch[:n].reshape(step, H1, wp))
     for p in range(step):
         col = S[:, p::step]
         P[p, :, :col.shape[1]] = col

@@ -4,6 +4,7 @@ Pure: no I/O, no clocks.
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import cv2
@@ -71,12 +72,22 @@ def level_plan(sizes: np.ndarray, upright: bool, shape: tuple) -> tuple[np.ndarr
     return res, k
 
 
+@functools.lru_cache(maxsize=64)
+def _gauss_kernel(k: int) -> np.ndarray:
+    """Gaussian of sigma 0.5 * 2**(k/3), 2 ceil(2.5 sigma) + 1 taps (cv2.getGaussianKernel)."""
+    sg = _SIGMA_BASE * 2.0 ** (k / _SIGMA_STEPS)
+    g = cv2.getGaussianKernel(2 * math.ceil(2.5 * sg) + 1, sg, ktype=cv2.CV_32F)
+    g.flags.writeable = False
+    return g
+
+
 def smoothed_levels(img: np.ndarray, sizes: np.ndarray, upright: bool
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The levels of :func:`level_plan` that some keypoint needs, packed for
     ``describe_levels_kernel``: (buf flat, lv (J, 4) int64 = (offset, H, W, res), li (N,) level
     per keypoint). Coarser resolutions are exact 2x2 means of the previous one (cv2.INTER_AREA),
-    smoothing is cv2.GaussianBlur (kernel 2 ceil(2.5 sigma) + 1, border replicated)."""
+    smoothing is a separable Gaussian (cv2.sepFilter2D, 2 ceil(2.5 sigma) + 1 taps, border
+    replicated; faster than cv2.GaussianBlur here, same result up to rounding)."""
     res, k = level_plan(sizes, upright, img.shape)
     key = res * 1000 + k + 100
     present = np.zeros(int(key.max()) + 1, np.int64)
@@ -107,9 +118,8 @@ def smoothed_levels(img: np.ndarray, sizes: np.ndarray, upright: bool
         else:
             # (a cascade from the previous level with the incremental sigma is cheaper, but its
             # repeated uint8 rounding measurably lost matching: not used)
-            sg = _SIGMA_BASE * 2.0 ** (kk / _SIGMA_STEPS)
-            ks = 2 * math.ceil(2.5 * sg) + 1
-            cv2.GaussianBlur(base[r], (ks, ks), sg, dst=dst, borderType=cv2.BORDER_REPLICATE)
+            g = _gauss_kernel(kk)
+            cv2.sepFilter2D(base[r], -1, g, g, dst=dst, borderType=cv2.BORDER_REPLICATE)
         lv[j] = (offs[j], h, w, r)
     return buf, lv, li
 

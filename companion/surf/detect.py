@@ -134,11 +134,18 @@ class HessianPyramid:
         self._lazy: list[np.ndarray] = []
         self.lazy_stats = np.zeros(2, np.int64)   # entries computed one by one, whole layers
         H1, W1 = self.sum.shape
+        # one allocation for all layers and one scratch for the column phases: few, equal-sized
+        # large blocks per frame let the allocator reuse them (no fresh pages to fault in)
+        shapes = [(self.layers + 2, H >> o, W >> o) for o in range(self.octaves)]
+        offs = np.cumsum([0] + [int(np.prod(sh)) for sh in shapes])
+        self._buf = np.empty(int(offs[-1]), np.float32)
+        pscratch = np.empty(max([K.phase_split_size(self.sum.shape, 1 << o)
+                                 for o in range(1, self.octaves)], default=0), self.sum.dtype)
         for o in range(self.octaves):
             step = 1 << o
             sizes = np.array([(9 + 6 * l) << o for l in range(self.layers + 2)], np.int64)
-            d = np.empty((self.layers + 2, H // step, W // step), np.float32)
-            P = self.sum[None] if step == 1 else K.phase_split(self.sum, step)
+            d = self._buf[offs[o]:offs[o + 1]].reshape(shapes[o])
+            P = self.sum[None] if step == 1 else K.phase_split(self.sum, step, pscratch)
             geom, fgeom = _octave_geometry(tuple(int(v) for v in sizes))
             K.hessian_octave(P, H1, W1, step, geom, fgeom, d, _LAZY)
             lz = np.full(self.layers + 2, -1, np.int64)     # -1: complete, >= 0: lazy
