@@ -28,6 +28,7 @@ _SIGMA_BASE = 0.5
 _SIGMA_STEPS = 3          # levels per octave of sigma
 _SIGMA_SWITCH = 0.5       # a coarser resolution is used when its sigma would be >= this
 _MAX_RES = 16
+_COARSE_RES = 4            # from this resolution on: one level per octave of sigma (at 2: lost matching)
 
 _NO_SUM = np.zeros((2, 2), np.int32)
 _UV = np.stack([np.tile(np.arange(21) - 10, 21), np.repeat(np.arange(21) - 10, 21)]).astype(np.float32)
@@ -66,7 +67,7 @@ def level_plan(sizes: np.ndarray, upright: bool, shape: tuple) -> tuple[np.ndarr
     sig = np.sqrt(sig2)
     lg = np.log2(np.maximum(sig, 1e-6) / _SIGMA_BASE)
     k = np.rint(_SIGMA_STEPS * lg).astype(np.int64)
-    few = res >= 4                 # few, large keypoints: one level per octave of sigma
+    few = res >= _COARSE_RES      # fewer, larger keypoints: one level per octave of sigma
     k[few] = _SIGMA_STEPS * np.rint(lg[few]).astype(np.int64)
     k[sig < 0.3] = -99
     return res, k
