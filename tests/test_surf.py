@@ -52,22 +52,25 @@ def test_pyramid_rethreshold_without_recompute(img):
     k_low = pyr.keypoints(300)
     passes = pyr.nms_passes
     dets_before = [d.copy() for d in pyr.dets]
+    done_before = [pyr.computed(o) for o in range(pyr.octaves)]
     for thr in (400, 1000, 3000):            # higher thresholds: no new NMS, same as detect()
         k = pyr.keypoints(thr)
         assert pyr.nms_passes == passes
         assert pyr.count(thr) == len(k)
         ref = detect(img, thr)
         assert np.array_equal(k.x, ref.x) and np.array_equal(k.angle, ref.angle)
-    assert all(np.array_equal(a, b, equal_nan=True) for a, b in zip(dets_before, pyr.dets))
+    for o, (a, b) in enumerate(zip(dets_before, pyr.dets)):
+        assert np.array_equal(pyr.computed(o), done_before[o])
+        assert np.array_equal(a[done_before[o]], b[done_before[o]])
     assert pyr.count(300) == len(k_low) >= pyr.count(1000)
     pyr.keypoints(100)                       # lower than ever asked: one more NMS, same Hessian
     assert pyr.nms_passes == passes + 1
-    # the middle layers are untouched; of the lazy outer layers only not-yet-computed (NaN)
-    # entries were filled in (memoised)
-    for a, b in zip(dets_before, pyr.dets):
+    # the middle layers are untouched; of the lazy outer layers only not-yet-computed entries
+    # were filled in (memoised)
+    for o, (a, b) in enumerate(zip(dets_before, pyr.dets)):
         assert np.array_equal(a[1:-1], b[1:-1])
-        done = ~np.isnan(a)
-        assert np.array_equal(a[done], b[done])
+        done = done_before[o]
+        assert np.array_equal(a[done], b[done]) and pyr.computed(o)[done].all()
 
 
 def _full_pyramid(img, monkeypatch, octaves=4, layers=3):
@@ -86,15 +89,15 @@ def test_lazy_outer_layers_equal_full_computation(img, monkeypatch, layers, thr)
     src = img if thr > 0 else np.random.default_rng(3).integers(0, 256, (240, 320), dtype=np.uint8)
     full = _full_pyramid(src, monkeypatch, layers=layers)
     lazy = HessianPyramid(src, 4, layers)
-    assert all(np.isnan(d[0]).all() and np.isnan(d[-1]).all() for d in lazy.dets)
+    assert not any(lazy.computed(o)[[0, -1]].any() for o in range(lazy.octaves))
     kl, kf = lazy.keypoints(thr), full.keypoints(thr)
     assert len(kl) == len(kf) > 0
     for f in ("x", "y", "size", "response", "angle", "laplacian", "octave"):
         assert np.array_equal(getattr(kl, f), getattr(kf, f)), f
-    computed = sum(int((~np.isnan(d)).sum()) for d in lazy.dets)
+    computed = sum(int(lazy.computed(o).sum()) for o in range(lazy.octaves))
     total = sum(d.size for d in lazy.dets)
-    for a, b in zip(lazy.dets, full.dets):
-        done = ~np.isnan(a)
+    for o, (a, b) in enumerate(zip(lazy.dets, full.dets)):
+        done = lazy.computed(o)
         assert np.array_equal(a[done], b[done])
         assert np.array_equal(a[1:-1], b[1:-1])
     if thr > 0:
@@ -104,6 +107,7 @@ def test_lazy_outer_layers_equal_full_computation(img, monkeypatch, layers, thr)
         assert lazy.lazy_stats[1] > 0              # low threshold: whole layers
     lazy.complete()
     assert all(np.array_equal(a, b) for a, b in zip(lazy.dets, full.dets))
+    assert all(lazy.computed(o).all() for o in range(lazy.octaves))
 
 
 def test_mask(img):

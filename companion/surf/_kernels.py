@@ -148,12 +148,12 @@ def hessian_octave(P, H1, W1, step, geom, fgeom, out, lazy):
     """All layers of one octave: ``out[l]`` = :func:`hessian_layer` with ``geom[l]`` = (size, t,
     y0, y1, a1, a4, a5, a8) int64 and ``fgeom[l]`` = (inv_xx, inv_xy) (one call instead of one
     per layer). ``lazy``: the outer layers (0 and L+1), which the NMS only reads as neighbours of
-    the middle layers' candidates, are set to NaN (= not computed yet) instead; ``find_maxima``
-    computes their entries where needed (:func:`_det_at`)."""
+    the middle layers' candidates, are left uncomputed (not even written: less memory traffic);
+    ``find_maxima`` computes their entries where needed (:func:`_det_at`), tracking them in a
+    byte mask."""
     nl = out.shape[0]
     for l in range(nl):
         if lazy and (l == 0 or l == nl - 1):
-            out[l] = np.nan
             continue
         g = geom[l]
         hessian_layer(P, H1, W1, g[0], step, g[1], g[2], g[3], g[4], g[5], g[6], g[7],
@@ -199,15 +199,15 @@ def _det_at(Sf, H1, W1, i, j, step, size, off, inv_xx, inv_xy):
 
 
 @njit(**_NB)
-def _fill3x3(D, Sf, H1, W1, i, j, step, size, off, inv_xx, inv_xy):
-    """Compute the not-yet-computed (NaN) entries of the 3x3 neighbourhood of (i, j) of a lazy
-    layer (memoised in ``D`` itself); returns how many were computed."""
+def _fill3x3(D, done, Sf, H1, W1, i, j, step, size, off, inv_xx, inv_xy):
+    """Compute the not-yet-computed entries (``done`` == 0) of the 3x3 neighbourhood of (i, j)
+    of a lazy layer ``D`` (memoised: ``D`` and ``done`` updated); returns how many."""
     n = 0
     for di in range(-1, 2):
         for dj in range(-1, 2):
-            v = D[i + di, j + dj]
-            if v != v:
+            if done[i + di, j + dj] == 0:
                 D[i + di, j + dj] = _det_at(Sf, H1, W1, i + di, j + dj, step, size, off, inv_xx, inv_xy)
+                done[i + di, j + dj] = 1
                 n += 1
     return n
 
@@ -307,7 +307,7 @@ def _whole_layer(S, step, g, fg, out):
 
 
 @njit(**_NB)
-def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0, S, geom, fgeom, lazy,
+def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0, S, geom, fgeom, lazy, done,
                 full_factor, stats):
     """3x3x3 non-maximum suppression + Brown-Lowe interpolation over the middle layers of one octave.
 
@@ -315,10 +315,11 @@ def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0, S, geom, fgeom
     response)``, ``out_i[n] = (octave, layer size, sum_i, sum_j)`` (filter top-left for the mask
     test). Returns the new row count, or -1 when the output arrays are full.
 
-    Lazy outer layers: ``lazy[l]`` (int64) >= 0 means layer l may hold NaN (not computed)
-    entries, and counts the entries computed so far; -1 = complete. A candidate is tested
-    against its own layer and the computed neighbour layer first; only if it survives are the
-    3x3 entries it needs in a lazy layer computed (:func:`_fill3x3`, memoised in ``dets``).
+    Lazy outer layers: ``lazy[l]`` (int64) >= 0 means layer l (0 or L+1) is computed only where
+    ``done[0 if l == 0 else 1]`` (uint8, (2, R, C)) is set, and counts the entries computed so
+    far; -1 = complete. A candidate is tested against its own layer and the computed neighbour
+    layer first; only if it survives are the 3x3 entries it needs in a lazy layer computed
+    (:func:`_fill3x3`, memoised in ``dets`` and ``done``).
     Once more than ``full_factor`` x (entries of the layer) have been computed one by one (low
     thresholds: one entry alone costs ~20x its share of the vectorised layer), the rest of the
     layer is computed whole (:func:`_whole_layer`) and
@@ -378,7 +379,7 @@ def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0, S, geom, fgeom
                     if not ismax:
                         continue
                 if lz0:
-                    nf = _fill3x3(D0, Sf, H1, W1, i, j, step, sz0, off0, fgeom[l - 1, 0], fgeom[l - 1, 1])
+                    nf = _fill3x3(D0, done[0], Sf, H1, W1, i, j, step, sz0, off0, fgeom[l - 1, 0], fgeom[l - 1, 1])
                     stats[0] += nf
                     lazy[l - 1] += nf
                     if lazy[l - 1] > budget:
@@ -392,7 +393,7 @@ def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0, S, geom, fgeom
                     if not ismax:
                         continue
                 if lz2:
-                    nf = _fill3x3(D2, Sf, H1, W1, i, j, step, sz2, off2, fgeom[l + 1, 0], fgeom[l + 1, 1])
+                    nf = _fill3x3(D2, done[1], Sf, H1, W1, i, j, step, sz2, off2, fgeom[l + 1, 0], fgeom[l + 1, 1])
                     stats[0] += nf
                     lazy[l + 1] += nf
                     if lazy[l + 1] > budget:

@@ -119,7 +119,9 @@ class HessianPyramid:
     asked so far are cached, sorted by response, so a higher threshold is a prefix of them.
 
     Attributes: ``image`` (validated), ``sum`` (integral), ``octaves``, ``layers``,
-    ``dets[o]`` (layers+2, H>>o, W>>o) float32 and ``sizes[o]`` (filter sizes) per octave.
+    ``dets[o]`` (layers+2, H>>o, W>>o) float32 and ``sizes[o]`` (filter sizes) per octave. The
+    outer layers (0, layers+1) are computed lazily by the NMS: ``computed(o)`` says which
+    entries are valid, ``complete()`` computes the rest.
     """
 
     def __init__(self, image, octaves: int = 4, layers: int = 3):
@@ -132,6 +134,7 @@ class HessianPyramid:
         self.sizes: list[np.ndarray] = []
         self._geom: list[tuple] = []
         self._lazy: list[np.ndarray] = []
+        self._done: list[np.ndarray] = []      # per octave: which entries of layers 0, L+1 exist
         self.lazy_stats = np.zeros(2, np.int64)   # entries computed one by one, whole layers
         H1, W1 = self.sum.shape
         # one allocation for all layers and one scratch for the column phases: few, equal-sized
@@ -151,6 +154,7 @@ class HessianPyramid:
             lz = np.full(self.layers + 2, -1, np.int64)     # -1: complete, >= 0: lazy
             if _LAZY:
                 lz[0] = lz[-1] = 0
+            self._done.append(np.zeros((2,) + shapes[o][1:] if _LAZY else (2, 1, 1), np.uint8))
             self.dets.append(d)
             self.sizes.append(sizes)
             self._geom.append((geom, fgeom))
@@ -163,8 +167,17 @@ class HessianPyramid:
         self._mask_cache: tuple | None = None
         self.nms_passes = 0           # how often the NMS ran (tests/benchmarks)
 
+    def computed(self, o: int) -> np.ndarray:
+        """(L+2, H>>o, W>>o) bool: which entries of ``dets[o]`` hold their response (all of the
+        middle layers; of the lazy outer layers only those the NMS needed so far)."""
+        m = np.ones(self.dets[o].shape, np.bool_)
+        for k, l in ((0, 0), (1, self.layers + 1)):
+            if self._lazy[o][l] >= 0:
+                m[l] = self._done[o][k] != 0
+        return m
+
     def complete(self) -> None:
-        """Compute the still lazy (NaN) entries of the outer layers, so that ``dets`` holds the
+        """Compute the still lazy entries of the outer layers, so that ``dets`` holds the
         whole pyramid (tests, inspection; detection does not need it)."""
         H1, W1 = self.sum.shape
         for o in range(self.octaves):
@@ -186,7 +199,7 @@ class HessianPyramid:
                 if self.dets[o].shape[1] < 3 or self.dets[o].shape[2] < 3:
                     continue
                 n = K.find_maxima(self.dets[o], self.sizes[o], 1 << o, o, np.float32(thr), cf, ci, n,
-                                  self.sum, *self._geom[o], self._lazy[o],
+                                  self.sum, *self._geom[o], self._lazy[o], self._done[o],
                                   _LAZY_FULL, self.lazy_stats)
                 if n < 0:
                     break
