@@ -155,6 +155,9 @@ def test_two_view_matching_at_least_reference(name):
     d = np.concatenate(diffs)
     se = d.std(ddof=1) / np.sqrt(len(d))
     rate_ref, rate_ours = np.mean(rates, axis=0)
+    print(f"\n{name}: {n_ref} keypoint-views, reference {rate_ref:.4f}, ours {rate_ours:.4f}, "
+          f"paired difference {100 * d.mean():+.2f} +- {100 * se:.2f} points (SE); 25 deg view: "
+          f"reference {rates[0][0]:.4f}, ours {rates[0][1]:.4f}")
     assert n_ref > 600
     assert rate_ref > 0.3                  # the comparison is meaningful
     assert d.mean() >= -se, (rate_ours, rate_ref, d.mean(), se, rates)
