@@ -42,6 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--map", metavar="PATH", help="orthophoto instead of the procedural terrain")
     p.add_argument("--mpp", type=float, default=0.05, help="metres per pixel of --map / terrain")
     p.add_argument("--preset", choices=("hard", "clean"), default="hard", help="renderer preset")
+    p.add_argument("--relief-m", type=float, default=3.0, help="procedural terrain: amplitude of "
+                   "its hills, m (0 = flat ground; the camera, rangefinder and gear all see it)")
     p.add_argument("--open-loop", action="store_true", help="fly on the truth, only log the vision")
     p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot")
     p.add_argument("--vision-floor", type=float, default=0.2, help="VISO_POS_M_NSE, m")
@@ -84,7 +86,7 @@ def main(argv=None) -> int:
                       lockstep=not args.realtime, connect_timeout_s=args.connect_timeout,
                       wait_companion=not args.no_wait, jpeg_quality=args.jpeg, max_speed=args.max_speed)
     try:
-        renderer, terrain = make_renderer(args.map, args.mpp, args.seed, args.preset)
+        renderer, terrain = make_renderer(args.map, args.mpp, args.seed, args.preset, args.relief_m)
     except (OSError, ValueError) as e:
         print(f"sim: cannot load the terrain: {e}", file=sys.stderr)
         return 2

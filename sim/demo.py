@@ -147,6 +147,7 @@ def add_demo_arguments(p) -> None:
     p.add_argument("--hard-stops", action="store_true", help="legs without the WPNAV_ACCEL/JERK-like S-curve")
     p.add_argument("--ekf-noise", choices=("matched", "ek3"), default="matched",
                    help="stand-in EKF's process noise: matched to the simulated IMU, or EKF3's defaults")
+    p.add_argument("--relief-m", type=float, default=3.0, help="procedural terrain's hills, m (0 = flat)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="output folder (default out/)")
     p.add_argument("--json", action="store_true", help="print metrics.json instead of the table")
@@ -207,6 +208,8 @@ def build_commands(args, out: Path, pm: int, pz: int) -> tuple[list, list]:
         sim_cmd.append("--hard-stops")
     if getattr(args, "ekf_noise", "matched") != "matched":
         sim_cmd += ["--ekf-noise", args.ekf_noise]
+    if getattr(args, "relief_m", 3.0) != 3.0:
+        sim_cmd += ["--relief-m", str(args.relief_m)]
     if args.config:
         sim_cmd += ["--camera-config", args.config]
     comp_cmd = [py, "-m", "companion.cli", "run", "--mavlink", f"udpout:127.0.0.1:{pm}",
@@ -381,6 +384,8 @@ VARIANTS = {
     "hard-stops": ("legs at full speed from the start, hard stops at the corners (before 22:15)", ["--hard-stops"]),
     "before": ("range height + hard stops: the stand-in as it was before 2026-12-13 22:15", ["--height-source", "rangefinder", "--hard-stops"]),
     "ek3-noise": ("stand-in EKF with EKF3's default process noises (EK3_ACC_P_NSE 0.35, EK3_GYRO_P_NSE 0.015)", ["--ekf-noise", "ek3"]),
+    "flat": ("procedural terrain without relief (flat ground)", ["--relief-m", "0"]),
+    "flat-open-loop": ("flat ground, open loop (VO only logged)", ["--relief-m", "0", "--open-loop"]),
     "fps15": ("camera at 15 fps", ["--fps", "15"]),
     "fps20": ("camera at 20 fps", ["--fps", "20"]),
     "fps30": ("camera at 30 fps", ["--fps", "30"]),
@@ -509,6 +514,10 @@ def error_budget(mission: str = "square") -> str:
         ("de-tilted, range height (S-curve legs)", _budget_vision(detilt=True), dict(height_source="rangefinder")),
         ("de-tilted, hard stops (baro height)", _budget_vision(detilt=True), dict(hard_stops=True)),
         ("de-tilted, no relief (flat ground)", _budget_vision(detilt=True), dict(relief=False)),
+        ("de-tilted, 30 fps (same per-frame covariance)", _budget_vision(detilt=True), dict(fps=30.0)),
+        ("de-tilted + drift 1 cm/frame, 30 fps", _budget_vision(detilt=True, drift=0.01), dict(fps=30.0)),
+        ("de-tilted + drift 1 cm/frame, 30 fps, variance x 3", _budget_vision(detilt=True, drift=0.01,
+                                                                    sigma_att_deg=1.5 * 3 ** 0.5), dict(fps=30.0)),
         ("de-tilted, EKF3's default process noises", _budget_vision(detilt=True), dict(ekf_noise="ek3")),
         ("de-tilted + drift 3 cm/frame, EKF3's default process noises", _budget_vision(detilt=True, drift=0.03),
          dict(ekf_noise="ek3")),

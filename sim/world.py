@@ -369,14 +369,16 @@ def prewarm_poses(mission, h_home: float = 0.0, step_m: float = 6.0) -> list:
     return [np.array([p[0], p[1], p[2] - h_home]) for p in out]
 
 
-def make_renderer(map_path: str | None = None, mpp: float = 0.05, seed: int = 0, preset: str = "hard"):
-    """(renderer, terrain) over the procedural terrain or a user's orthophoto."""
+def make_renderer(map_path: str | None = None, mpp: float = 0.05, seed: int = 0, preset: str = "hard",
+                  relief_m: float = 3.0):
+    """(renderer, terrain) over the procedural terrain (hills of +-``relief_m`` m; 0 = flat)
+    or a user's orthophoto."""
     from sim.render import Renderer, RenderOptions
     from sim.terrain import OrthoTerrain, ProceduralTerrain
     # 512 tiles (~135 MB of atlas): the whole square mission's tiles at every level fit, so none
     # is evicted and made again (the default 192 made ~290 tiles over the square, ~30 ms each)
     terrain = (OrthoTerrain(map_path, mpp, cache_tiles=512) if map_path
-               else ProceduralTerrain(seed=seed, mpp=mpp, cache_tiles=512))
+               else ProceduralTerrain(seed=seed, mpp=mpp, cache_tiles=512, relief_m=relief_m))
     opts = RenderOptions.hard(seed) if preset == "hard" else RenderOptions.clean()
     return Renderer(terrain, opts), terrain
 
