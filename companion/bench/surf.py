@@ -119,6 +119,8 @@ def run(args) -> dict:
         resp = pyr.responses_above(1.0)
         thr = float(resp[args.target]) if len(resp) > args.target else 1.0
         kp = detect(img, thr)
+        lazy = HessianPyramid(img)
+        lazy._ensure(thr)                 # lazy outer-layer entries the NMS computes at thr
 
         def stage_pyr():
             return HessianPyramid(img)
@@ -156,7 +158,7 @@ def run(args) -> dict:
                      "describe_ms": t["describe"], "total_ms": t["total"],
                      "ratio_to_orb": t["total"] / t["orb1000"],
                      "pyramid_ms": t["pyramid"], "nms_ms": t["pyramid_nms"] - t["pyramid"],
-                     "lazy_entries": int(pyr.lazy_stats[0]),
+                     "lazy_entries": int(lazy.lazy_stats[0]),
                      "orientation_ms": t["orientation"], "smoothed_levels_ms": t["levels"],
                      "describe_exact_ms": t["describe_exact"],
                      "pyramid_MiB": (sum(d.nbytes for d in pyr.dets) + pyr.sum.nbytes) / 2 ** 20})

@@ -28,6 +28,8 @@ _SIGMA_BASE = 0.5
 _SIGMA_STEPS = 3          # levels per octave of sigma
 _SIGMA_SWITCH = 0.5       # a coarser resolution is used when its sigma would be >= this
 _MAX_RES = 16
+_MERGE_SHARE = 0.05        # levels used by fewer keypoints than this share (and _MERGE_MIN) ...
+_MERGE_MIN = 8             # ... are merged into the nearest used level (level_plan)
 _COARSE_RES = 4            # from this resolution on: one level per octave of sigma (at 2: lost matching)
 
 _NO_SUM = np.zeros((2, 2), np.int32)
@@ -70,7 +72,27 @@ def level_plan(sizes: np.ndarray, upright: bool, shape: tuple) -> tuple[np.ndarr
     few = res >= _COARSE_RES      # fewer, larger keypoints: one level per octave of sigma
     k[few] = _SIGMA_STEPS * np.rint(lg[few]).astype(np.int64)
     k[sig < 0.3] = -99
+    if _MERGE_SHARE > 0 and len(k) > 1:
+        _merge_rare(res, k, max(_MERGE_MIN, _MERGE_SHARE * len(k)))
     return res, k
+
+
+def _merge_rare(res: np.ndarray, k: np.ndarray, least: float) -> None:
+    """In place: the keypoints of a full-resolution level used by fewer than ``least`` keypoints
+    move to the nearest full-resolution level that has at least that many (a whole image pass
+    for a handful of keypoints is not worth its cost; they get 1/3 octave or so more or less
+    smoothing). Levels without such a neighbour stay."""
+    for r in (1,):                  # full resolution only: there a level costs most (and merging
+        sel = res == r              # coarser levels measurably lost matching)
+        ks, cnt = np.unique(k[sel], return_counts=True)
+        keep = ks[(cnt >= least) & (ks != -99)]
+        if len(keep) == 0 or len(keep) == len(ks):
+            continue
+        kr = k[sel]
+        rare = np.isin(kr, keep, invert=True) & (kr != -99)
+        near = keep[np.abs(kr[rare][:, None] - keep[None, :]).argmin(axis=1)]
+        kr[rare] = near
+        k[sel] = kr
 
 
 @functools.lru_cache(maxsize=64)
