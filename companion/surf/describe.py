@@ -47,7 +47,7 @@ def level_plan(sizes: np.ndarray, upright: bool, shape: tuple) -> tuple[np.ndarr
     (c**2 - 1)/12). We aim at T = 1.35 v + 1/12 with a Gaussian: a little more, and smoother,
     smoothing than OpenCV's box-like cell, which matches at least as well between views (the
     nearest-variance box levels matched ~0.3 points worse than OpenCV; measured in
-    docs/results.md) while the descriptors stay within median L2 <= 0.045 of OpenCV's. A level
+    docs/results.md) while the descriptors stay within median L2 <= 0.046 of OpenCV's. A level
     at resolution 1/r has r x r means ((r**2 - 1)/12), its bilinear tent (r**2/6) and the
     Gaussian (r**2 sigma**2): the coarsest r whose sigma is >= 0.5 is taken (cheap levels),
     sigma snapped to the nearest of 0.5 * 2**(k/3) (for r >= 4, few large keypoints: of
