@@ -178,17 +178,16 @@ def _corner_offsets(g, W1):
 
 
 @njit(**_NB)
-def _det_at(Sf, H1, W1, i, j, step, size, off, inv_xx, inv_xy):
-    """Entry (i, j) of the layer of filter ``size`` sampled every ``step`` px (``off`` =
-    :func:`_corner_offsets`), computed alone from the flat integral image ``Sf`` (H1 x W1)
-    exactly as :func:`hessian_layer` computes it (same integer sums, same float32 operations:
-    bit-identical); 0 where the filter does not fit."""
-    if size > H1 - 1 or size > W1 - 1:
-        return np.float32(0.0)
-    m = (size // 2) // step
+def _det_at(Sf, W1, i, j, step, m, imax, jmax, off, inv_xx, inv_xy):
+    """Entry (i, j) of a layer sampled every ``step`` px (``off`` = :func:`_corner_offsets`,
+    ``m`` = (size // 2) // step, ``imax``/``jmax`` = (H1 - 1 - size) // step, (W1 - 1 - size)
+    // step: precomputed per layer, no integer division per entry), computed alone from the
+    flat integral image ``Sf`` (row length W1) exactly as :func:`hessian_layer` computes it
+    (same integer sums, same float32 operations: bit-identical); 0 where the filter does not
+    fit."""
     ii = i - m
     jj = j - m
-    if ii < 0 or jj < 0 or ii > (H1 - 1 - size) // step or jj > (W1 - 1 - size) // step:
+    if ii < 0 or jj < 0 or ii > imax or jj > jmax:
         return np.float32(0.0)
     q = np.uint64(ii * step * W1 + jj * step)
     dxx = np.float32(_narrow(_narrow(Sf[q + off[0]] + Sf[q + off[1]] - Sf[q + off[2]] - Sf[q + off[3]], Sf) - 3 * _narrow(Sf[q + off[4]] + Sf[q + off[5]] - Sf[q + off[6]] - Sf[q + off[7]], Sf), Sf)) * np.float32(inv_xx)
@@ -203,10 +202,13 @@ def _fill3x3(D, done, Sf, H1, W1, i, j, step, size, off, inv_xx, inv_xy):
     """Compute the not-yet-computed entries (``done`` == 0) of the 3x3 neighbourhood of (i, j)
     of a lazy layer ``D`` (memoised: ``D`` and ``done`` updated); returns how many."""
     n = 0
+    m = (size // 2) // step
+    imax = (H1 - 1 - size) // step          # < 0 when the filter never fits
+    jmax = (W1 - 1 - size) // step
     for di in range(-1, 2):
         for dj in range(-1, 2):
             if done[i + di, j + dj] == 0:
-                D[i + di, j + dj] = _det_at(Sf, H1, W1, i + di, j + dj, step, size, off, inv_xx, inv_xy)
+                D[i + di, j + dj] = _det_at(Sf, W1, i + di, j + dj, step, m, imax, jmax, off, inv_xx, inv_xy)
                 done[i + di, j + dj] = 1
                 n += 1
     return n
