@@ -196,6 +196,13 @@ class OdometryConfig:
                              "telemetry", "", min=0.0, max=1.0)
     yaw_gain: float = param(1.0, "per keyframe, pull of the chained yaw estimate toward the "
                             "telemetry yaw", "", min=0.0, max=1.0)
+    yaw_fusion: bool = param(False, "yaw of a keyframe = variance-weighted mean of its prior "
+                             "(chained, fused with its telemetry) and every tracked frame's "
+                             "telemetry yaw + image rotation (white telemetry noise averages "
+                             "out); False = the yaw_gain pull at keyframes only")
+    yaw_leak: float = param(0.01, "yaw fusion: 1-sigma error of the image rotation per unit of "
+                            "horizontal motion / depth (slope taken up by the level-normal "
+                            "decomposition)", "rad", min=0.0)
     yaw_from_similarity: bool = param(False, "yaw change keyframe -> frame from the robust "
                                       "similarity instead of the plane homography's rotation")
     sigma_yaw_deg: float = param(0.5, "1-sigma yaw error of a keyframe, for the covariance", "deg",

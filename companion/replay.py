@@ -29,7 +29,7 @@ import numpy as np
 from companion.attitude import AttitudeBuffer, AttitudeUnavailable
 from companion.types import Estimate
 
-__all__ = ["ReplayResult", "replay", "altitude_at", "result_quaternions"]
+__all__ = ["ReplayResult", "replay", "replay_many", "inputs", "altitude_at", "result_quaternions"]
 
 
 @dataclass
@@ -97,36 +97,13 @@ def replay(flight, vo, progress: bool = True, attitude_lookahead_s: float = 0.05
     the module docstring). attitude_buffer: the buffer to fill (default AttitudeBuffer with a
     capacity of 512 and the default 0.1 s tolerance).
     """
-    if not attitude_lookahead_s >= 0:
-        raise ValueError(f"attitude_lookahead_s = {attitude_lookahead_s!r} must be >= 0 s")
-    tel = flight.telemetry
-    ta, rpy = tel.attitude_samples()
-    th, hh = tel.altitude_samples()
-    buf = attitude_buffer if attitude_buffer is not None else AttitudeBuffer()
-    n_total = len(flight) if stop is None else min(stop, len(flight))
-    n = max(0, n_total - start)
-
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=n, unit="frame", desc=desc or f"replay {flight.root.name}", leave=False,
-                   dynamic_ncols=True)
+    n = _n_frames(flight, start, stop)
+    bar = _bar(progress, n, desc or f"replay {flight.root.name}")
     estimates: list[Estimate] = []
     alts, wall = [], []
-    k = 0                       # next attitude sample to push
-    last_pushed = -math.inf
     try:
-        for t, img in flight.iter_frames(start, stop):
-            while k < len(ta) and ta[k] <= t + attitude_lookahead_s:
-                if ta[k] > last_pushed:          # the buffer rejects repeated stamps
-                    buf.push(ta[k], *rpy[k])
-                    last_pushed = ta[k]
-                k += 1
-            try:
-                att = buf.at(t)
-            except AttitudeUnavailable:
-                att = None
-            alt = altitude_at(th, hh, t, altitude_tolerance_s)
+        for t, img, att, alt in inputs(flight, attitude_lookahead_s, altitude_tolerance_s,
+                                       attitude_buffer, start, stop):
             t0 = time.perf_counter()
             est = vo.process(img, t, att, alt)
             wall.append((time.perf_counter() - t0) * 1e3)
@@ -141,6 +118,73 @@ def replay(flight, vo, progress: bool = True, attitude_lookahead_s: float = 0.05
         if bar is not None:
             bar.close()
     return _collect(estimates, alts, wall, type(vo).__name__)
+
+
+def _n_frames(flight, start, stop) -> int:
+    n_total = len(flight) if stop is None else min(stop, len(flight))
+    return max(0, n_total - start)
+
+
+def _bar(progress, n, desc):
+    if not progress:
+        return None
+    from tqdm import tqdm
+    return tqdm(total=n, unit="frame", desc=desc, leave=False, dynamic_ncols=True)
+
+
+def inputs(flight, attitude_lookahead_s: float = 0.05, altitude_tolerance_s: float = 0.2,
+           attitude_buffer: AttitudeBuffer | None = None, start: int = 0, stop: int | None = None):
+    """Yield ``(t, frame, attitude or None, altitude)`` per frame of ``flight`` (frames[start:stop])
+    exactly as :func:`replay` hands them to ``vo.process`` (see the module docstring)."""
+    if not attitude_lookahead_s >= 0:
+        raise ValueError(f"attitude_lookahead_s = {attitude_lookahead_s!r} must be >= 0 s")
+    tel = flight.telemetry
+    ta, rpy = tel.attitude_samples()
+    th, hh = tel.altitude_samples()
+    buf = attitude_buffer if attitude_buffer is not None else AttitudeBuffer()
+    k = 0                       # next attitude sample to push
+    last_pushed = -math.inf
+    for t, img in flight.iter_frames(start, stop):
+        while k < len(ta) and ta[k] <= t + attitude_lookahead_s:
+            if ta[k] > last_pushed:          # the buffer rejects repeated stamps
+                buf.push(ta[k], *rpy[k])
+                last_pushed = ta[k]
+            k += 1
+        try:
+            att = buf.at(t)
+        except AttitudeUnavailable:
+            att = None
+        yield t, img, att, altitude_at(th, hh, t, altitude_tolerance_s)
+
+
+def replay_many(flight, vos: dict, progress: bool = True, attitude_lookahead_s: float = 0.05,
+                altitude_tolerance_s: float = 0.2, start: int = 0, stop: int | None = None,
+                desc: str | None = None) -> dict:
+    """Run several VOs ``{name: vo}`` over the same flight, **interleaved frame by frame** (each
+    frame goes to every VO once, the order rotating), so that the load of a shared machine
+    weighs on all of them alike and their ms/frame compare. Same inputs as :func:`replay`.
+    Returns ``{name: ReplayResult}``."""
+    names = list(vos)
+    n = _n_frames(flight, start, stop)
+    bar = _bar(progress, n, desc or f"replay {flight.root.name} x{len(names)}")
+    acc = {m: ([], [], []) for m in names}
+    try:
+        for i, (t, img, att, alt) in enumerate(inputs(flight, attitude_lookahead_s,
+                                                      altitude_tolerance_s, None, start, stop)):
+            k = i % len(names)
+            for m in names[k:] + names[:k]:
+                t0 = time.perf_counter()
+                est = vos[m].process(img, t, att, alt)
+                w = (time.perf_counter() - t0) * 1e3
+                acc[m][0].append(est)
+                acc[m][1].append(alt)
+                acc[m][2].append(w)
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    return {m: _collect(e, a, w, type(vos[m]).__name__) for m, (e, a, w) in acc.items()}
 
 
 def _collect(estimates, alts, wall, name) -> ReplayResult:

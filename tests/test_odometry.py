@@ -183,3 +183,27 @@ def test_baseline_runs(world):
     e, truth = res[-1]
     assert np.linalg.norm(e.position[:2] - truth[:2]) < 0.02 * path_length(seq)
     assert BaselineOdometry(Config(), cam).process(None, 0.0, None, 1.0).status is Status.BAD_FRAME
+
+
+def test_partial_rangefinder_glitch_below_the_fraction_gate_is_rejected(world):
+    """A reading 10 % off (e.g. a glitch sample interpolated with a good one) passes the 15 %
+    fraction gate but not the filter's innovation gate; without it the position jumps."""
+    c = cfg(detector="orb")
+    cam = Camera.from_config(c.camera)
+    seq = make_flight("line", 60, cam, world, seed=3, speed=8.0, altitude=25.0, alt_noise=0.05)
+    bad = {25, 41}
+    for i in bad:
+        seq[i].altitude *= 0.9
+
+    def steps(vo):
+        res = run(vo, seq)
+        err = np.array([e.position[:2] - t[:2] for e, t in res])
+        return np.linalg.norm(np.diff(err, axis=0), axis=1), res
+
+    st, res = steps(VisualOdometry(c, cam))
+    flagged = {i for i, (e, _) in enumerate(res) if "rejected" in e.message}
+    assert bad <= flagged and len(flagged) <= len(bad) + 2
+    st_old, _ = steps(VisualOdometry(c.replace(odometry={"alt_gate_sigma": 0.0,
+                                                         "alt_filter": False}), cam))
+    assert st.max() < 0.1
+    assert st_old.max() > 3 * st.max()        # the fraction gate alone lets it through

@@ -15,7 +15,7 @@ import pytest
 from companion.evaluation import ate_numpy, evaluate
 from companion.flight import FlightWriter, load_flight, quat_xyzw_from_euler
 from companion.geometry import Camera
-from companion.replay import replay
+from companion.replay import replay, replay_many
 from companion.types import Estimate, Status
 
 
@@ -163,6 +163,23 @@ def test_replay_feeds_interpolated_telemetry_without_future_samples(tmp_path):
     replay(f, vo0, progress=False, attitude_lookahead_s=0.0)
     c0 = {round(c[1], 3): c for c in vo0.calls}
     assert c0[0.563][2].roll == pytest.approx(0.0, abs=1e-9)
+
+
+def test_replay_many_feeds_every_vo_the_same_inputs_as_replay(tmp_path):
+    f = _flight(tmp_path)
+    ref = RecordingTruthVO(f.groundtruth)
+    replay(f, ref, progress=False)
+    vos = {"a": RecordingTruthVO(f.groundtruth), "b": RecordingTruthVO(f.groundtruth)}
+    res = replay_many(f, vos, progress=False)
+    assert set(res) == {"a", "b"}
+    for name, vo in vos.items():
+        assert len(vo.calls) == len(ref.calls) == len(res[name])
+        for (fa, ta, aa, ha), (fb, tb, ab, hb) in zip(vo.calls, ref.calls):
+            np.testing.assert_array_equal(fa, fb)
+            assert ta == tb and ha == hb and (aa is None) == (ab is None)
+            if aa is not None:
+                assert (aa.roll, aa.pitch, aa.yaw) == (ab.roll, ab.pitch, ab.yaw)
+        assert res[name].keyframes.sum() == 4 and np.all(res[name].wall_ms > 0)
 
 
 def test_replay_command_writes_outputs(tmp_path, monkeypatch, capsys):

@@ -33,6 +33,23 @@ def add_arguments(p):
                    "--evaluate, e.g. '{\"tracker\": \"surf\"}' (the paper mode)")
     p.add_argument("--no-baseline", action="store_true", help="--evaluate: skip the baseline")
     p.add_argument("--eval-frames", type=int, default=None, help="--evaluate: only the first N frames")
+    p.add_argument("--compare-modes", nargs="?", const=DEFAULT_COMPARE, default=None,
+                   metavar="MODES", help="--evaluate: accuracy and ms/frame of several modes side "
+                   "by side on the flight, interleaved frame by frame (comma list of "
+                   f"{', '.join(COMPARE_MODES)}; default {DEFAULT_COMPARE})")
+
+
+# --compare-modes: name -> ([odometry] overrides, [adaptive] overrides); "baseline" = the OpenCV one
+COMPARE_MODES = {
+    "keyframe": ({}, {}),                                                # the default config
+    "fixed-1": ({"keyframe_policy": "fixed", "fixed_step": 1}, {}),      # paper's frame-to-frame
+    "fixed-5": ({"keyframe_policy": "fixed", "fixed_step": 5}, {}),
+    "paper": ({"tracker": "surf"}, {}),                                  # adaptive SURF every frame
+    "paper-fixed-1": ({"tracker": "surf", "keyframe_policy": "fixed", "fixed_step": 1}, {}),
+    "fixed-low": ({"tracker": "surf"}, {"mode": "fixed", "initial": 50.0}),  # SURF, fixed low h
+    "baseline": (None, None),
+}
+DEFAULT_COMPARE = "keyframe,fixed-1,fixed-5,paper,fixed-low,baseline"
 
 
 def _frames(args, cam):
@@ -183,6 +200,73 @@ def _horizontal(r, gt) -> dict:
             "max_frame_error_xy_t": float(r.t[ok][1:][int(np.argmax(step))])}
 
 
+def _accuracy(r, gt, ms=None) -> dict:
+    """The figures of one replay against the ground truth (evaluation.evaluate + horizontal)."""
+    from companion.evaluation import evaluate
+    m = evaluate(r.t, r.positions, r.yaws, gt, statuses=r.statuses, keyframes=r.keyframes)
+    m.pop("errors", None)
+    keep = {k: m[k] for k in ("frames", "frames_lost", "keyframes", "path_length_m", "ate_rmse_m",
+                              "ate_pct", "final_drift_m", "final_drift_pct", "max_frame_error_m",
+                              "ate_xy_rmse_m", "ate_xy_pct", "final_drift_xy_m",
+                              "final_drift_xy_pct") if k in m}
+    keep.update(_horizontal(r, gt))
+    keep["ms_per_frame"] = float(np.mean(r.wall_ms))
+    keep["median_ms"] = float(np.median(r.wall_ms))
+    return keep
+
+
+def compare_modes(path, modes: str = DEFAULT_COMPARE, n=None, odometry=None) -> dict:
+    """Several modes (COMPARE_MODES; ``odometry`` overrides apply to all VO modes) on one flight
+    folder with ground truth, interleaved frame by frame (companion.replay.replay_many): drift,
+    ATE, max step (horizontal), keyframes and ms/frame side by side, ratios to "keyframe"."""
+    from companion.config import Config
+    from companion.flight import load_flight, read_tum
+    from companion.odometry import VisualOdometry
+    from companion.odometry.baseline import BaselineOdometry
+    from companion.replay import replay_many
+    names = [m.strip() for m in modes.split(",") if m.strip()]
+    bad = [m for m in names if m not in COMPARE_MODES]
+    if bad:
+        raise SystemExit(f"companion bench pipeline: unknown mode(s) {bad} for --compare-modes; "
+                         f"choose from {', '.join(COMPARE_MODES)}")
+    common.single_thread()
+    fl = load_flight(path)
+    gt = read_tum(f"{path}/groundtruth.tum")
+    vos = {}
+    for m in names:
+        od, ad = COMPARE_MODES[m]
+        if od is None:
+            vos[m] = BaselineOdometry(Config(), fl.camera)
+        else:
+            cfg = Config().replace(odometry={**(odometry or {}), **od}, **({"adaptive": ad} if ad else {}))
+            vos[m] = VisualOdometry(cfg, fl.camera)
+    res = replay_many(fl, vos, progress=True, stop=n)
+    rows = []
+    for m in names:
+        row = {"mode": m, **_accuracy(res[m], gt)}
+        rows.append(row)
+    ref = next((r for r in rows if r["mode"] == "keyframe"), rows[0])
+    for r in rows:
+        r["x_ms"] = r["ms_per_frame"] / ref["ms_per_frame"]
+        r["x_drift_xy"] = r["final_drift_xy_m"] / max(ref["final_drift_xy_m"], 1e-9)
+        r["x_ate_xy"] = r["ate_xy_rmse_m"] / max(ref["ate_xy_rmse_m"], 1e-9)
+    print(common.table(rows, ["mode", "frames", "frames_lost", "keyframes", "final_drift_xy_m",
+                              "final_drift_xy_pct", "ate_xy_pct", "max_frame_error_xy_m",
+                              "max_error_xy_m", "ms_per_frame", "median_ms", "x_ms",
+                              "x_drift_xy", "x_ate_xy"],
+                       f"modes on {path}, interleaved frame by frame, one thread (_xy = "
+                       f"horizontal; x_ = ratio to {ref['mode']})"))
+    doc = {"flight": str(path), "odometry_overrides": odometry or {}, "modes": rows}
+    fl_low = next((r for r in rows if r["mode"] == "fixed-low"), None)
+    paper = next((r for r in rows if r["mode"] == "paper"), None)
+    if fl_low and paper:
+        doc["fixed_low_over_adaptive_ms"] = fl_low["ms_per_frame"] / paper["ms_per_frame"]
+        print(f"\nfixed low threshold / adaptive (paper mode) ms per frame: "
+              f"{doc['fixed_low_over_adaptive_ms']:.2f}; ATE xy {fl_low['ate_xy_pct']:.3f} % vs "
+              f"{paper['ate_xy_pct']:.3f} %")
+    return doc
+
+
 def evaluate_flight(path, n=None, odometry=None, baseline=True) -> dict:
     """VO (config defaults + ``odometry`` overrides) and baseline accuracy on a flight folder, via
     companion.replay/companion.evaluation; NEES = mean over frames of e_x^2/var_x (per axis,
@@ -235,6 +319,9 @@ def evaluate_flight(path, n=None, odometry=None, baseline=True) -> dict:
 def run(args) -> dict:
     import json
     from companion.config import Config
+    if args.evaluate and args.compare_modes:
+        return compare_modes(args.evaluate, args.compare_modes, args.eval_frames,
+                             json.loads(args.odometry))
     if args.evaluate:
         return evaluate_flight(args.evaluate, args.eval_frames, json.loads(args.odometry),
                                not args.no_baseline)

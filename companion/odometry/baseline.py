@@ -19,7 +19,6 @@ from companion.types import Estimate, Status
 
 from ._timing import Stopwatch
 from .vo import _as_attitude
-from .rectify import NadirWarper
 
 __all__ = ["BaselineOdometry"]
 
@@ -36,15 +35,17 @@ class BaselineOdometry:
     def __init__(self, config, camera: Camera | None = None, *, clock="default"):
         self.config = config
         self.camera = camera if camera is not None else Camera.from_config(config.camera)
-        self.warper = NadirWarper(self.camera, 1.0)
+        from .vo import nadir_rectifier
+        self.rectifier = nadir_rectifier(self.camera)       # north-up, the telemetry as given
         self.orb = cv2.ORB_create(nfeatures=self.N_FEATURES)
         self.bf = cv2.BFMatcher(cv2.NORM_HAMMING)
         if clock == "default":
             import time
             clock = time.perf_counter
         self._clock = clock
-        self.c = np.array([self.warper.Kv[0, 2], self.warper.Kv[1, 2]])
-        self.f = self.warper.f
+        Kv = self.rectifier.virtual.K
+        self.c = np.array([Kv[0, 2], Kv[1, 2]])
+        self.f = float(Kv[0, 0])
         self.reset_counter = 0
         self.reset()
 
@@ -83,7 +84,7 @@ class BaselineOdometry:
         if not math.isfinite(altitude) or altitude <= 0:
             return self._result(t, Status.BAD_ALTITUDE, "altitude missing or <= 0", sw)
         self._prev_t = t
-        img = self.warper.warp(frame, att)
+        img = self.rectifier.rectify(frame, att).image
         sw.lap("rectify")
         kps, des = self.orb.detectAndCompute(img, None)
         sw.lap("features")

@@ -28,7 +28,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from companion.geometry import R_BC_DEFAULT, Camera, euler_from_rotation, rotation_ned_body
+from companion.geometry import (R_BC_DEFAULT, Camera, Rectifier, euler_from_rotation,
+                                rotation_ned_body)
 from companion.types import Attitude, Estimate, Status
 
 from ._timing import Stopwatch
@@ -37,7 +38,6 @@ from .estimators import Fit, apply, estimate, fit_homography_ls
 from .features import make_detector, shi_tomasi
 from .geometry2d import decompose_plane_homography, rotmat, rotvec
 from .matching import match_descriptors
-from .rectify import NadirWarper
 from .tracker import track_klt
 
 __all__ = ["VisualOdometry", "VOState"]
@@ -66,6 +66,11 @@ class _KeyFrame:
     Lam: np.ndarray = field(default_factory=lambda: np.eye(2))    # tilt regression information
     b: np.ndarray = field(default_factory=lambda: np.zeros((2, 2)))
     yaw_corr: float = 0.0       # residual yaw of this keyframe's north-up view (rad)
+    yaw_var0: float = 0.0       # variance of its prior (yaw fusion), rad^2
+    yaw_var: float = 0.0        # variance of yaw_corr
+    yaw_w: float = 0.0          # yaw fusion: sum of the frames' weights
+    yaw_s: float = 0.0          # and of weight x measurement
+    yaw_prior: float = 0.0
     var_chain: float = 0.0      # accumulated horizontal position variance of this keyframe, m^2
     frames: int = 0             # frames tracked against it
     stats: tuple = (0.0, 1.0)   # grey mean / std (exposure compensation)
@@ -96,6 +101,19 @@ def _highpass(image: np.ndarray, box: int) -> np.ndarray:
     on (exposure steps and drift change the mean and the gain; this keeps LK unbiased)."""
     b = cv2.blur(image, (box, box))
     return cv2.addWeighted(image, 2.0, b, -2.0, 128.0)
+
+
+def nadir_rectifier(camera: Camera, rectify_config=None) -> Rectifier:
+    """The :class:`companion.geometry.Rectifier` the odometry warps with: exact rotation
+    homography, north-up (de-rotated by the telemetry yaw), a virtual camera with one focal
+    length (the mean of fx, fy times ``[rectify] canvas_scale``) and the real principal point,
+    no mask erosion (the keyframe mask is eroded by the KLT margin)."""
+    scale = getattr(rectify_config, "canvas_scale", 1.0)
+    f = 0.5 * (camera.fx + camera.fy) * float(scale)
+    virtual = Camera(camera.width, camera.height, f, f, camera.cx, camera.cy)
+    return Rectifier(camera, virtual=virtual, method="exact", derotate_yaw=True,
+                     cache_tol_deg=getattr(rectify_config, "cache_tol_deg", 0.01), mask_erode_px=0,
+                     map_step=getattr(rectify_config, "map_step", 4))
 
 
 def _as_attitude(a) -> Attitude | None:
@@ -129,15 +147,16 @@ class VisualOdometry:
         self.config = config
         self.oc = config.odometry
         self.camera = camera if camera is not None else Camera.from_config(config.camera)
-        self.warper = NadirWarper(self.camera, config.rectify.canvas_scale,
-                                  config.rectify.cache_tol_deg)
+        self.rectifier = nadir_rectifier(self.camera, config.rectify)
+        self.Kv = self.rectifier.virtual.K
+        self.Kv_inv = np.linalg.inv(self.Kv)
         self.detector = make_detector(config)
         if clock == "default":
             import time
             clock = time.perf_counter if self.oc.timings else None
         self._clock = clock
-        self.c = np.array([self.warper.Kv[0, 2], self.warper.Kv[1, 2]])
-        self.f = self.warper.f
+        self.c = np.array([self.Kv[0, 2], self.Kv[1, 2]])
+        self.f = float(self.Kv[0, 0])
         self.reset_counter = 0
         self._init_state()
 
@@ -224,11 +243,12 @@ class VisualOdometry:
             rank[s:e] = np.arange(e - s)
         return idx[np.argsort(rank, kind="stable")[:kmax]]
 
-    def _make_keyframe(self, image, att, t, pos, d_prior, d_prior_w, rho_prior, yaw_corr, var_chain,
-                       var_rho=None):
+    def _make_keyframe(self, image, vmask, t, pos, d_prior, d_prior_w, rho_prior, yaw_corr, var_chain,
+                       var_rho=None, yaw_var=None):
+        """image: the virtual nadir view (no view homography); vmask: its validity mask."""
         oc = self.oc
         margin = oc.klt_window // 2 + 2
-        mask = self.warper.mask(att, None, margin)
+        mask = cv2.erode(vmask, np.ones((2 * margin + 1, 2 * margin + 1), np.uint8))
         klt = oc.tracker == "klt"
         if klt and oc.klt_points == "shi-tomasi":
             feats = shi_tomasi(image, mask, oc.klt_max_points)
@@ -253,7 +273,10 @@ class VisualOdometry:
                        rho_prior=np.array(rho_prior, float), yaw_corr=float(yaw_corr),
                        var_chain=float(var_chain), stats=stats, track=track,
                        coarse=_highpass(image, oc.klt_coarse_highpass) if klt and oc.klt_coarse_highpass > 0 else image)
-        var_rho = math.radians(oc.tilt_sigma_deg) ** 2 if var_rho is None else var_rho
+        var_tel = math.radians(oc.tilt_sigma_deg) ** 2
+        kf.yaw_prior, kf.yaw_var0 = kf.yaw_corr, (var_tel if yaw_var is None else yaw_var)
+        kf.yaw_var = kf.yaw_var0
+        var_rho = var_tel if var_rho is None else var_rho
         Lam0 = np.diag([1.0 / var_rho, 1.0 / max(oc.tilt_relief, 1e-4) ** 2])
         kf.Lam = Lam0
         kf.b = Lam0 @ np.stack([kf.rho_prior, np.zeros(2)])
@@ -365,13 +388,14 @@ class VisualOdometry:
 
         # ---------------------------------------------------------------- 2. first / re-init keyframe
         if self._kf is None:
-            image = self.warper.warp(frame, att)
+            rf = self.rectifier.rectify(frame, att)
+            image = rf.image
             sw.lap("rectify")
             reinit = self._need_reset
             pos = self._pos.copy() if reinit else np.zeros(2)
             # re-initialisation: the altitude of the last good pose carries the scale over
             d0 = altitude
-            kf, feats = self._make_keyframe(image, att, t, pos, d0, 1.0, np.zeros(2), 0.0,
+            kf, feats = self._make_keyframe(image, rf.mask, t, pos, d0, 1.0, np.zeros(2), 0.0,
                                             float(self._cov[0]) if reinit and np.isfinite(self._cov[0]) else 0.0)
             sw.lap("features")
             if kf is None:
@@ -411,7 +435,8 @@ class VisualOdometry:
                 V[:2, 2] = self.c - V[:2, :2] @ self.c
             else:
                 V = None
-            image = self.warper.warp(frame, att, V)
+            rf = self.rectifier.rectify(frame, att, V)
+            image = rf.image
             sw.lap("rectify")
             # exposure compensation to the keyframe's grey statistics
             sub = image[::4, ::4]
@@ -477,7 +502,8 @@ class VisualOdometry:
             sw.lap("track")
         else:
             V = None
-            image = self.warper.warp(frame, att)
+            rf = self.rectifier.rectify(frame, att)
+            image = rf.image
             sw.lap("rectify")
             feats = self.detector.detect_and_describe(image, None, describe=True)
             sw.lap("features")
@@ -530,7 +556,7 @@ class VisualOdometry:
                     inl, n_inl, si, di = inl_h, n_h, src[inl_h], dst[inl_h]
 
         # ---------------------------------------------------------------- 5. metric motion
-        Kv, Kvi = self.warper.Kv, self.warper.Kv_inv
+        Kv, Kvi = self.Kv, self.Kv_inv
         A = Kvi @ H @ Kv
         R_img, tt, lam = decompose_plane_homography(A, _E3)   # level ground in the keyframe view
         rv = rotvec(R_img)
@@ -578,6 +604,18 @@ class VisualOdometry:
             var_rho_i = var_tel
             rho_k_best = rho_k
         R_used = rotmat([rel[0], rel[1], rv[2]])
+        if oc.yaw_fusion:
+            # every frame measures the keyframe's residual yaw: its own telemetry yaw (white
+            # noise, tilt_sigma_deg) plus the image rotation keyframe -> frame (rv[2]; its error
+            # grows with the motion: the level-normal decomposition takes up part of a slope,
+            # yaw_leak per unit of t/d); the keyframe's yaw is their variance-weighted mean
+            # with its prior (chained from the previous keyframe, fused with its telemetry)
+            var_y = var_tel + (oc.yaw_leak * float(np.linalg.norm(tt[:2]))) ** 2
+            kf.yaw_w += 1.0 / var_y
+            kf.yaw_s += float(rv[2]) / var_y
+            info = 1.0 / kf.yaw_var0 + kf.yaw_w
+            kf.yaw_corr = (kf.yaw_prior / kf.yaw_var0 + kf.yaw_s) / info
+            kf.yaw_var = 1.0 / info
         D_kf = rotmat([rho_k[0], rho_k[1], kf.yaw_corr])
         tilt_frac = var_rho_i / var_tel                          # telemetry variance left
         # metric motion, robust to relief: the ground point G below the current camera is seen at
@@ -638,12 +676,19 @@ class VisualOdometry:
         vel_px = (1.0 - a_v) * (Ms[:2, 2] - self._M[:2, 2]) + a_v * self._vel_px
         made_kf = False
         if new_kf:
-            img_kf = image if V is None else self.warper.warp(frame, att)
+            rf_kf = rf if V is None else self.rectifier.rectify(frame, att)
             rv_cur = rotvec(D_cur)
-            nk, feats = self._make_keyframe(img_kf, att, t, pos, h, oc.alt_prior_weight,
+            if oc.yaw_fusion:
+                # the chained yaw (keyframe's + image rotation) fused with this frame's telemetry
+                v_c = kf.yaw_var + var_tel + (oc.yaw_leak * float(np.linalg.norm(tt[:2]))) ** 2
+                g_y = v_c / (v_c + var_tel)
+                yaw0, yaw_v0 = rv_cur[2] * (1.0 - g_y), v_c * var_tel / (v_c + var_tel)
+            else:
+                yaw0, yaw_v0 = rv_cur[2] * (1.0 - oc.yaw_gain), None
+            nk, feats = self._make_keyframe(rf_kf.image, rf_kf.mask, t, pos, h, oc.alt_prior_weight,
                                             rv_cur[:2] * (1.0 - oc.tilt_gain),
-                                            rv_cur[2] * (1.0 - oc.yaw_gain), kf.var_chain + var_rel,
-                                            max(var_rho_i, 1e-12))
+                                            yaw0, kf.var_chain + var_rel,
+                                            max(var_rho_i, 1e-12), yaw_v0)
             sw.lap("keyframe")
             if nk is not None:
                 self._kf = nk
