@@ -148,6 +148,7 @@ def add_demo_arguments(p) -> None:
     p.add_argument("--ekf-noise", choices=("matched", "ek3"), default="matched",
                    help="stand-in EKF's process noise: matched to the simulated IMU, or EKF3's defaults")
     p.add_argument("--relief-m", type=float, default=3.0, help="procedural terrain's hills, m (0 = flat)")
+    p.add_argument("--arm-delay", type=float, default=5.0, help="s on the ground before the take-off")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="output folder (default out/)")
     p.add_argument("--json", action="store_true", help="print metrics.json instead of the table")
@@ -210,6 +211,8 @@ def build_commands(args, out: Path, pm: int, pz: int) -> tuple[list, list]:
         sim_cmd += ["--ekf-noise", args.ekf_noise]
     if getattr(args, "relief_m", 3.0) != 3.0:
         sim_cmd += ["--relief-m", str(args.relief_m)]
+    if getattr(args, "arm_delay", 5.0) != 5.0:
+        sim_cmd += ["--arm-delay", str(args.arm_delay)]
     if args.config:
         sim_cmd += ["--camera-config", args.config]
     comp_cmd = [py, "-m", "companion.cli", "run", "--mavlink", f"udpout:127.0.0.1:{pm}",
@@ -386,6 +389,7 @@ VARIANTS = {
     "ek3-noise": ("stand-in EKF with EKF3's default process noises (EK3_ACC_P_NSE 0.35, EK3_GYRO_P_NSE 0.015)", ["--ekf-noise", "ek3"]),
     "flat": ("procedural terrain without relief (flat ground)", ["--relief-m", "0"]),
     "flat-open-loop": ("flat ground, open loop (VO only logged)", ["--relief-m", "0", "--open-loop"]),
+    "no-arm-delay": ("take-off right after the EKF aligns (0.5 s after boot; before 23:20)", ["--arm-delay", "0"]),
     "fps15": ("camera at 15 fps", ["--fps", "15"]),
     "fps20": ("camera at 20 fps", ["--fps", "20"]),
     "fps30": ("camera at 30 fps", ["--fps", "30"]),

@@ -183,8 +183,9 @@ class MissionRunner:
     'takeoff', 'wp', 'land' or 'done'; ``reached`` lists (index, sim time) of waypoints the
     autopilot believed it reached."""
 
-    def __init__(self, mission: Mission):
+    def __init__(self, mission: Mission, t_start: float = 0.0):
         self.m = mission
+        self.t_start = t_start      # take-off begins at this sim time (s); idle on the ground before
         self.phase = "takeoff"
         self.index = 0
         self.leg_start = mission.home.copy()
@@ -219,7 +220,7 @@ class MissionRunner:
             return np.array([*self.land_xy, 0.0]), zero, self.yaw, True
         if self.phase == "takeoff":
             target = np.array(m.waypoints[0].position, float)
-            z = max(target[2], -m.climb_rate * t)
+            z = max(target[2], -m.climb_rate * max(t - self.t_start, 0.0))
             sp = np.array([0.0, 0.0, z])
             if pos[2] <= target[2] + 1.0:
                 self.phase = "wp"

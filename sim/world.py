@@ -63,6 +63,9 @@ class SimSettings:
     open_loop_aid: str = "gps"         # open loop: 'gps' (u-blox-class, 5 Hz pos + vel) or
     #                                    'precise' (truth + 0.1 m white at 10 Hz, RTK-like)
     hard_stops: bool = False           # True: no S-curve on the legs (the mission's wp_accel = 0)
+    arm_delay_s: float = 5.0           # on the ground, motors idle, this long after boot before the
+    #                                    take-off: the EKF learns its gyro biases there (constant-
+    #                                    position fusion), as a real autopilot does before arming
     ekf_noise: str = "matched"         # the EKF's process noise: 'matched' to the simulated IMU,
     #                                    or 'ek3' = EKF3's defaults (EK3_ACC_P_NSE 0.35 m/s^2, ...)
 
@@ -86,7 +89,7 @@ class SimCore:
         dt = 1.0 / s.physics_hz
         self.air = F450(dt=dt)
         self.ctrl = CascadedController(dt=dt)
-        self.runner = MissionRunner(self.mission)
+        self.runner = MissionRunner(self.mission, t_start=s.arm_delay_s)
         rng = np.random.default_rng(s.seed)
         self.imu = Imu(ImuSpec(), np.random.default_rng(rng.integers(1 << 31)))
         self.rf = Rangefinder(max_m=s.rangefinder_max_m, glitch_prob=s.rangefinder_glitch,
@@ -196,7 +199,7 @@ class SimCore:
             self.runner.land_now(nav_xy=self.ekf.pos[:2], z=self.ekf.pos[2])
         near_ground = self.last_range is None and self.rf.true_range(s) < self.rf.min_m
         sp, ff, yaw, idle = self.runner.update(t, nav.position, nav.velocity[2], near_ground)
-        if not self.ekf.initialized:
+        if not self.ekf.initialized or t < self.s.arm_delay_s:
             idle = True
         u = self.ctrl.update(nav, sp, yaw, ff, idle)
         if not all(np.isfinite(u)):

@@ -117,8 +117,10 @@ def test_attitude_feedback_through_vision_drags_the_ekf_tilt_unless_weighted_hon
     nan_cov = _fly("short", _vo_detilted_with_ekf(None))
     honest = _fly("short", _vo_detilted_with_ekf(1.5))
     a, b = nan_cov["attitude_error_deg"], honest["attitude_error_deg"]
-    assert a["ekf_tilt_rms"] > 2.5 * b["ekf_tilt_rms"]
-    assert nan_cov["estimator_error_m"]["mean"] > 2 * honest["estimator_error_m"]["mean"]
+    # (measured 2.4x and 1.6x with the 5 s on the ground before take-off, where the EKF learns
+    # its gyro biases; 2.9x and 3x when it took off right after the alignment)
+    assert a["ekf_tilt_rms"] > 1.8 * b["ekf_tilt_rms"]
+    assert nan_cov["estimator_error_m"]["mean"] > 1.4 * honest["estimator_error_m"]["mean"]
     assert honest["estimator_error_m"]["max"] < 1.0
 
 
