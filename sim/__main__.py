@@ -55,6 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "(no WPNAV_ACCEL/WPNAV_JERK-like S-curve)")
     p.add_argument("--arm-delay", type=float, default=5.0, help="s on the ground (motors idle) "
                    "before the take-off; the stand-in EKF converges its biases there (default 5)")
+    p.add_argument("--no-gyro-cal", action="store_true", help="no boot gyro calibration (the "
+                   "stand-in EKF then has to learn the full per-run gyro bias in flight)")
     p.add_argument("--ekf-noise", choices=("matched", "ek3"), default="matched",
                    help="the stand-in EKF's process noise: matched to the simulated IMU (default) "
                    "or EKF3's defaults (EK3_ACC_P_NSE 0.35 m/s^2, EK3_GYRO_P_NSE 0.015 rad/s)")
@@ -83,7 +85,7 @@ def main(argv=None) -> int:
                            vision_floor_m=args.vision_floor, cov_mode=args.cov_mode,
                            height_source=args.height_source, hard_stops=args.hard_stops,
                            open_loop_aid=args.open_loop_aid, ekf_noise=args.ekf_noise,
-                           arm_delay_s=args.arm_delay)
+                           arm_delay_s=args.arm_delay, gyro_cal=not args.no_gyro_cal)
     listen = args.zenoh_listen or f"tcp/127.0.0.1:{args.zenoh_port}"
     opts = RunOptions(mavlink_port=args.mavlink_port, mavlink_host=args.mavlink_listen, zenoh_listen=(listen,), vehicle=args.vehicle,
                       lockstep=not args.realtime, connect_timeout_s=args.connect_timeout,

@@ -149,6 +149,7 @@ def add_demo_arguments(p) -> None:
                    help="stand-in EKF's process noise: matched to the simulated IMU, or EKF3's defaults")
     p.add_argument("--relief-m", type=float, default=3.0, help="procedural terrain's hills, m (0 = flat)")
     p.add_argument("--arm-delay", type=float, default=5.0, help="s on the ground before the take-off")
+    p.add_argument("--no-gyro-cal", action="store_true", help="stand-in without the boot gyro calibration")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="output folder (default out/)")
     p.add_argument("--json", action="store_true", help="print metrics.json instead of the table")
@@ -213,6 +214,8 @@ def build_commands(args, out: Path, pm: int, pz: int) -> tuple[list, list]:
         sim_cmd += ["--relief-m", str(args.relief_m)]
     if getattr(args, "arm_delay", 5.0) != 5.0:
         sim_cmd += ["--arm-delay", str(args.arm_delay)]
+    if getattr(args, "no_gyro_cal", False):
+        sim_cmd.append("--no-gyro-cal")
     if args.config:
         sim_cmd += ["--camera-config", args.config]
     comp_cmd = [py, "-m", "companion.cli", "run", "--mavlink", f"udpout:127.0.0.1:{pm}",
@@ -390,6 +393,7 @@ VARIANTS = {
     "flat": ("procedural terrain without relief (flat ground)", ["--relief-m", "0"]),
     "flat-open-loop": ("flat ground, open loop (VO only logged)", ["--relief-m", "0", "--open-loop"]),
     "no-arm-delay": ("take-off right after the EKF aligns (0.5 s after boot; before 23:20)", ["--arm-delay", "0"]),
+    "no-gyro-cal": ("no boot gyro calibration (the EKF learns the 0.11 deg/s bias in flight; before 23:40)", ["--no-gyro-cal"]),
     "fps15": ("camera at 15 fps", ["--fps", "15"]),
     "fps20": ("camera at 20 fps", ["--fps", "20"]),
     "fps30": ("camera at 30 fps", ["--fps", "30"]),

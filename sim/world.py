@@ -66,6 +66,7 @@ class SimSettings:
     arm_delay_s: float = 5.0           # on the ground, motors idle, this long after boot before the
     #                                    take-off: the EKF learns its gyro biases there (constant-
     #                                    position fusion), as a real autopilot does before arming
+    gyro_cal: bool = True              # boot gyro calibration at rest (ArduPilot INS_GYR_CAL = 1)
     ekf_noise: str = "matched"         # the EKF's process noise: 'matched' to the simulated IMU,
     #                                    or 'ek3' = EKF3's defaults (EK3_ACC_P_NSE 0.35 m/s^2, ...)
 
@@ -125,6 +126,8 @@ class SimCore:
         self.log_vision: list = []      # (t_capture, t_received, x, y, z, sigma_used, result)
         self.frames: list = []          # (index, t_capture)
         self._acc0: list = []
+        self._gyro0: list = []
+        self.gyro_offset = np.zeros(3)     # boot gyro calibration (INS_GYROFFS-like), rad/s
         self.failsafe = ""
         self._gps_rng = np.random.default_rng(rng.integers(1 << 31))
         self.gps = Gps(rng=np.random.default_rng(rng.integers(1 << 31)))
@@ -155,12 +158,19 @@ class SimCore:
             self.ekf.fuse_baro(self.baro.sample(s))
         if self.k % self.imu_every == 0:
             im = self.imu.sample(s)
+            im.gyro = im.gyro - self.gyro_offset
             if not self.ekf.initialized:
-                # level from the mean accelerometer over the first 0.5 s at rest, then align
+                # level from the mean accelerometer over the first 0.5 s at rest, then align;
+                # the mean gyro over the same samples is the boot gyro calibration (ArduPilot's
+                # INS_GYR_CAL = 1: offsets measured at rest and removed from every consumer,
+                # EKF, AHRS2 and SCALED_IMU alike); the EKF estimates what is left
                 self._acc0.append(im.accel)
+                self._gyro0.append(im.gyro)
                 if t >= 0.5:
                     y = self.compass.sample(s)
                     a0 = np.mean(self._acc0, axis=0)
+                    if self.s.gyro_cal:
+                        self.gyro_offset = np.mean(self._gyro0, axis=0)
                     self.ekf.align(t, a0, y)
                     self.ahrs.align(t, a0, y)
             else:
