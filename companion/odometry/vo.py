@@ -438,10 +438,13 @@ class VisualOdometry:
             rf = self.rectifier.rectify(frame, att, V)
             image = rf.image
             sw.lap("rectify")
-            # exposure compensation to the keyframe's grey statistics
-            sub = image[::4, ::4]
-            valid = sub[sub > 0]
+            # exposure compensation to the keyframe's grey statistics (only where grey images
+            # are tracked: klt_highpass or klt_coarse_highpass 0, or no coarse pass)
+            need_c = (oc.klt_highpass <= 0 or oc.klt_coarse_highpass <= 0
+                      or not 0 < oc.klt_coarse_points < len(kf.pts))
             image_c = image
+            sub = image[::4, ::4] if need_c else image[:0]
+            valid = sub[sub > 0]
             if valid.size > 100:
                 mu, sd = float(valid.mean()), float(max(valid.std(), 1e-3))
                 a = kf.stats[1] / sd
