@@ -198,6 +198,7 @@ class MissionRunner:
         self._still_since: float | None = None
         self._last_t = 0.0
         self._prof = None           # (leg index, times, distances, speeds) of the S-curve
+        self._climb = None          # (times, heights, climb rates) of the take-off S-curve
 
     @property
     def done(self) -> bool:
@@ -220,13 +221,24 @@ class MissionRunner:
             return np.array([*self.land_xy, 0.0]), zero, self.yaw, True
         if self.phase == "takeoff":
             target = np.array(m.waypoints[0].position, float)
-            z = max(target[2], -m.climb_rate * max(t - self.t_start, 0.0))
+            tt = max(t - self.t_start, 0.0)
+            if m.wp_accel > 0 and m.wp_jerk > 0 and -target[2] > 0:
+                # the climb on an S-curve too, with ArduCopter's vertical limits (WPNAV_ACCEL_Z
+                # 1 m/s^2, PSC_JERK_Z 5 m/s^3): a gentle lift-off instead of 2.5 m/s at once
+                if self._climb is None:
+                    self._climb = scurve_profile(-target[2], m.climb_rate, 1.0, 5.0)
+                ct, cd, cv = self._climb
+                z = -float(np.interp(tt, ct, cd))
+                vz = -float(np.interp(tt, ct, cv)) if tt < ct[-1] else 0.0
+            else:
+                z = max(target[2], -m.climb_rate * tt)
+                vz = -m.climb_rate if z > target[2] else 0.0
             sp = np.array([0.0, 0.0, z])
             if pos[2] <= target[2] + 1.0:
                 self.phase = "wp"
                 self.leg_start = np.array([0.0, 0.0, target[2]])
                 self.leg_t0 = t
-            return sp, np.array([0.0, 0.0, -m.climb_rate if z > target[2] else 0.0]), self.yaw, False
+            return sp, np.array([0.0, 0.0, vz]), self.yaw, False
         if self.phase == "wp":
             wp = m.waypoints[self.index]
             tgt = np.array(wp.position, float)
