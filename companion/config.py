@@ -178,7 +178,7 @@ class OdometryConfig:
     inlier_px: float = param(3.0, "inlier threshold on the rectified image", "px", min=0.0, min_open=True)
     min_inliers: int = param(25, "fewer inliers than this is a lost frame", "", min=3)
     keyframe_min_inliers: int = param(40, "new keyframe when inliers fall below this", "", min=3)
-    keyframe_max_shift: float = param(0.3, "new keyframe when the view moved more than this "
+    keyframe_max_shift: float = param(0.2, "new keyframe when the view moved more than this "
                                       "fraction of the image width", "", min=0.0, max=1.0)
     keyframe_max_scale: float = param(0.45, "new keyframe when |log altitude ratio| exceeds this", "",
                                       min=0.0)
