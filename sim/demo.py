@@ -532,8 +532,15 @@ def error_budget(mission: str = "square") -> str:
     ]
     out = ["| vision | waypoints | EKF err mean / max, m | vision err mean, m | EKF tilt rms / max, deg | landing, m |",
            "|---|---|---|---|---|---|"]
+    import numpy.linalg as npl
     for name, v, kw in cases:
-        m = _budget_fly(mission, v, **kw)
+        try:
+            m = _budget_fly(mission, v, **kw)
+        except (FloatingPointError, ArithmeticError, ValueError, npl.LinAlgError) as ex:
+            # the loop ran away until the numbers broke (a real vehicle would have crashed)
+            out.append(f"| {name} | diverged ({type(ex).__name__}) | - | - | - | - |")
+            print(out[-1], file=sys.stderr, flush=True)
+            continue
         e, a = m["estimator_error_m"], m["attitude_error_deg"]
         out.append(f"| {name} | {m['waypoints_reached']}/{m['waypoints_total']} | {e['mean']} / {e['max']} | "
                    f"{m['vision']['error_mean_m']} | {a['ekf_tilt_rms']} / {a['ekf_tilt_max']} | {m['landing_error_m']} |")
