@@ -34,7 +34,7 @@ from sim.ekf import AttitudeFilter, EkfParams, InsEkf
 from sim.missions import MissionRunner, get_mission, waypoints_reached
 from sim.sensors import Baro, CameraClock, Compass, Gps, Imu, ImuSpec, Rangefinder
 
-__all__ = ["SimSettings", "SimCore", "run_world"]
+__all__ = ["SimSettings", "SimCore", "run_world", "make_core"]
 
 
 @dataclass
@@ -62,6 +62,7 @@ class SimSettings:
     height_source: str = "baro"        # the stand-in EKF's EK3_SRC1_POSZ: baro, rangefinder, vision
     open_loop_aid: str = "gps"         # open loop: 'gps' (u-blox-class, 5 Hz pos + vel) or
     #                                    'precise' (truth + 0.1 m white at 10 Hz, RTK-like)
+    airframe: str = "f450"             # 'f450' (SimCore) or 'c172x' (sim.fixedwing.FixedWingCore; make_core)
 
 
 @dataclass
@@ -76,11 +77,7 @@ class SimCore:
     def __init__(self, s: SimSettings, ground: Callable[[float, float], float] | None = None):
         self.s = s
         self.ground = ground if s.relief else None
-        self.mission = get_mission(s.mission)
-        dt = 1.0 / s.physics_hz
-        self.air = F450(dt=dt)
-        self.ctrl = CascadedController(dt=dt)
-        self.runner = MissionRunner(self.mission)
+        self._build_vehicle(s)
         rng = np.random.default_rng(s.seed)
         self.imu = Imu(ImuSpec(), np.random.default_rng(rng.integers(1 << 31)))
         self.rf = Rangefinder(max_m=s.rangefinder_max_m, glitch_prob=s.rangefinder_glitch,
@@ -115,6 +112,26 @@ class SimCore:
         self.failsafe = ""
         self._gps_rng = np.random.default_rng(rng.integers(1 << 31))
         self.gps = Gps(rng=np.random.default_rng(rng.integers(1 << 31)))
+
+    def _build_vehicle(self, s: SimSettings) -> None:
+        """mission, airframe, controller, mission runner (the fixed-wing core overrides it)."""
+        self.mission = get_mission(s.mission)
+        dt = 1.0 / s.physics_hz
+        self.air = F450(dt=dt)
+        self.ctrl = CascadedController(dt=dt)
+        self.runner = MissionRunner(self.mission)
+
+    def _control(self, t: float, s: TrueState, nav: NavState) -> tuple:
+        """Mission runner + controller -> the airframe's actuator commands (set_motors)."""
+        near_ground = self.last_range is None and self.rf.true_range(s) < self.rf.min_m
+        sp, ff, yaw, idle = self.runner.update(t, nav.position, nav.velocity[2], near_ground)
+        if not self.ekf.initialized:
+            idle = True
+        return self.ctrl.update(nav, sp, yaw, ff, idle)
+
+    def prewarm_poses(self, h_home: float = 0.0) -> list:
+        """Camera positions to render before take-off (terrain tiles), see :func:`prewarm_poses`."""
+        return prewarm_poses(self.mission, h_home)
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -184,11 +201,7 @@ class SimCore:
             # where it believes it is (flying a mission on dead reckoning is how it crashes)
             self.failsafe = f"no vision fused for {t - self.ekf.last_aid_t:.1f} s at t = {t:.1f} s: landing"
             self.runner.land_now(nav_xy=self.ekf.pos[:2], z=self.ekf.pos[2])
-        near_ground = self.last_range is None and self.rf.true_range(s) < self.rf.min_m
-        sp, ff, yaw, idle = self.runner.update(t, nav.position, nav.velocity[2], near_ground)
-        if not self.ekf.initialized:
-            idle = True
-        u = self.ctrl.update(nav, sp, yaw, ff, idle)
+        u = self._control(t, s, nav)
         if not all(np.isfinite(u)):
             raise FloatingPointError(f"controller output not finite at t = {t:.3f} s (EKF position "
                                      f"{self.ekf.pos.tolist()}, attitude {self.ekf.attitude})")
@@ -294,6 +307,16 @@ def _wrap(a):
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
+def make_core(settings: SimSettings, ground: Callable[[float, float], float] | None = None) -> SimCore:
+    """The core for ``settings.airframe``: SimCore (F450) or sim.fixedwing.FixedWingCore."""
+    if settings.airframe == "f450":
+        return SimCore(settings, ground=ground)
+    from sim.fixedwing import AIRFRAMES, FixedWingCore
+    if settings.airframe not in AIRFRAMES:
+        raise ValueError(f"airframe = {settings.airframe!r}: choose one of {', '.join(AIRFRAMES)}")
+    return FixedWingCore(settings, ground=ground)
+
+
 
 # ================================================================================================
 # The async shell: renderer + Zenoh frame bus + MAVLink stand-in around SimCore
@@ -391,7 +414,7 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
 
         def ground(n, e):
             return float(np.asarray(terrain.height(np.array([n]), np.array([e]))).reshape(-1)[0]) - h_home
-    core = SimCore(settings, ground=ground)
+    core = make_core(settings, ground)
     wall0 = time.monotonic()
     realtime = not opts.lockstep
 
@@ -529,7 +552,7 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
             # make the mission's terrain tiles while the companion starts (in a thread; the
             # flight starts once both are done)
             import concurrent.futures
-            poses = prewarm_poses(core.mission, h_home)
+            poses = core.prewarm_poses(h_home)
 
             def _warm():
                 t0 = time.perf_counter()
