@@ -16,6 +16,7 @@ import signal
 import sys
 from pathlib import Path
 
+from sim.fixedwing import AIRFRAMES, FW_MISSIONS
 from sim.missions import MISSIONS
 
 
@@ -23,7 +24,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m sim", description=__doc__.split("\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__.split("\n", 2)[2])
-    p.add_argument("--mission", default="square", choices=sorted(MISSIONS))
+    p.add_argument("--mission", default=None, choices=sorted(MISSIONS) + sorted(FW_MISSIONS),
+                   help="default: square (f450), racetrack (c172x)")
+    p.add_argument("--airframe", default="f450", choices=AIRFRAMES, help="f450 quadcopter (default) "
+                   "or the c172x fixed-wing (starts trimmed in flight; see sim/fixedwing.py)")
     p.add_argument("--seconds", type=float, default=300.0, help="sim time limit, s")
     p.add_argument("--mavlink-port", type=int, default=14560, help="UDP port the autopilot stand-in "
                    "listens on (127.0.0.1)")
@@ -63,7 +67,13 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     from sim.world import RunOptions, SimSettings, WorldError, make_renderer, run_world
     from sim.demo import write_outputs
-    settings = SimSettings(mission=args.mission, t_max=args.seconds, fps=args.fps, seed=args.seed,
+    from sim.fixedwing import resolve_mission
+    try:
+        mission = resolve_mission(args.airframe, args.mission).name
+    except ValueError as e:
+        print(f"sim: {e}", file=sys.stderr)
+        return 2
+    settings = SimSettings(mission=mission, airframe=args.airframe, t_max=args.seconds, fps=args.fps, seed=args.seed,
                            nav="truth" if args.open_loop else "ekf", autopilot=args.autopilot,
                            vision_floor_m=args.vision_floor, cov_mode=args.cov_mode)
     listen = args.zenoh_listen or f"tcp/127.0.0.1:{args.zenoh_port}"
@@ -71,7 +81,9 @@ def main(argv=None) -> int:
                       lockstep=not args.realtime, connect_timeout_s=args.connect_timeout,
                       wait_companion=not args.no_wait, jpeg_quality=args.jpeg, max_speed=args.max_speed)
     try:
-        renderer, terrain = make_renderer(args.map, args.mpp, args.seed, args.preset)
+        # the fixed-wing's ~1000 tiles at 120 m over the racetrack do not fit the F450's 512
+        renderer, terrain = make_renderer(args.map, args.mpp, args.seed, args.preset,
+                                          cache_tiles=512 if args.airframe == "f450" else 2048)
     except (OSError, ValueError) as e:
         print(f"sim: cannot load the terrain: {e}", file=sys.stderr)
         return 2

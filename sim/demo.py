@@ -122,15 +122,18 @@ def free_port(kind=socket.SOCK_DGRAM) -> int:
 
 
 def add_demo_arguments(p) -> None:
+    from sim.fixedwing import AIRFRAMES, FW_MISSIONS
     from sim.missions import MISSIONS
-    p.add_argument("--mission", default="square", choices=sorted(MISSIONS),
-                   help="square (60 m at 40 m, default), urban, tilt, hover, short")
+    p.add_argument("--mission", default=None, choices=sorted(MISSIONS) + sorted(FW_MISSIONS),
+                   help="f450: square (60 m at 40 m, default), urban, tilt, hover, short; "
+                   "c172x: racetrack (default), climb, fw-short")
     p.add_argument("--seconds", type=float, default=None, help="sim time limit, s (default: the "
                    "mission's estimated time + 60 s)")
     p.add_argument("--map", metavar="PATH", help="your orthophoto instead of the procedural terrain")
     p.add_argument("--mpp", type=float, default=0.05, help="metres per pixel of --map")
-    p.add_argument("--airframe", default="f450", choices=("f450",),
-                   help="JSBSim airframe (the fixed-wing option is not built yet)")
+    p.add_argument("--airframe", default="f450", choices=AIRFRAMES,
+                   help="JSBSim airframe: f450 quadcopter (default) or c172x fixed-wing (starts "
+                   "trimmed in flight at 100-120 m, 30 m/s, banked turns)")
     p.add_argument("--realtime", action="store_true", help="sim time follows the wall clock "
                    "(default: lockstep -- deterministic, waits for each frame's estimate)")
     p.add_argument("--open-loop", action="store_true", help="fly on the truth, only log the VO")
@@ -183,10 +186,12 @@ def _tail(path: Path, n: int = 8) -> str:
 
 
 def build_commands(args, out: Path, pm: int, pz: int) -> tuple[list, list]:
-    from sim.missions import get_mission
+    from sim.fixedwing import resolve_mission
     py = sys.executable
-    seconds = args.seconds if args.seconds else get_mission(args.mission).estimated_duration() + 60.0
-    sim_cmd = [py, "-m", "sim", "--mission", args.mission, "--seconds", f"{seconds:.1f}",
+    mission = resolve_mission(getattr(args, "airframe", "f450"), args.mission)
+    seconds = args.seconds if args.seconds else mission.estimated_duration() + 60.0
+    sim_cmd = [py, "-m", "sim", "--mission", mission.name, "--seconds", f"{seconds:.1f}",
+               "--airframe", getattr(args, "airframe", "f450"),
                "--mavlink-port", str(pm), "--zenoh-port", str(pz), "--vehicle", VEHICLE,
                "--fps", str(args.fps), "--seed", str(args.seed), "--out", str(out),
                "--progress-jsonl", "--vision-floor", str(args.vision_floor), "--mpp", str(args.mpp)]
@@ -206,6 +211,8 @@ def build_commands(args, out: Path, pm: int, pz: int) -> tuple[list, list]:
     if args.config:
         comp_cmd += ["--config", args.config]
     sets = list(args.set)
+    if getattr(args, "airframe", "f450") != "f450" and not any("range_tilt_correction" in s for s in sets):
+        sets.append("mavlink.range_tilt_correction=true")     # 30 deg banks: de-tilt the range
     if args.attitude_source:
         sets.append(f"attitude.source={args.attitude_source}")
     for s in sets:
@@ -215,7 +222,12 @@ def build_commands(args, out: Path, pm: int, pz: int) -> tuple[list, list]:
 
 def run_demo(args) -> int:
     """Start both processes, show progress, print the table; 0 = mission flown."""
-    from sim.missions import get_mission
+    from sim.fixedwing import resolve_mission
+    try:
+        mission = resolve_mission(getattr(args, "airframe", "f450"), args.mission)
+    except ValueError as e:
+        print(f"companion demo: {e}", file=sys.stderr)
+        return 2
     out = Path(args.out or "out")
     out.mkdir(parents=True, exist_ok=True)
     for stale in ("metrics.json", "track.png"):
@@ -227,7 +239,6 @@ def run_demo(args) -> int:
     sim_log, comp_log = open(out / "sim.log", "w"), open(out / "companion.log", "w")
     procs: list[subprocess.Popen] = []
     interrupted = False
-    mission = get_mission(args.mission)
     quiet = args.json
     t0 = time.monotonic()
     try:
@@ -348,6 +359,18 @@ def format_table(m: dict) -> str:
         ("CPU: sim / companion (VO), s", f"{g(m, 'profile', 'sim_cpu_s')} / {g(m, 'profile', 'companion_cpu_s')} "
                                           f"({g(m, 'profile', 'vo_s')})"),
     ]
+    tu = m.get("turns") or {}
+    if tu:       # fixed-wing: the banked turns vs the straight legs
+        def ts(key):
+            d = tu.get(key) or {}
+            return "  ".join(f"{k} {g(d, k, 'mean')} / {g(d, k, 'max')}" for k in ("turns", "straight"))
+        fw = m.get("fixed_wing") or {}
+        rows[2:2] = [("fixed-wing: bank max / median in turns, deg", f"{fw.get('bank_max_deg')} / "
+                      f"{fw.get('bank_in_turns_median_deg')}  cross-track mean {g(fw, 'cross_track_m', 'mean')} "
+                      f"max {g(fw, 'cross_track_m', 'max')} m"),
+                     ("VO horiz. error mean / max, m (origin on truth)", ts("vo_horizontal_m") +
+                      f"  final {g(tu, 'vo_horizontal_m', 'final_pct_of_path')} % of path"),
+                     ("EKF horiz. error mean / max, m", ts("ekf_horizontal_m"))]
     w = max(len(r[0]) for r in rows)
     return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
 

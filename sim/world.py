@@ -378,14 +378,15 @@ def prewarm_poses(mission, h_home: float = 0.0, step_m: float = 6.0) -> list:
     return [np.array([p[0], p[1], p[2] - h_home]) for p in out]
 
 
-def make_renderer(map_path: str | None = None, mpp: float = 0.05, seed: int = 0, preset: str = "hard"):
+def make_renderer(map_path: str | None = None, mpp: float = 0.05, seed: int = 0, preset: str = "hard",
+                  cache_tiles: int = 512):
     """(renderer, terrain) over the procedural terrain or a user's orthophoto."""
     from sim.render import Renderer, RenderOptions
     from sim.terrain import OrthoTerrain, ProceduralTerrain
     # 512 tiles (~135 MB of atlas): the whole square mission's tiles at every level fit, so none
     # is evicted and made again (the default 192 made ~290 tiles over the square, ~30 ms each)
-    terrain = (OrthoTerrain(map_path, mpp, cache_tiles=512) if map_path
-               else ProceduralTerrain(seed=seed, mpp=mpp, cache_tiles=512))
+    terrain = (OrthoTerrain(map_path, mpp, cache_tiles=cache_tiles) if map_path
+               else ProceduralTerrain(seed=seed, mpp=mpp, cache_tiles=cache_tiles))
     opts = RenderOptions.hard(seed) if preset == "hard" else RenderOptions.clean()
     return Renderer(terrain, opts), terrain
 

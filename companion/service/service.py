@@ -700,6 +700,10 @@ class Service:
             except AltitudeUnavailable as e:
                 altitude = float("nan")
                 why = why or str(e)
+            if (self.mc.range_tilt_correction and att is not None and math.isfinite(altitude)
+                    and self.mc.altitude_source == "DISTANCE_SENSOR"):
+                # the rangefinder looks along body z: slant range -> height (flat ground)
+                altitude *= max(math.cos(att.roll) * math.cos(att.pitch), 0.2)
             # The VO's time: the frame's own clock (strictly increasing for one source; not the
             # mapped one, which moves when the clock filter updates), shifted forward if that
             # clock restarts (autopilot reboot) so the VO does not see time going back.
