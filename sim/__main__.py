@@ -28,6 +28,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="default: square (f450), racetrack (c172x)")
     p.add_argument("--airframe", default="f450", choices=AIRFRAMES, help="f450 quadcopter (default) "
                    "or the c172x fixed-wing (starts trimmed in flight; see sim/fixedwing.py)")
+    p.add_argument("--no-airspeed-fusion", action="store_true", help="fixed-wing: the stand-in EKF "
+                   "fuses no airspeed / synthetic sideslip (vision only)")
     p.add_argument("--seconds", type=float, default=300.0, help="sim time limit, s")
     p.add_argument("--mavlink-port", type=int, default=14560, help="UDP port the autopilot stand-in "
                    "listens on (127.0.0.1)")
@@ -73,7 +75,8 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"sim: {e}", file=sys.stderr)
         return 2
-    settings = SimSettings(mission=mission, airframe=args.airframe, t_max=args.seconds, fps=args.fps, seed=args.seed,
+    settings = SimSettings(mission=mission, airframe=args.airframe,
+                           fw_airspeed_fusion=not args.no_airspeed_fusion, t_max=args.seconds, fps=args.fps, seed=args.seed,
                            nav="truth" if args.open_loop else "ekf", autopilot=args.autopilot,
                            vision_floor_m=args.vision_floor, cov_mode=args.cov_mode)
     listen = args.zenoh_listen or f"tcp/127.0.0.1:{args.zenoh_port}"

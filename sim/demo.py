@@ -134,6 +134,8 @@ def add_demo_arguments(p) -> None:
     p.add_argument("--airframe", default="f450", choices=AIRFRAMES,
                    help="JSBSim airframe: f450 quadcopter (default) or c172x fixed-wing (starts "
                    "trimmed in flight at 100-120 m, 30 m/s, banked turns)")
+    p.add_argument("--no-airspeed-fusion", action="store_true", help="c172x: the stand-in EKF "
+                   "fuses no airspeed / synthetic sideslip (vision is its only aiding)")
     p.add_argument("--realtime", action="store_true", help="sim time follows the wall clock "
                    "(default: lockstep -- deterministic, waits for each frame's estimate)")
     p.add_argument("--open-loop", action="store_true", help="fly on the truth, only log the VO")
@@ -201,6 +203,8 @@ def build_commands(args, out: Path, pm: int, pz: int) -> tuple[list, list]:
         sim_cmd.append("--realtime")
     if args.open_loop:
         sim_cmd.append("--open-loop")
+    if getattr(args, "no_airspeed_fusion", False):
+        sim_cmd.append("--no-airspeed-fusion")
     if args.config:
         sim_cmd += ["--camera-config", args.config]
     comp_cmd = [py, "-m", "companion.cli", "run", "--mavlink", f"udpout:127.0.0.1:{pm}",

@@ -551,12 +551,41 @@ class FixedWingCore(_fw_core_base()):
         e._fake_pos = e.pos.copy()
         self.ahrs.align(0.0, tr.specific_force, tr.attitude[2])
         self._vision_aligned = False
+        self._air_every = max(1, int(round(s.physics_hz / 10.0)))       # air data at 10 Hz
+        self.air_stats = dict(tas_fused=0, tas_rejected=0, beta_fused=0, beta_rejected=0)
         self.vision_offset = np.zeros(3)
         # a range sample at t = 0, so that the frame captured at t = 0 has an altitude and the
         # VO's origin (its first keyframe) is the start point
         r = self.rf.sample(tr)
         self.last_range = r
         self.outbox.append(_sample("distance", 0.0, (r, self.rf.min_m, self.rf.max_m)))
+
+    def step(self) -> None:
+        super().step()
+        if self.s.fw_airspeed_fusion and self.k % self._air_every == 0 and self.ekf.initialized:
+            self._fuse_air_data(self.air.airspeed + float(self._pitot_rng.normal(0.0, self.PITOT_NOISE)))
+
+    def _fuse_air_data(self, tas: float) -> None:
+        """EKF3 on a plane fuses the true airspeed (EK3_EAS_M_NSE 1.4 m/s) and a synthetic
+        sideslip of zero; both bound the velocity error and so, through the specific force,
+        the tilt. Simplified: no wind states (the sim has no wind: airspeed = |v|), sideslip
+        fused as a body-y velocity of 0 +- 2 m/s (our autopilot's turns slip up to ~3 deg)."""
+        from sim.ekf import _skew
+        e = self.ekf
+        v = e.vel
+        sp = float(np.linalg.norm(v))
+        if sp < 10.0:
+            return
+        H = np.zeros((1, 15))
+        H[0, 3:6] = v / sp
+        ok_a = e._fuse(np.array([tas - sp]), H, np.array([1.4]), e.p.gate)
+        ry = e.R[:, 1]
+        H = np.zeros((1, 15))
+        H[0, 3:6] = ry
+        H[0, 6:9] = ry @ _skew(v)
+        ok_b = e._fuse(np.array([-float(ry @ v)]), H, np.array([2.0]), e.p.gate)
+        self.air_stats["tas_fused" if ok_a else "tas_rejected"] += 1
+        self.air_stats["beta_fused" if ok_b else "beta_rejected"] += 1
 
     def _control(self, t, s, nav):
         v_air = self.air.airspeed + float(self._pitot_rng.normal(0.0, self.PITOT_NOISE))
@@ -582,6 +611,7 @@ class FixedWingCore(_fw_core_base()):
     def metrics(self) -> dict:
         out = super().metrics()
         out["airframe"] = self.s.airframe
+        out["air_data_fusion"] = dict(self.air_stats, on=self.s.fw_airspeed_fusion)
         out["landing_error_m"] = None
         out["mission_complete"] = bool(self.runner.completed)
         if not self.log_truth:

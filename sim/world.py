@@ -63,6 +63,7 @@ class SimSettings:
     open_loop_aid: str = "gps"         # open loop: 'gps' (u-blox-class, 5 Hz pos + vel) or
     #                                    'precise' (truth + 0.1 m white at 10 Hz, RTK-like)
     airframe: str = "f450"             # 'f450' (SimCore) or 'c172x' (sim.fixedwing.FixedWingCore; make_core)
+    fw_airspeed_fusion: bool = True    # fixed-wing: the EKF fuses airspeed + synthetic sideslip (EKF3 on planes)
 
 
 @dataclass

@@ -115,3 +115,40 @@ def test_core_failsafe_without_vision():
     assert c.runner.phase == "failsafe"
     # holding its heading and height: wings level, no dive
     assert abs(math.degrees(c.truth.attitude[0])) < 10.0 and abs(-c.truth.position[2] - 120.0) < 30.0
+
+
+def _fly_detilt(air_data: bool):
+    """A VO that de-tilts with the EKF's own attitude (position error = height x tilt error, the
+    issue-6 loop), honest covariance; the EKF with or without airspeed + synthetic sideslip."""
+    c = make_core(SimSettings(airframe="c172x", mission="fw-short", fw_airspeed_fusion=air_data))
+    rng = np.random.default_rng(3)
+    queue = []
+
+    def d(R):
+        return R[:2, 2] / R[2, 2]
+    while not c.finished:
+        c.advance_to(c.camera.next_t)
+        if c.camera.due(c.t):
+            s = c.truth
+            h = -s.position[2]
+            p = s.position.copy()
+            p[:2] += rng.normal(0.0, 0.3, 2) + h * (d(s.R_nb) - d(c.ekf.R))
+            cov = np.zeros(21)
+            cov[0] = cov[6] = cov[11] = 0.3 ** 2 + (h * math.radians(1.5)) ** 2
+            queue.append((c.camera.last, p, cov))
+        while len(queue) > 1:
+            tc, p, cov = queue.pop(0)
+            c.fuse_vision(tc, p, cov, 0)
+        c.outbox.clear()
+    return c.metrics()
+
+
+def test_air_data_bounds_the_detilt_loop():
+    with_air = _fly_detilt(True)
+    without = _fly_detilt(False)
+    a, b = with_air["attitude_error_deg"], without["attitude_error_deg"]
+    assert with_air["air_data_fusion"]["tas_fused"] > 100 and without["air_data_fusion"]["tas_fused"] == 0
+    assert a["ekf_tilt_rms"] < 2.5 and with_air["estimator_error_m"]["horizontal_max"] < 15.0, (a, with_air["estimator_error_m"])
+    # without air data the loop drags the tilt (and the position) much further
+    assert b["ekf_tilt_rms"] > 2.0 * a["ekf_tilt_rms"], (a, b)
+    assert without["estimator_error_m"]["horizontal_max"] > 2.0 * with_air["estimator_error_m"]["horizontal_max"]
