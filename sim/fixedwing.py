@@ -18,8 +18,8 @@ downward camera rolls with every turn (a multicopter at 5 m/s hardly tilts).
   open loop) plus an airspeed (a pitot: truth + noise, independent of GPS and vision).
 * Missions (:data:`FW_MISSIONS`): ``racetrack`` (840 x 340 m at 120 m, 30 m/s: two 500 m legs and
   two half circles of r = 170 m flown at ~28 deg of bank; one lap plus the first leg again),
-  ``climb`` (the racetrack at 100 m, climbing to 200 m on the second leg and the far turn, then
-  the near turn and a leg at 200 m), ``fw-short`` (a leg, a 90 deg turn, a leg: for tests).
+  ``climb`` (the racetrack at 100 m, climbing to 200 m at <= 2.4 m/s over the second leg, the
+  second turn and the last leg), ``fw-short`` (a leg, a 90 deg turn, a leg: for tests).
   The path is a dense polyline (every ~5 m) with height and speed per point; waypoints are its
   named corners, reached when the TRUE track passes within their radius (25 m). Each mission is
   time-bounded (``t_max``).
@@ -196,8 +196,8 @@ class FixedWingAutopilot:
     """L1 lateral guidance + bank/rate loops + TECS-lite for :class:`FixedWing`.
 
     :meth:`update` (nav, airspeed m/s, reference point NED on the path L1 ahead, height command
-    m (up), speed command m/s, lateral specific force m/s^2) -> (aileron, elevator, rudder,
-    throttle) increments over the trim (throttle absolute).
+    m (up), speed command m/s, lateral specific force m/s^2, the path's climb rate m/s as feed-
+    forward) -> (aileron, elevator, rudder, throttle) increments over the trim (throttle absolute).
     """
 
     def __init__(self, trim: dict, gains: FwGains = FwGains(), dt: float = 1.0 / 200.0):
@@ -218,7 +218,7 @@ class FixedWingAutopilot:
         return max(g.l1_period * g.l1_damping * v / math.pi, 20.0)
 
     def update(self, nav: NavState, airspeed: float, ref_xy: np.ndarray, h_cmd: float, v_cmd: float,
-               ay: float = 0.0) -> tuple[float, float, float, float]:
+               ay: float = 0.0, hdot_ff: float = 0.0) -> tuple[float, float, float, float]:
         g, dt = self.g, self.dt
         roll, pitch, _ = nav.attitude
         p, q, r = nav.rates
@@ -256,7 +256,7 @@ class FixedWingAutopilot:
         self.vdot_f += (dt / 0.5) * ((self.v_f - v_prev) / dt - self.vdot_f)
         h = -nav.position[2]
         hdot = -nav.velocity[2]
-        hdot_cmd = max(min(g.k_h * (h_cmd - h), g.climb_max), -g.sink_max)
+        hdot_cmd = max(min(hdot_ff + g.k_h * (h_cmd - h), g.climb_max), -g.sink_max)
         vdot_cmd = max(min(g.k_v * (v_cmd - self.v_f), g.vdot_max), -g.vdot_max)
         e_h = hdot_cmd - hdot
         e_v = self.v_f / G * (vdot_cmd - self.vdot_f)
@@ -372,10 +372,11 @@ def _fw_racetrack() -> FwMission:
 
 def _fw_climb() -> FwMission:
     L, r, v = 500.0, 170.0, 30.0
-    segs = _racetrack_segments(L, r, [-100.0, -100.0, -160.0, -200.0, -200.0])
+    # 100 m in ~50 s at <= 2.4 m/s: within the c172x's climb at 30 m/s (TECS climb_max 2.5)
+    segs = _racetrack_segments(L, r, [-100.0, -100.0, -140.0, -180.0, -200.0])
     path = _build(segs, v)
-    return _mission("climb", path, 100.0, v, "racetrack at 100 m, climb to 200 m on the second leg "
-                    "and the far turn, a leg at 200 m")
+    return _mission("climb", path, 100.0, v, "racetrack at 100 m, climbing to 200 m over the second "
+                    "leg, the second turn and the last leg")
 
 
 def _fw_short() -> FwMission:
@@ -424,6 +425,7 @@ class FwRunner:
         self.land_xy = mission.path.points[-1][:2].copy()   # SimCore's metrics read it
         self.index = 1
         self._hold = None
+        self.climb_ff = 0.0         # the path's climb rate at the closest point, m/s (feed-forward)
 
     @property
     def done(self) -> bool:
@@ -450,6 +452,9 @@ class FwRunner:
             self.reached.append((self.index, t))
             self.index += 1
         s_ref = self._s[self.k] + l1
+        j0, j1 = max(self.k - 1, 0), min(self.k + 1, len(P) - 1)
+        ds = self._s[j1] - self._s[j0]
+        self.climb_ff = float(-(P[j1, 2] - P[j0, 2]) / ds * self.path.speed[self.k]) if ds > 0 else 0.0
         if self.k >= len(P) - 1 or (self.k >= len(P) - 3 and np.linalg.norm(P[-1, :2] - pos[:2]) < 10.0):
             self.phase = "done"
             self.completed = True
@@ -590,7 +595,7 @@ class FixedWingCore(_fw_core_base()):
     def _control(self, t, s, nav):
         v_air = self.air.airspeed + float(self._pitot_rng.normal(0.0, self.PITOT_NOISE))
         ref, h_cmd, v_cmd = self.runner.update(t, nav.position, nav.velocity, self.ctrl.l1_distance(v_air))
-        return self.ctrl.update(nav, v_air, ref, h_cmd, v_cmd, float(s.specific_force[1]))
+        return self.ctrl.update(nav, v_air, ref, h_cmd, v_cmd, float(s.specific_force[1]), self.runner.climb_ff)
 
     def prewarm_poses(self, h_home: float = 0.0) -> list:
         P = self.mission.path.points

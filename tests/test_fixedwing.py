@@ -32,7 +32,7 @@ def _fly_truth(name: str, dt: float = 1.0 / 200.0):
         s = air.state()
         nav = nav_from_truth(s)
         ref, hc, vc = run.update(air.t, nav.position, nav.velocity, ap.l1_distance(air.airspeed))
-        u = ap.update(nav, air.airspeed, ref, hc, vc, float(s.specific_force[1]))
+        u = ap.update(nav, air.airspeed, ref, hc, vc, float(s.specific_force[1]), run.climb_ff)
         assert all(np.isfinite(u))
         air.set_controls(*u)
         air.step()
