@@ -48,10 +48,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--map", metavar="PATH", help="orthophoto instead of the procedural terrain")
     p.add_argument("--mpp", type=float, default=0.05, help="metres per pixel of --map / terrain")
     p.add_argument("--preset", choices=("hard", "clean"), default="hard", help="renderer preset")
+    p.add_argument("--relief-m", type=float, default=3.0, help="procedural terrain: amplitude of "
+                   "its hills, m (0 = flat ground; the camera, rangefinder and gear all see it)")
     p.add_argument("--open-loop", action="store_true", help="fly on the truth, only log the vision")
     p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot")
     p.add_argument("--vision-floor", type=float, default=0.2, help="VISO_POS_M_NSE, m")
     p.add_argument("--cov-mode", choices=("ardupilot", "diagonal"), default="ardupilot")
+    p.add_argument("--height-source", choices=("baro", "rangefinder", "vision"), default="baro",
+                   help="the stand-in EKF's height source, like EK3_SRC1_POSZ (default baro; "
+                   "rangefinder = flat-ground range height, wrong over relief)")
+    p.add_argument("--hard-stops", action="store_true", help="legs start and stop at full speed "
+                   "(no WPNAV_ACCEL/WPNAV_JERK-like S-curve)")
+    p.add_argument("--ekf-noise", choices=("matched", "ek3"), default="matched",
+                   help="the stand-in EKF's process noise: matched to the simulated IMU (default) "
+                   "or EKF3's defaults (EK3_ACC_P_NSE 0.35 m/s^2, EK3_GYRO_P_NSE 0.015 rad/s)")
+    p.add_argument("--open-loop-aid", choices=("gps", "precise"), default="gps",
+                   help="--open-loop: the EKF's aiding (gps = u-blox-class 5 Hz position + "
+                   "velocity; precise = truth + 0.1 m at 10 Hz)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jpeg", type=int, metavar="QUALITY", help="JPEG frames on the bus (default raw gray8)")
     p.add_argument("--connect-timeout", type=float, default=60.0, help="s to wait for the companion")
@@ -78,14 +91,16 @@ def main(argv=None) -> int:
     settings = SimSettings(mission=mission, airframe=args.airframe,
                            fw_airspeed_fusion=not args.no_airspeed_fusion, t_max=args.seconds, fps=args.fps, seed=args.seed,
                            nav="truth" if args.open_loop else "ekf", autopilot=args.autopilot,
-                           vision_floor_m=args.vision_floor, cov_mode=args.cov_mode)
+                           vision_floor_m=args.vision_floor, cov_mode=args.cov_mode,
+                           height_source=args.height_source, hard_stops=args.hard_stops,
+                           open_loop_aid=args.open_loop_aid, ekf_noise=args.ekf_noise)
     listen = args.zenoh_listen or f"tcp/127.0.0.1:{args.zenoh_port}"
     opts = RunOptions(mavlink_port=args.mavlink_port, mavlink_host=args.mavlink_listen, zenoh_listen=(listen,), vehicle=args.vehicle,
                       lockstep=not args.realtime, connect_timeout_s=args.connect_timeout,
                       wait_companion=not args.no_wait, jpeg_quality=args.jpeg, max_speed=args.max_speed)
     try:
         # the fixed-wing's ~1000 tiles at 120 m over the racetrack do not fit the F450's 512
-        renderer, terrain = make_renderer(args.map, args.mpp, args.seed, args.preset,
+        renderer, terrain = make_renderer(args.map, args.mpp, args.seed, args.preset, args.relief_m,
                                           cache_tiles=512 if args.airframe == "f450" else 2048)
     except (OSError, ValueError) as e:
         print(f"sim: cannot load the terrain: {e}", file=sys.stderr)

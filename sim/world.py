@@ -64,6 +64,9 @@ class SimSettings:
     #                                    'precise' (truth + 0.1 m white at 10 Hz, RTK-like)
     airframe: str = "f450"             # 'f450' (SimCore) or 'c172x' (sim.fixedwing.FixedWingCore; make_core)
     fw_airspeed_fusion: bool = True    # fixed-wing: the EKF fuses airspeed + synthetic sideslip (EKF3 on planes)
+    hard_stops: bool = False           # True: no S-curve on the legs (the mission's wp_accel = 0)
+    ekf_noise: str = "matched"         # the EKF's process noise: 'matched' to the simulated IMU,
+    #                                    or 'ek3' = EKF3's defaults (EK3_ACC_P_NSE 0.35 m/s^2, ...)
 
 
 @dataclass
@@ -91,8 +94,12 @@ class SimCore:
             raise ValueError(f"height_source = {s.height_source!r}: choose baro, rangefinder or vision")
         if s.open_loop_aid not in ("gps", "precise"):
             raise ValueError(f"open_loop_aid = {s.open_loop_aid!r}: choose gps or precise")
+        if s.ekf_noise not in ("matched", "ek3"):
+            raise ValueError(f"ekf_noise = {s.ekf_noise!r}: choose matched or ek3")
+        from sim.ekf import EK3_PROCESS_NOISE
         self.ekf = InsEkf(EkfParams(imu_dt=1.0 / s.imu_hz, pos_noise_floor=s.vision_floor_m,
-                                    cov_mode=s.cov_mode, height_source=s.height_source))
+                                    cov_mode=s.cov_mode, height_source=s.height_source,
+                                    **(EK3_PROCESS_NOISE if s.ekf_noise == "ek3" else {})))
         self.ahrs = AttitudeFilter()
         self.k = 0
         self.imu_every = max(1, int(round(s.physics_hz / s.imu_hz)))
@@ -117,6 +124,9 @@ class SimCore:
     def _build_vehicle(self, s: SimSettings) -> None:
         """mission, airframe, controller, mission runner (the fixed-wing core overrides it)."""
         self.mission = get_mission(s.mission)
+        if s.hard_stops:
+            import dataclasses
+            self.mission = dataclasses.replace(self.mission, wp_accel=0.0, wp_jerk=0.0)
         dt = 1.0 / s.physics_hz
         self.air = F450(dt=dt)
         self.ctrl = CascadedController(dt=dt)
@@ -293,10 +303,14 @@ class SimCore:
             v = np.array([row[:6] for row in self.log_vision], float)
             ti = np.clip(np.searchsorted(tr[:, 0], v[:, 0]), 0, len(tr) - 1)
             verr = np.linalg.norm(v[:, 2:5] - tr[ti, 1:4], axis=1)
+            vh = np.linalg.norm(v[:, 2:4] - tr[ti, 1:3], axis=1)
+            vh = vh[-tr[ti, 3] > 1.0] if (-tr[ti, 3] > 1.0).any() else vh
             res = [row[6] for row in self.log_vision]
             out["vision"] = dict(received=len(v), fused=res.count("fused"), rejected=res.count("rejected"),
                                  resets=res.count("reset"),
                                  error_mean_m=round(float(verr.mean()), 3), error_max_m=round(float(verr.max()), 3),
+                                 error_horizontal_mean_m=round(float(vh.mean()), 3),
+                                 error_horizontal_max_m=round(float(vh.max()), 3),
                                  sigma_used_median_m=round(float(np.median(v[:, 5])), 3))
         out["ekf"] = dict(self.ekf.stats)
         out["failsafe"] = self.failsafe
@@ -380,14 +394,15 @@ def prewarm_poses(mission, h_home: float = 0.0, step_m: float = 6.0) -> list:
 
 
 def make_renderer(map_path: str | None = None, mpp: float = 0.05, seed: int = 0, preset: str = "hard",
-                  cache_tiles: int = 512):
-    """(renderer, terrain) over the procedural terrain or a user's orthophoto."""
+                  relief_m: float = 3.0, cache_tiles: int = 512):
+    """(renderer, terrain) over the procedural terrain (hills of +-``relief_m`` m; 0 = flat)
+    or a user's orthophoto; ``cache_tiles``: the tile atlas' capacity."""
     from sim.render import Renderer, RenderOptions
     from sim.terrain import OrthoTerrain, ProceduralTerrain
     # 512 tiles (~135 MB of atlas): the whole square mission's tiles at every level fit, so none
     # is evicted and made again (the default 192 made ~290 tiles over the square, ~30 ms each)
     terrain = (OrthoTerrain(map_path, mpp, cache_tiles=cache_tiles) if map_path
-               else ProceduralTerrain(seed=seed, mpp=mpp, cache_tiles=cache_tiles))
+               else ProceduralTerrain(seed=seed, mpp=mpp, cache_tiles=cache_tiles, relief_m=relief_m))
     opts = RenderOptions.hard(seed) if preset == "hard" else RenderOptions.clean()
     return Renderer(terrain, opts), terrain
 

@@ -41,12 +41,22 @@ def hessian_geometry(size: int) -> tuple:
     return (t, y0, y1, a1, a4, a5, a8, 1.0 / (t * (y1 - y0)), 1.0 / ((a4 - a1) * (a4 - a1)))
 
 
-def phase_split(S: np.ndarray, step: int) -> np.ndarray:
+def phase_split_size(shape: tuple, step: int) -> int:
+    """Number of elements of :func:`phase_split` of an integral image of ``shape``."""
+    H1, W1 = shape
+    return step * H1 * (-(-W1 // step))
+
+
+def phase_split(S: np.ndarray, step: int, scratch: np.ndarray | None = None) -> np.ndarray:
     """(step, H+1, ceil((W+1)/step)) column phases of ``S``: ``P[p, r, k] = S[r, p + k*step]``,
-    so a filter sampled every ``step`` columns reads contiguous memory (vectorisable)."""
+    so a filter sampled every ``step`` columns reads contiguous memory (vectorisable).
+    ``scratch``: a flat array of S's dtype with at least :func:`phase_split_size` elements to
+    fill instead of allocating."""
     H1, W1 = S.shape
     wp = -(-W1 // step)
-    P = np.empty((step, H1, wp), S.dtype)
+    n = step * H1 * wp
+    P = (np.empty((step, H1, wp), S.dtype) if scratch is None
+         else scratch[:n].reshape(step, H1, wp))
     for p in range(step):
         col = S[:, p::step]
         P[p, :, :col.shape[1]] = col
@@ -54,7 +64,7 @@ def phase_split(S: np.ndarray, step: int) -> np.ndarray:
     return P
 
 
-@njit(fastmath=True, **_NB)
+@njit(**_NB)
 def hessian_layer(P, H1, W1, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_xy, out):
     """Fill ``out`` (H//step, W//step) float32 with det(H) = Dxx*Dyy - 0.81*Dxy**2 of one layer;
     entries whose filter does not fit in the image are set to 0.
@@ -64,6 +74,8 @@ def hessian_layer(P, H1, W1, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_
     area as OpenCV does); Dyy likewise transposed; Dxy = 4 boxes +1,-1,-1,+1 / box area.
     The inner loop runs along a row with flat unsigned offsets (contiguous per column phase)
     and keeps the box sums in int32 (exact: a box sum is < 2**31) so LLVM vectorises it.
+    No fastmath (no FMA contraction), so that :func:`_det_at` (the same entry alone) gives
+    bit-identical values; the speed is the same.
     """
     R, C = out.shape
     if size > H1 - 1 or size > W1 - 1:
@@ -132,20 +144,72 @@ def hessian_layer(P, H1, W1, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_
 
 
 @njit(**_NB)
-def hessian_octave(P, H1, W1, step, geom, fgeom, out):
+def hessian_octave(P, H1, W1, step, geom, fgeom, out, lazy):
     """All layers of one octave: ``out[l]`` = :func:`hessian_layer` with ``geom[l]`` = (size, t,
     y0, y1, a1, a4, a5, a8) int64 and ``fgeom[l]`` = (inv_xx, inv_xy) (one call instead of one
-    per layer)."""
-    for l in range(out.shape[0]):
+    per layer). ``lazy``: the outer layers (0 and L+1), which the NMS only reads as neighbours of
+    the middle layers' candidates, are left uncomputed (not even written: less memory traffic);
+    ``find_maxima`` computes their entries where needed (:func:`_det_at`), tracking them in a
+    byte mask."""
+    nl = out.shape[0]
+    for l in range(nl):
+        if lazy and (l == 0 or l == nl - 1):
+            continue
         g = geom[l]
         hessian_layer(P, H1, W1, g[0], step, g[1], g[2], g[3], g[4], g[5], g[6], g[7],
                       fgeom[l, 0], fgeom[l, 1], out[l])
 
 
-@njit(inline="always", **_NB)
-def _cv(P, r, c, step):
-    """Contiguous view of integral row r from column c on, sampled every ``step`` columns."""
-    return P[c % step, r, c // step:]
+@njit(**_NB)
+def _corner_offsets(g, W1):
+    """(32,) uint64 flat offsets in the (., W1) integral image of the 32 box corners of the
+    layer geometry ``g`` = (size, t, y0, y1, a1, a4, a5, a8), relative to the filter's top-left
+    (the same corners, in the same order, as :func:`hessian_layer`)."""
+    size, t, y0, y1, a1, a4, a5, a8 = g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7]
+    t2 = 2 * t
+    rc = ((y0, 0), (y1, size), (y1, 0), (y0, size), (y0, t), (y1, t2), (y1, t), (y0, t2),
+          (0, y0), (size, y1), (size, y0), (0, y1), (t, y0), (t2, y1), (t2, y0), (t, y1),
+          (a1, a1), (a4, a4), (a4, a1), (a1, a4), (a1, a5), (a4, a8), (a4, a5), (a1, a8),
+          (a5, a1), (a8, a4), (a8, a1), (a5, a4), (a5, a5), (a8, a8), (a8, a5), (a5, a8))
+    off = np.empty(32, np.uint64)
+    for k in range(32):
+        off[k] = np.uint64(rc[k][0] * W1 + rc[k][1])
+    return off
+
+
+@njit(**_NB)
+def _det_at(Sf, H1, W1, i, j, step, size, off, inv_xx, inv_xy):
+    """Entry (i, j) of the layer of filter ``size`` sampled every ``step`` px (``off`` =
+    :func:`_corner_offsets`), computed alone from the flat integral image ``Sf`` (H1 x W1)
+    exactly as :func:`hessian_layer` computes it (same integer sums, same float32 operations:
+    bit-identical); 0 where the filter does not fit."""
+    if size > H1 - 1 or size > W1 - 1:
+        return np.float32(0.0)
+    m = (size // 2) // step
+    ii = i - m
+    jj = j - m
+    if ii < 0 or jj < 0 or ii > (H1 - 1 - size) // step or jj > (W1 - 1 - size) // step:
+        return np.float32(0.0)
+    q = np.uint64(ii * step * W1 + jj * step)
+    dxx = np.float32(_narrow(_narrow(Sf[q + off[0]] + Sf[q + off[1]] - Sf[q + off[2]] - Sf[q + off[3]], Sf) - 3 * _narrow(Sf[q + off[4]] + Sf[q + off[5]] - Sf[q + off[6]] - Sf[q + off[7]], Sf), Sf)) * np.float32(inv_xx)
+    dyy = np.float32(_narrow(_narrow(Sf[q + off[8]] + Sf[q + off[9]] - Sf[q + off[10]] - Sf[q + off[11]], Sf) - 3 * _narrow(Sf[q + off[12]] + Sf[q + off[13]] - Sf[q + off[14]] - Sf[q + off[15]], Sf), Sf)) * np.float32(inv_xx)
+    dxy = np.float32(_narrow(_narrow(Sf[q + off[16]] + Sf[q + off[17]] - Sf[q + off[18]] - Sf[q + off[19]], Sf) - _narrow(Sf[q + off[20]] + Sf[q + off[21]] - Sf[q + off[22]] - Sf[q + off[23]], Sf)
+                             - _narrow(Sf[q + off[24]] + Sf[q + off[25]] - Sf[q + off[26]] - Sf[q + off[27]], Sf) + _narrow(Sf[q + off[28]] + Sf[q + off[29]] - Sf[q + off[30]] - Sf[q + off[31]], Sf), Sf)) * np.float32(inv_xy)
+    return dxx * dyy - np.float32(0.81) * dxy * dxy
+
+
+@njit(**_NB)
+def _fill3x3(D, done, Sf, H1, W1, i, j, step, size, off, inv_xx, inv_xy):
+    """Compute the not-yet-computed entries (``done`` == 0) of the 3x3 neighbourhood of (i, j)
+    of a lazy layer ``D`` (memoised: ``D`` and ``done`` updated); returns how many."""
+    n = 0
+    for di in range(-1, 2):
+        for dj in range(-1, 2):
+            if done[i + di, j + dj] == 0:
+                D[i + di, j + dj] = _det_at(Sf, H1, W1, i + di, j + dj, step, size, off, inv_xx, inv_xy)
+                done[i + di, j + dj] = 1
+                n += 1
+    return n
 
 
 def _narrow(v, like):
@@ -157,24 +221,6 @@ def _narrow_ov(v, like):
     if isinstance(like, types.Array) and like.dtype == types.int32:
         return lambda v, like: np.int32(v)
     return lambda v, like: v
-
-
-@njit(fastmath=True, inline="always", **_NB)
-def _box(a, b, c, d, k):
-    return _narrow(a[k] + b[k] - c[k] - d[k], a)
-
-
-@njit(fastmath=True, **_NB)
-def _hrow(A0, A1, A2, A3, B0, B1, B2, B3, C0, C1, C2, C3, D0, D1, D2, D3,
-          E0, E1, E2, E3, F0, F1, F2, F3, G0, G1, G2, G3, Q0, Q1, Q2, Q3,
-          nj, fxx, fxy, orow):
-    k081 = np.float32(0.81)
-    for j in range(nj):
-        dxx = np.float32(_box(A0, A1, A2, A3, j) - 3 * _box(B0, B1, B2, B3, j)) * fxx
-        dyy = np.float32(_box(C0, C1, C2, C3, j) - 3 * _box(D0, D1, D2, D3, j)) * fxx
-        dxy = np.float32(_box(E0, E1, E2, E3, j) - _box(F0, F1, F2, F3, j)
-                         - _box(G0, G1, G2, G3, j) + _box(Q0, Q1, Q2, Q3, j)) * fxy
-        orow[j] = dxx * dyy - k081 * dxy * dxy
 
 
 @njit(**_NB)
@@ -208,11 +254,11 @@ def _solve3(A, b, M):
 
 
 @njit(**_NB)
-def _nms_candidates(D1, margin, thr, flag, cand):
-    """Flat indices into ``D1`` (R, C) of the entries in rows/columns margin .. -margin-1 that
-    are above ``thr`` and above their 4 neighbours in the layer, in row-major order, into
-    ``cand`` (capacity >= R*C/2 + 1: strict maxima of 4-neighbourhoods cannot be adjacent);
-    returns their number. Per row: a branch-free (vectorised) flag pass with flat unsigned
+def _nms_candidates(D1, margin, i0, i1, thr, flag, cand):
+    """Flat indices into ``D1`` (R, C) of the entries in rows i0 .. i1-1 and columns
+    margin .. -margin-1 that are above ``thr`` and above their 4 neighbours in the layer, in
+    row-major order, into ``cand`` (capacity >= (i1-i0)*C/2 + 1: strict maxima of
+    4-neighbourhoods cannot be adjacent); returns their number. Per row: a branch-free (vectorised) flag pass with flat unsigned
     indices, then a scan of the flags 8 at a time (``flag`` uint8, a multiple of 8 long)."""
     R, C = D1.shape
     D1f = D1.ravel()
@@ -227,7 +273,7 @@ def _nms_candidates(D1, margin, thr, flag, cand):
     cu = np.uint64(C)
     nju = np.uint64(nj)
     n = 0
-    for i in range(margin, R - margin):
+    for i in range(i0, i1):
         rb = np.uint64(i * C + margin)
         for q in range(nju):
             pq = rb + q
@@ -245,23 +291,54 @@ def _nms_candidates(D1, margin, thr, flag, cand):
 
 
 @njit(**_NB)
-def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0):
+def _whole_layer(S, step, g, fg, out):
+    """One whole layer (:func:`hessian_layer`) from the integral image, column phases made here
+    (the lazy NMS's fallback at low thresholds)."""
+    H1, W1 = S.shape
+    if step == 1:
+        P = S.reshape((1, H1, W1))
+    else:
+        wp = (W1 + step - 1) // step
+        P = np.zeros((step, H1, wp), S.dtype)
+        for r in range(H1):
+            for c in range(W1):
+                P[c % step, r, c // step] = S[r, c]
+    hessian_layer(P, H1, W1, g[0], step, g[1], g[2], g[3], g[4], g[5], g[6], g[7], fg[0], fg[1], out)
+
+
+@njit(**_NB)
+def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0, S, geom, fgeom, lazy, done,
+                full_factor, stats):
     """3x3x3 non-maximum suppression + Brown-Lowe interpolation over the middle layers of one octave.
 
     ``dets`` (L+2, R, C) float32. Writes candidates from row ``n0`` on: ``out_f[n] = (x, y, size,
     response)``, ``out_i[n] = (octave, layer size, sum_i, sum_j)`` (filter top-left for the mask
     test). Returns the new row count, or -1 when the output arrays are full.
+
+    Lazy outer layers: ``lazy[l]`` (int64) >= 0 means layer l (0 or L+1) is computed only where
+    ``done[0 if l == 0 else 1]`` (uint8, (2, R, C)) is set, and counts the entries computed so
+    far; -1 = complete. A candidate is tested against its own layer and the computed neighbour
+    layer first; only if it survives are the 3x3 entries it needs in a lazy layer computed
+    (:func:`_fill3x3`, memoised in ``dets`` and ``done``).
+    Once more than ``full_factor`` x (entries of the layer) have been computed one by one (low
+    thresholds: one entry alone costs ~20x its share of the vectorised layer), the rest of the
+    layer is computed whole (:func:`_whole_layer`) and
+    ``lazy[l]`` set to -1. ``stats`` (2,) int64: += entries computed one by one, layers
+    computed whole.
     """
     nl = dets.shape[0]
     R = dets.shape[1]
     C = dets.shape[2]
+    H1, W1 = S.shape
+    Sf = S.ravel()
     n = n0
     cap = out_f.shape[0]
     A = np.empty((3, 3))
     b = np.empty(3)
     M = np.empty((3, 4))
     flag = np.zeros(8 * ((max(C, 1) + 7) // 8), np.uint8)
-    cand = np.empty(R * C // 2 + 1, np.int64)
+    band = 32                       # rows per candidate batch (small scratch, no big allocation)
+    cand = np.empty(band * C // 2 + 1, np.int64)
     for l in range(1, nl - 1):
         size = sizes[l]
         margin = (sizes[l + 1] // 2) // step + 1
@@ -271,61 +348,99 @@ def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0):
         nj = C - 2 * margin
         if nj <= 0:
             continue
-        # vectorised pre-pass: above threshold and above its 4 neighbours in the layer
-        nc = _nms_candidates(D1, margin, thr, flag, cand)
-        for ic in range(nc):
-            i = cand[ic] // C
-            j = cand[ic] - i * C
-            v = D1[i, j]
-            if not (v > D1[i - 1, j - 1] and v > D1[i - 1, j + 1]
-                    and v > D1[i + 1, j - 1] and v > D1[i + 1, j + 1]):
-                continue
-            ismax = True
-            for di in range(-1, 2):
-                for dj in range(-1, 2):
-                    ismax &= v > D0[i + di, j + dj]
-            if not ismax:
-                continue
-            for di in range(-1, 2):
-                for dj in range(-1, 2):
-                    ismax &= v > D2[i + di, j + dj]
-            if not ismax:
-                continue
-            # Brown & Lowe: one Newton step on a 3D quadratic (central differences)
-            b[0] = -(D1[i, j + 1] - D1[i, j - 1]) / 2.0
-            b[1] = -(D1[i + 1, j] - D1[i - 1, j]) / 2.0
-            b[2] = -(D2[i, j] - D0[i, j]) / 2.0
-            dxy = (D1[i + 1, j + 1] - D1[i + 1, j - 1] - D1[i - 1, j + 1] + D1[i - 1, j - 1]) / 4.0
-            dxs = (D2[i, j + 1] - D2[i, j - 1] - D0[i, j + 1] + D0[i, j - 1]) / 4.0
-            dys = (D2[i + 1, j] - D2[i - 1, j] - D0[i + 1, j] + D0[i - 1, j]) / 4.0
-            A[0, 0] = D1[i, j - 1] - 2.0 * v + D1[i, j + 1]
-            A[1, 1] = D1[i - 1, j] - 2.0 * v + D1[i + 1, j]
-            A[2, 2] = D0[i, j] - 2.0 * v + D2[i, j]
-            A[0, 1] = dxy
-            A[1, 0] = dxy
-            A[0, 2] = dxs
-            A[2, 0] = dxs
-            A[1, 2] = dys
-            A[2, 1] = dys
-            ok, x0, x1, x2 = _solve3(A, b, M)
-            if not ok or (x0 == 0.0 and x1 == 0.0 and x2 == 0.0):
-                continue
-            if abs(x0) > 1.0 or abs(x1) > 1.0 or abs(x2) > 1.0:
-                continue
-            if n >= cap:
-                return -1
-            sum_i = step * (i - (size // 2) // step)
-            sum_j = step * (j - (size // 2) // step)
-            ds = size - sizes[l - 1]
-            out_f[n, 0] = sum_j + (size - 1) * 0.5 + x0 * step
-            out_f[n, 1] = sum_i + (size - 1) * 0.5 + x1 * step
-            out_f[n, 2] = np.rint(size + x2 * ds)
-            out_f[n, 3] = v
-            out_i[n, 0] = octave
-            out_i[n, 1] = size
-            out_i[n, 2] = sum_i
-            out_i[n, 3] = sum_j
-            n += 1
+        lz0 = lazy[l - 1] >= 0
+        lz2 = lazy[l + 1] >= 0
+        budget = full_factor * (R * C)
+        off0 = _corner_offsets(geom[l - 1], W1)
+        off2 = _corner_offsets(geom[l + 1], W1)
+        sz0 = geom[l - 1, 0]
+        sz2 = geom[l + 1, 0]
+        for i0 in range(margin, R - margin, band):
+            # vectorised pre-pass: above threshold and above its 4 neighbours in the layer
+            nc = _nms_candidates(D1, margin, i0, min(i0 + band, R - margin), thr, flag, cand)
+            for ic in range(nc):
+                i = cand[ic] // C
+                j = cand[ic] - i * C
+                v = D1[i, j]
+                if not (v > D1[i - 1, j - 1] and v > D1[i - 1, j + 1]
+                        and v > D1[i + 1, j - 1] and v > D1[i + 1, j + 1]):
+                    continue
+                ismax = True
+                if not lz0:
+                    for di in range(-1, 2):
+                        for dj in range(-1, 2):
+                            ismax &= v > D0[i + di, j + dj]
+                    if not ismax:
+                        continue
+                if not lz2:
+                    for di in range(-1, 2):
+                        for dj in range(-1, 2):
+                            ismax &= v > D2[i + di, j + dj]
+                    if not ismax:
+                        continue
+                if lz0:
+                    nf = _fill3x3(D0, done[0], Sf, H1, W1, i, j, step, sz0, off0, fgeom[l - 1, 0], fgeom[l - 1, 1])
+                    stats[0] += nf
+                    lazy[l - 1] += nf
+                    if lazy[l - 1] > budget:
+                        _whole_layer(S, step, geom[l - 1], fgeom[l - 1], D0)
+                        lazy[l - 1] = -1
+                        lz0 = False
+                        stats[1] += 1
+                    for di in range(-1, 2):
+                        for dj in range(-1, 2):
+                            ismax &= v > D0[i + di, j + dj]
+                    if not ismax:
+                        continue
+                if lz2:
+                    nf = _fill3x3(D2, done[1], Sf, H1, W1, i, j, step, sz2, off2, fgeom[l + 1, 0], fgeom[l + 1, 1])
+                    stats[0] += nf
+                    lazy[l + 1] += nf
+                    if lazy[l + 1] > budget:
+                        _whole_layer(S, step, geom[l + 1], fgeom[l + 1], D2)
+                        lazy[l + 1] = -1
+                        lz2 = False
+                        stats[1] += 1
+                    for di in range(-1, 2):
+                        for dj in range(-1, 2):
+                            ismax &= v > D2[i + di, j + dj]
+                    if not ismax:
+                        continue
+                # Brown & Lowe: one Newton step on a 3D quadratic (central differences)
+                b[0] = -(D1[i, j + 1] - D1[i, j - 1]) / 2.0
+                b[1] = -(D1[i + 1, j] - D1[i - 1, j]) / 2.0
+                b[2] = -(D2[i, j] - D0[i, j]) / 2.0
+                dxy = (D1[i + 1, j + 1] - D1[i + 1, j - 1] - D1[i - 1, j + 1] + D1[i - 1, j - 1]) / 4.0
+                dxs = (D2[i, j + 1] - D2[i, j - 1] - D0[i, j + 1] + D0[i, j - 1]) / 4.0
+                dys = (D2[i + 1, j] - D2[i - 1, j] - D0[i + 1, j] + D0[i - 1, j]) / 4.0
+                A[0, 0] = D1[i, j - 1] - 2.0 * v + D1[i, j + 1]
+                A[1, 1] = D1[i - 1, j] - 2.0 * v + D1[i + 1, j]
+                A[2, 2] = D0[i, j] - 2.0 * v + D2[i, j]
+                A[0, 1] = dxy
+                A[1, 0] = dxy
+                A[0, 2] = dxs
+                A[2, 0] = dxs
+                A[1, 2] = dys
+                A[2, 1] = dys
+                ok, x0, x1, x2 = _solve3(A, b, M)
+                if not ok or (x0 == 0.0 and x1 == 0.0 and x2 == 0.0):
+                    continue
+                if abs(x0) > 1.0 or abs(x1) > 1.0 or abs(x2) > 1.0:
+                    continue
+                if n >= cap:
+                    return -1
+                sum_i = step * (i - (size // 2) // step)
+                sum_j = step * (j - (size // 2) // step)
+                ds = size - sizes[l - 1]
+                out_f[n, 0] = sum_j + (size - 1) * 0.5 + x0 * step
+                out_f[n, 1] = sum_i + (size - 1) * 0.5 + x1 * step
+                out_f[n, 2] = np.rint(size + x2 * ds)
+                out_f[n, 3] = v
+                out_i[n, 0] = octave
+                out_i[n, 1] = size
+                out_i[n, 2] = sum_i
+                out_i[n, 3] = sum_j
+                n += 1
     return n
 
 
@@ -593,7 +708,6 @@ def describe_kernel(img, xs, ys, sizes, angles, upright, extended, round8, DW, o
     Upright: the axis-aligned window OpenCV uses for U-SURF (direction 270 deg)."""
     H, W = img.shape
     P = 20
-    dsize = out.shape[1]
     maxwin = 1
     for k in range(xs.shape[0]):
         s = np.float32(sizes[k]) * np.float32(1.2) / np.float32(9.0)
@@ -673,74 +787,8 @@ def describe_kernel(img, xs, ys, sizes, angles, upright, extended, round8, DW, o
                     elif acc > 255:
                         acc = 255.0
                 patch[dy, dx] = acc
-        for i in range(P):
-            for j in range(P):
-                dw = DW[i, j]
-                DXa[i, j] = (patch[i, j + 1] - patch[i, j] + patch[i + 1, j + 1] - patch[i + 1, j]) * dw
-                DYa[i, j] = (patch[i + 1, j] - patch[i, j] + patch[i + 1, j + 1] - patch[i, j + 1]) * dw
-        for q in range(dsize):
-            out[k, q] = 0.0
-        sq = 0.0
-        o = 0
-        for i in range(4):
-            for j in range(4):
-                if extended:
-                    v0 = 0.0
-                    v1 = 0.0
-                    v2 = 0.0
-                    v3 = 0.0
-                    v4 = 0.0
-                    v5 = 0.0
-                    v6 = 0.0
-                    v7 = 0.0
-                    for y in range(i * 5, i * 5 + 5):
-                        for x in range(j * 5, j * 5 + 5):
-                            tx = DXa[y, x]
-                            ty = DYa[y, x]
-                            if ty >= 0:
-                                v0 += tx
-                                v1 += abs(tx)
-                            else:
-                                v2 += tx
-                                v3 += abs(tx)
-                            if tx >= 0:
-                                v4 += ty
-                                v5 += abs(ty)
-                            else:
-                                v6 += ty
-                                v7 += abs(ty)
-                    out[k, o] = v0
-                    out[k, o + 1] = v1
-                    out[k, o + 2] = v2
-                    out[k, o + 3] = v3
-                    out[k, o + 4] = v4
-                    out[k, o + 5] = v5
-                    out[k, o + 6] = v6
-                    out[k, o + 7] = v7
-                    sq += v0 * v0 + v1 * v1 + v2 * v2 + v3 * v3 + v4 * v4 + v5 * v5 + v6 * v6 + v7 * v7
-                    o += 8
-                else:
-                    v0 = 0.0
-                    v1 = 0.0
-                    v2 = 0.0
-                    v3 = 0.0
-                    for y in range(i * 5, i * 5 + 5):
-                        for x in range(j * 5, j * 5 + 5):
-                            tx = DXa[y, x]
-                            ty = DYa[y, x]
-                            v0 += tx
-                            v1 += ty
-                            v2 += abs(tx)
-                            v3 += abs(ty)
-                    out[k, o] = v0
-                    out[k, o + 1] = v1
-                    out[k, o + 2] = v2
-                    out[k, o + 3] = v3
-                    sq += v0 * v0 + v1 * v1 + v2 * v2 + v3 * v3
-                    o += 4
-        sc = 1.0 / (math.sqrt(sq) + 1.1920929e-07)
-        for q in range(dsize):
-            out[k, q] *= sc
+        _gradients(patch, DW, DXa, DYa)
+        _accumulate(DXa, DYa, extended, out, k)
 
 
 @njit(fastmath=True, inline="always", **_NB)
@@ -958,21 +1006,16 @@ def _sample_level(imf, H, W, sh, x0, y0, cc, cs, U, V, patch, O, FX, FY, P4):
 
 
 @njit(fastmath=True, **_NB)
-def describe_levels_kernel(L, L2, S, xs, ys, sizes, angles, lev, upright, extended, DW, UV, out):
+def describe_levels_kernel(buf, lv, li, S, xs, ys, sizes, angles, upright, extended, DW, UV, out):
     """SURF descriptor, fast approximation of OpenCV's (see ``describe_kernel``), constant cost
-    per keypoint. OpenCV's patch pixel is (up to uint8 rounding) the image convolved with its
-    bilinear tent and then averaged over a c x c cell (c = window/patch ratio ~ s), rotated.
-    Here: bilinear samples, at the same 21x21 rotated centres, of the box-filtered image
-    ``L[lev[k]-1]`` = box_b * image, i.e. box_b * tent, b chosen by ``describe.level_choice`` so
-    that the kernel's second moment is nearest OpenCV's; ``lev[k] < 0``: the same on the
-    half-resolution image (2x2 means) ``L2[-lev[k]-1]`` (pixel k there is centred at full-res
-    2k + 0.5). ``lev[k] == 0``: the cell is larger than the largest level;
-    :func:`_patch_integral` is used. ``UV`` (2, 441) float32 = patch column/row
-    offsets from the centre. Needs H, W >= 2."""
-    H = L.shape[1]
-    W = L.shape[2]
-    H2 = L2.shape[1]
-    W2 = L2.shape[2]
+    per keypoint: the 21x21 patch pixels are bilinear samples, at OpenCV's rotated patch-pixel
+    centres, of one pre-smoothed level of the image (``describe.smoothed_levels``).
+
+    Levels are packed in the flat ``buf``; ``lv[j]`` = (offset, H, W, r): level j is an H x W
+    image at resolution 1/r (r x r block means, pixel k centred at full-res r k + (r-1)/2),
+    Gaussian-smoothed. ``li[k]`` = level of keypoint k, or -1: exact box means from the
+    integral image ``S`` (:func:`_patch_integral`; images too small for a level). ``UV`` (2, 441)
+    float32 = patch column/row offsets from the centre. Levels need H, W >= 2."""
     P = 20
     patch = np.empty((P + 1, P + 1), np.float32)
     pf = patch.ravel()
@@ -984,15 +1027,15 @@ def describe_levels_kernel(L, L2, S, xs, ys, sizes, angles, lev, upright, extend
     O = np.empty(441, np.int32)
     FX = np.empty(441, np.float32)
     FY = np.empty(441, np.float32)
-    P4 = np.empty((4, 441), L.dtype)
+    P4 = np.empty((4, 441), buf.dtype)
     for k in range(xs.shape[0]):
         s = np.float32(sizes[k]) * np.float32(1.2) / np.float32(9.0)
         ws = int((P + 1) * s)
         if ws < 1:
             ws = 1
         c = ws / float(P + 1)
-        b = lev[k]
-        if b == 0:
+        j = li[k]
+        if j < 0:
             _patch_integral(S, xs[k], ys[k], angles[k], c, upright, patch)
         else:
             x0 = xs[k]
@@ -1008,12 +1051,13 @@ def describe_levels_kernel(L, L2, S, xs, ys, sizes, angles, lev, upright, extend
                 d = angles[k] * (math.pi / 180.0)
                 sin_d = -math.sin(d)
                 cos_d = math.cos(d)
-            sh = 0.5 if b % 2 == 0 else 0.0      # even boxes are centred half a pixel up-left
-            if b > 0:
-                _sample_level(L[b - 1].ravel(), H, W, sh, x0, y0, c * cos_d, c * sin_d, U, V, pf, O, FX, FY, P4)
-            else:
-                _sample_level(L2[-b - 1].ravel(), H2, W2, sh, 0.5 * (x0 - 0.5), 0.5 * (y0 - 0.5),
-                              0.5 * c * cos_d, 0.5 * c * sin_d, U, V, pf, O, FX, FY, P4)
+            o = lv[j, 0]
+            h = lv[j, 1]
+            w = lv[j, 2]
+            r = float(lv[j, 3])
+            sh = -(r - 1.0) / (2.0 * r)
+            _sample_level(buf[o:o + h * w], h, w, sh, x0 / r, y0 / r, c * cos_d / r,
+                          c * sin_d / r, U, V, pf, O, FX, FY, P4)
         if extended:
             _gradients(patch, DW, DXa, DYa)
             _accumulate(DXa, DYa, extended, out, k)
@@ -1021,10 +1065,12 @@ def describe_levels_kernel(L, L2, S, xs, ys, sizes, angles, lev, upright, extend
             _grad_acc64(patch, DW, acc, out, k)
 
 
-@njit(fastmath=True, **_NB)
+@njit(fastmath=True, inline="always", **_NB)
 def _accumulate(DXa, DYa, extended, out, k):
     """4x4 sub-regions of 5x5 gradients -> (sum dx, sum dy, sum |dx|, sum |dy|) per region
-    (extended: sums split by the sign of the other component), unit length."""
+    (extended: sums split by the sign of the other component), unit length. The one helper
+    of the exact, integral and level descriptor kernels (64-d level path: the fused
+    :func:`_grad_acc64`)."""
     dsize = out.shape[1]
     sq = 0.0
     o = 0

@@ -20,6 +20,12 @@ __all__ = ["HessianPyramid", "responses", "detect", "check_image", "check_pyrami
 _ORI_RADIUS = 6
 _ORI_SIGMA = 2.5
 _INT32_LIMIT = (2 ** 31 - 1) // 255
+# Outer layers (0 and L+1 of each octave) are only neighbours in the NMS: computed lazily, at
+# the 3x3 neighbourhoods of the middle layers' surviving candidates (memoised). Once more than
+# _LAZY_FULL x (its entries) of a layer were computed one by one, the rest is computed whole
+# (low thresholds; one entry alone costs ~20x its share of the vectorised layer).
+_LAZY = True
+_LAZY_FULL = 1.0 / 16
 
 
 def check_image(image, name: str = "image") -> np.ndarray:
@@ -113,7 +119,9 @@ class HessianPyramid:
     asked so far are cached, sorted by response, so a higher threshold is a prefix of them.
 
     Attributes: ``image`` (validated), ``sum`` (integral), ``octaves``, ``layers``,
-    ``dets[o]`` (layers+2, H>>o, W>>o) float32 and ``sizes[o]`` (filter sizes) per octave.
+    ``dets[o]`` (layers+2, H>>o, W>>o) float32 and ``sizes[o]`` (filter sizes) per octave. The
+    outer layers (0, layers+1) are computed lazily by the NMS: ``computed(o)`` says which
+    entries are valid, ``complete()`` computes the rest.
     """
 
     def __init__(self, image, octaves: int = 4, layers: int = 3):
@@ -124,16 +132,33 @@ class HessianPyramid:
         H, W = self.shape
         self.dets: list[np.ndarray] = []
         self.sizes: list[np.ndarray] = []
+        self._geom: list[tuple] = []
+        self._lazy: list[np.ndarray] = []
+        self._done: list[np.ndarray] = []      # per octave: which entries of layers 0, L+1 exist
+        self.lazy_stats = np.zeros(2, np.int64)   # entries computed one by one, whole layers
         H1, W1 = self.sum.shape
+        # one allocation for all layers and one scratch for the column phases: few, equal-sized
+        # large blocks per frame let the allocator reuse them (no fresh pages to fault in)
+        shapes = [(self.layers + 2, H >> o, W >> o) for o in range(self.octaves)]
+        offs = np.cumsum([0] + [int(np.prod(sh)) for sh in shapes])
+        self._buf = np.empty(int(offs[-1]), np.float32)
+        pscratch = np.empty(max([K.phase_split_size(self.sum.shape, 1 << o)
+                                 for o in range(1, self.octaves)], default=0), self.sum.dtype)
         for o in range(self.octaves):
             step = 1 << o
             sizes = np.array([(9 + 6 * l) << o for l in range(self.layers + 2)], np.int64)
-            d = np.empty((self.layers + 2, H // step, W // step), np.float32)
-            P = self.sum[None] if step == 1 else K.phase_split(self.sum, step)
+            d = self._buf[offs[o]:offs[o + 1]].reshape(shapes[o])
+            P = self.sum[None] if step == 1 else K.phase_split(self.sum, step, pscratch)
             geom, fgeom = _octave_geometry(tuple(int(v) for v in sizes))
-            K.hessian_octave(P, H1, W1, step, geom, fgeom, d)
+            K.hessian_octave(P, H1, W1, step, geom, fgeom, d, _LAZY)
+            lz = np.full(self.layers + 2, -1, np.int64)     # -1: complete, >= 0: lazy
+            if _LAZY:
+                lz[0] = lz[-1] = 0
+            self._done.append(np.zeros((2,) + shapes[o][1:] if _LAZY else (2, 1, 1), np.uint8))
             self.dets.append(d)
             self.sizes.append(sizes)
+            self._geom.append((geom, fgeom))
+            self._lazy.append(lz)
         self._floor = np.inf          # candidates cached for responses > _floor
         self._cf = np.zeros((0, 4), np.float32)
         self._ci = np.zeros((0, 4), np.int64)
@@ -141,6 +166,25 @@ class HessianPyramid:
         self._neg_resp = np.zeros(0, np.float32)
         self._mask_cache: tuple | None = None
         self.nms_passes = 0           # how often the NMS ran (tests/benchmarks)
+
+    def computed(self, o: int) -> np.ndarray:
+        """(L+2, H>>o, W>>o) bool: which entries of ``dets[o]`` hold their response (all of the
+        middle layers; of the lazy outer layers only those the NMS needed so far)."""
+        m = np.ones(self.dets[o].shape, np.bool_)
+        for k, l in ((0, 0), (1, self.layers + 1)):
+            if self._lazy[o][l] >= 0:
+                m[l] = self._done[o][k] != 0
+        return m
+
+    def complete(self) -> None:
+        """Compute the still lazy entries of the outer layers, so that ``dets`` holds the
+        whole pyramid (tests, inspection; detection does not need it)."""
+        H1, W1 = self.sum.shape
+        for o in range(self.octaves):
+            geom, fgeom = self._geom[o]
+            for l in np.flatnonzero(self._lazy[o] >= 0):
+                K._whole_layer(self.sum, 1 << o, geom[l], fgeom[l], self.dets[o][l])
+                self._lazy[o][l] = -1
 
     # ------------------------------------------------------------------------------------
     def _ensure(self, thr: float) -> None:
@@ -154,7 +198,9 @@ class HessianPyramid:
             for o in range(self.octaves):
                 if self.dets[o].shape[1] < 3 or self.dets[o].shape[2] < 3:
                     continue
-                n = K.find_maxima(self.dets[o], self.sizes[o], 1 << o, o, np.float32(thr), cf, ci, n)
+                n = K.find_maxima(self.dets[o], self.sizes[o], 1 << o, o, np.float32(thr), cf, ci, n,
+                                  self.sum, *self._geom[o], self._lazy[o], self._done[o],
+                                  _LAZY_FULL, self.lazy_stats)
                 if n < 0:
                     break
             if n >= 0:
