@@ -79,6 +79,13 @@ class FixedWing:
             fdm.set_debug_level(0)
             if not fdm.load_model(model):
                 raise RuntimeError(f"JSBSim could not load the bundled {model!r} model")
+            # c172x declares a CSV output (JSBout172B.csv in the cwd): none
+            import os
+            try:
+                fdm.set_output_filename(0, os.devnull)
+            except Exception:
+                pass
+            fdm.disable_output()
         self.fdm = fdm
         self.model = model
         fdm.set_dt(dt)
