@@ -34,7 +34,7 @@ from sim.ekf import AttitudeFilter, EkfParams, InsEkf
 from sim.missions import MissionRunner, get_mission, waypoints_reached
 from sim.sensors import Baro, CameraClock, Compass, Gps, Imu, ImuSpec, Rangefinder
 
-__all__ = ["SimSettings", "SimCore", "run_world"]
+__all__ = ["SimSettings", "SimCore", "run_world", "make_core"]
 
 
 @dataclass
@@ -62,6 +62,8 @@ class SimSettings:
     height_source: str = "baro"        # the stand-in EKF's EK3_SRC1_POSZ: baro, rangefinder, vision
     open_loop_aid: str = "gps"         # open loop: 'gps' (u-blox-class, 5 Hz pos + vel) or
     #                                    'precise' (truth + 0.1 m white at 10 Hz, RTK-like)
+    airframe: str = "f450"             # 'f450' (SimCore) or 'c172x' (sim.fixedwing.FixedWingCore; make_core)
+    fw_airspeed_fusion: bool = True    # fixed-wing: the EKF fuses airspeed + synthetic sideslip (EKF3 on planes)
     hard_stops: bool = False           # True: no S-curve on the legs (the mission's wp_accel = 0)
     arm_delay_s: float = 5.0           # on the ground, motors idle, this long after boot before the
     #                                    take-off: the EKF learns its gyro biases there (constant-
@@ -83,14 +85,7 @@ class SimCore:
     def __init__(self, s: SimSettings, ground: Callable[[float, float], float] | None = None):
         self.s = s
         self.ground = ground if s.relief else None
-        self.mission = get_mission(s.mission)
-        if s.hard_stops:
-            import dataclasses
-            self.mission = dataclasses.replace(self.mission, wp_accel=0.0, wp_jerk=0.0)
-        dt = 1.0 / s.physics_hz
-        self.air = F450(dt=dt)
-        self.ctrl = CascadedController(dt=dt)
-        self.runner = MissionRunner(self.mission, t_start=s.arm_delay_s)
+        self._build_vehicle(s)
         rng = np.random.default_rng(s.seed)
         self.imu = Imu(ImuSpec(), np.random.default_rng(rng.integers(1 << 31)))
         self.rf = Rangefinder(max_m=s.rangefinder_max_m, glitch_prob=s.rangefinder_glitch,
@@ -131,6 +126,29 @@ class SimCore:
         self.failsafe = ""
         self._gps_rng = np.random.default_rng(rng.integers(1 << 31))
         self.gps = Gps(rng=np.random.default_rng(rng.integers(1 << 31)))
+
+    def _build_vehicle(self, s: SimSettings) -> None:
+        """mission, airframe, controller, mission runner (the fixed-wing core overrides it)."""
+        self.mission = get_mission(s.mission)
+        if s.hard_stops:
+            import dataclasses
+            self.mission = dataclasses.replace(self.mission, wp_accel=0.0, wp_jerk=0.0)
+        dt = 1.0 / s.physics_hz
+        self.air = F450(dt=dt)
+        self.ctrl = CascadedController(dt=dt)
+        self.runner = MissionRunner(self.mission, t_start=s.arm_delay_s)
+
+    def _control(self, t: float, s: TrueState, nav: NavState) -> tuple:
+        """Mission runner + controller -> the airframe's actuator commands (set_motors)."""
+        near_ground = self.last_range is None and self.rf.true_range(s) < self.rf.min_m
+        sp, ff, yaw, idle = self.runner.update(t, nav.position, nav.velocity[2], near_ground)
+        if not self.ekf.initialized or t < self.s.arm_delay_s:
+            idle = True
+        return self.ctrl.update(nav, sp, yaw, ff, idle)
+
+    def prewarm_poses(self, h_home: float = 0.0) -> list:
+        """Camera positions to render before take-off (terrain tiles), see :func:`prewarm_poses`."""
+        return prewarm_poses(self.mission, h_home)
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -207,11 +225,7 @@ class SimCore:
             # where it believes it is (flying a mission on dead reckoning is how it crashes)
             self.failsafe = f"no vision fused for {t - self.ekf.last_aid_t:.1f} s at t = {t:.1f} s: landing"
             self.runner.land_now(nav_xy=self.ekf.pos[:2], z=self.ekf.pos[2])
-        near_ground = self.last_range is None and self.rf.true_range(s) < self.rf.min_m
-        sp, ff, yaw, idle = self.runner.update(t, nav.position, nav.velocity[2], near_ground)
-        if not self.ekf.initialized or t < self.s.arm_delay_s:
-            idle = True
-        u = self.ctrl.update(nav, sp, yaw, ff, idle)
+        u = self._control(t, s, nav)
         if not all(np.isfinite(u)):
             raise FloatingPointError(f"controller output not finite at t = {t:.3f} s (EKF position "
                                      f"{self.ekf.pos.tolist()}, attitude {self.ekf.attitude})")
@@ -321,6 +335,16 @@ def _wrap(a):
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
+def make_core(settings: SimSettings, ground: Callable[[float, float], float] | None = None) -> SimCore:
+    """The core for ``settings.airframe``: SimCore (F450) or sim.fixedwing.FixedWingCore."""
+    if settings.airframe == "f450":
+        return SimCore(settings, ground=ground)
+    from sim.fixedwing import AIRFRAMES, FixedWingCore
+    if settings.airframe not in AIRFRAMES:
+        raise ValueError(f"airframe = {settings.airframe!r}: choose one of {', '.join(AIRFRAMES)}")
+    return FixedWingCore(settings, ground=ground)
+
+
 
 # ================================================================================================
 # The async shell: renderer + Zenoh frame bus + MAVLink stand-in around SimCore
@@ -383,15 +407,15 @@ def prewarm_poses(mission, h_home: float = 0.0, step_m: float = 6.0) -> list:
 
 
 def make_renderer(map_path: str | None = None, mpp: float = 0.05, seed: int = 0, preset: str = "hard",
-                  relief_m: float = 3.0):
+                  relief_m: float = 3.0, cache_tiles: int = 512):
     """(renderer, terrain) over the procedural terrain (hills of +-``relief_m`` m; 0 = flat)
-    or a user's orthophoto."""
+    or a user's orthophoto; ``cache_tiles``: the tile atlas' capacity."""
     from sim.render import Renderer, RenderOptions
     from sim.terrain import OrthoTerrain, ProceduralTerrain
     # 512 tiles (~135 MB of atlas): the whole square mission's tiles at every level fit, so none
     # is evicted and made again (the default 192 made ~290 tiles over the square, ~30 ms each)
-    terrain = (OrthoTerrain(map_path, mpp, cache_tiles=512) if map_path
-               else ProceduralTerrain(seed=seed, mpp=mpp, cache_tiles=512, relief_m=relief_m))
+    terrain = (OrthoTerrain(map_path, mpp, cache_tiles=cache_tiles) if map_path
+               else ProceduralTerrain(seed=seed, mpp=mpp, cache_tiles=cache_tiles, relief_m=relief_m))
     opts = RenderOptions.hard(seed) if preset == "hard" else RenderOptions.clean()
     return Renderer(terrain, opts), terrain
 
@@ -420,7 +444,7 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
 
         def ground(n, e):
             return float(np.asarray(terrain.height(np.array([n]), np.array([e]))).reshape(-1)[0]) - h_home
-    core = SimCore(settings, ground=ground)
+    core = make_core(settings, ground)
     wall0 = time.monotonic()
     realtime = not opts.lockstep
 
@@ -558,7 +582,7 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
             # make the mission's terrain tiles while the companion starts (in a thread; the
             # flight starts once both are done)
             import concurrent.futures
-            poses = prewarm_poses(core.mission, h_home)
+            poses = core.prewarm_poses(h_home)
 
             def _warm():
                 t0 = time.perf_counter()
