@@ -110,6 +110,38 @@ def test_lazy_outer_layers_equal_full_computation(img, monkeypatch, layers, thr)
     assert all(lazy.computed(o).all() for o in range(lazy.octaves))
 
 
+@pytest.mark.parametrize("layers,thr,noise", [(3, 300, False), (2, 1500, False), (3, 0.0, True)])
+def test_threshold_up_front_fused_equals_two_pass(img, monkeypatch, layers, thr, noise):
+    """With the threshold known up front (detect), the Hessian rows and the NMS run fused in
+    bands: the same keypoints (bit-identical), the same layers, the same re-thresholding as
+    computing the pyramid first and thresholding it afterwards. On noise at threshold 0 the
+    candidates overflow a small first output buffer: the fallback NMS at the first query gives
+    the same result."""
+    import importlib
+    surf_detect = importlib.import_module("companion.surf.detect")
+    src = np.random.default_rng(5).integers(0, 256, (240, 320), dtype=np.uint8) if noise else img
+    two = HessianPyramid(src, 4, layers)
+    if noise:
+        monkeypatch.setattr(surf_detect, "_NMS_CAP", 64)
+    fused = HessianPyramid(src, 4, layers, threshold=thr)
+    if noise:
+        assert fused.floor == np.inf and fused.nms_passes == 0       # overflowed: deferred
+    else:
+        assert fused.floor == thr and fused.nms_passes == 1
+    for t in (thr, thr / 3):                 # the fused threshold, then a lower one (refill)
+        kt, kf = two.keypoints(t), fused.keypoints(t)
+        assert len(kt) == len(kf) > 0
+        for f in ("x", "y", "size", "response", "angle", "laplacian", "octave"):
+            assert np.array_equal(getattr(kt, f), getattr(kf, f)), f
+    k = detect(src, thr, layers=layers)
+    assert np.array_equal(k.response, two.keypoints(thr).response)
+    for o in range(two.octaves):
+        assert np.array_equal(two.dets[o][1:-1], fused.dets[o][1:-1])   # middle layers
+    two.complete()
+    fused.complete()
+    assert all(np.array_equal(a, b) for a, b in zip(two.dets, fused.dets))
+
+
 def test_mask(img):
     mask = np.zeros_like(img)
     mask[100:380, 150:500] = 255

@@ -4,8 +4,9 @@ Measured in one run (ratios against ORB from the same run, interleaved round by 
 the machines are shared and noisy):
 - per image, at the threshold that gives ~N keypoints: detect (pyramid + NMS + orientation),
   describe, total, and the stages (NMS = pyramid+NMS minus pyramid, as the NMS computes the
-  lazy outer-layer entries it needs); ORB(1000) detectAndCompute; exact (OpenCV-procedure)
-  descriptor for comparison;
+  lazy outer-layer entries it needs; pyramid+NMS and total with the threshold known up front,
+  i.e. the fused banded Hessian + NMS that detect() uses); ORB(1000) detectAndCompute; exact
+  (OpenCV-procedure) descriptor for comparison;
 - the in-frame adaptive loop's cost over one detection (from a far-off start and in steady state);
 - all adaptive modes on a sequence of warped aerial views: ms/frame, share of frames with N in
   the band (after the first 3), mean N and passes; fixed low threshold as the paper's baseline;
@@ -127,9 +128,9 @@ def run(args) -> dict:
 
         def stage_pyr_nms():
             # a fresh pyramid each time: the NMS computes the lazy outer-layer entries it needs
-            # (memoised in the pyramid), so re-running it on one pyramid would not count them
-            p = HessianPyramid(img)
-            p._ensure(thr)
+            # (memoised in the pyramid), so re-running it on one pyramid would not count them;
+            # threshold known up front: Hessian rows and NMS fused in bands (as detect())
+            HessianPyramid(img, threshold=thr)
 
         def stage_ori():
             a = np.zeros(len(kp))
@@ -138,7 +139,7 @@ def run(args) -> dict:
                           kp.size.astype(np.float64), _APT, _APTW, a, v)
 
         def ours_total():
-            p = HessianPyramid(img)
+            p = HessianPyramid(img, threshold=thr)
             k = p.keypoints(thr)
             return describe(img, k, sum_image=p.sum)
 

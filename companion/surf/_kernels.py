@@ -20,6 +20,7 @@ from numba import njit, types
 from numba.extending import overload
 
 _NB = dict(cache=True, nogil=True)
+_NMS_BAND = 32                 # NMS rows per candidate batch (small scratch)
 
 
 def _rnd(v: float) -> int:
@@ -77,10 +78,17 @@ def hessian_layer(P, H1, W1, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_
     No fastmath (no FMA contraction), so that :func:`_det_at` (the same entry alone) gives
     bit-identical values; the speed is the same.
     """
-    R, C = out.shape
+    ni = _hessian_zero(H1, W1, size, step, out)
+    _hessian_rows(P, H1, W1, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_xy, out, 0, ni)
+
+
+@njit(**_NB)
+def _hessian_zero(H1, W1, size, step, out):
+    """Zero the entries of ``out`` whose filter does not fit in the image; returns the number
+    ni of rows (0 .. ni-1, stored at out row i + m) :func:`_hessian_rows` computes."""
     if size > H1 - 1 or size > W1 - 1:
         out[:, :] = 0.0
-        return
+        return 0
     ni = 1 + (H1 - 1 - size) // step
     nj = 1 + (W1 - 1 - size) // step
     m = (size // 2) // step
@@ -88,6 +96,19 @@ def hessian_layer(P, H1, W1, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_
     out[m + ni:, :] = 0.0
     out[:, :m] = 0.0
     out[:, m + nj:] = 0.0
+    return ni
+
+
+@njit(**_NB)
+def _hessian_rows(P, H1, W1, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_xy, out, i0, i1):
+    """Rows i0 .. i1-1 (of the ni rows of :func:`_hessian_zero`; out rows i + m) of
+    :func:`hessian_layer` (the same operations: bit-identical whichever rows are computed
+    together)."""
+    if size > H1 - 1 or size > W1 - 1:
+        return
+    ni = 1 + (H1 - 1 - size) // step
+    nj = 1 + (W1 - 1 - size) // step
+    m = (size // 2) // step
     fxx = np.float32(inv_xx)
     fxy = np.float32(inv_xy)
     k081 = np.float32(0.81)
@@ -130,7 +151,7 @@ def hessian_layer(P, H1, W1, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_
     c30 = np.uint64((a5 % step) * plane + (a8) * wp + (a5 // step))
     c31 = np.uint64((a8 % step) * plane + (a5) * wp + (a8 // step))
     nju = np.uint64(nj)
-    for i in range(ni):
+    for i in range(max(i0, 0), min(i1, ni)):
         base = np.uint64(i * step * wp)
         orow = out[i + m]
         mo = np.uint64(m)
@@ -158,6 +179,50 @@ def hessian_octave(P, H1, W1, step, geom, fgeom, out, lazy):
         g = geom[l]
         hessian_layer(P, H1, W1, g[0], step, g[1], g[2], g[3], g[4], g[5], g[6], g[7],
                       fgeom[l, 0], fgeom[l, 1], out[l])
+
+
+@njit(**_NB)
+def hessian_nms_octave(P, H1, W1, step, geom, fgeom, dets, sizes, octave, thr, out_f, out_i, n0,
+                       S, lazy, done, full_factor, stats, band):
+    """:func:`hessian_octave` (lazy outer layers) and :func:`find_maxima` at ``thr`` fused: the
+    middle layers are computed in bands of ``band`` rows, and each band's NMS runs right after
+    the rows it needs (its rows + 1), while they and the integral image rows are still in cache.
+    Same layers, same candidates as the two calls (candidate order differs: bands outer, layers
+    inner; the caller sorts them). Returns the candidate count, or -1 when ``out_f``/``out_i``
+    are full (the layers are completed all the same)."""
+    nl = dets.shape[0]
+    R = dets.shape[1]
+    C = dets.shape[2]
+    ni = np.zeros(nl, np.int64)
+    m = np.zeros(nl, np.int64)
+    nxt = np.zeros(nl, np.int64)
+    for l in range(1, nl - 1):
+        ni[l] = _hessian_zero(H1, W1, geom[l, 0], step, dets[l])
+        m[l] = (geom[l, 0] // 2) // step
+    n = n0
+    A = np.empty((3, 3))
+    b = np.empty(3)
+    M = np.empty((3, 4))
+    flag = np.zeros(8 * ((max(C, 1) + 7) // 8), np.uint8)
+    cand = np.empty(_NMS_BAND * C // 2 + 1, np.int64)
+    for r0 in range(0, R, band):
+        r1 = min(r0 + band, R)
+        for l in range(1, nl - 1):
+            # out rows <= r1 (the NMS of rows < r1 reads row r1): rows i < r1 + 1 - m
+            i1 = min(ni[l], r1 + 1 - m[l])
+            if i1 > nxt[l]:
+                g = geom[l]
+                _hessian_rows(P, H1, W1, g[0], step, g[1], g[2], g[3], g[4], g[5], g[6], g[7],
+                              fgeom[l, 0], fgeom[l, 1], dets[l], nxt[l], i1)
+                nxt[l] = i1
+        if n < 0 or R < 3 or C < 3:
+            continue
+        for l in range(1, nl - 1):
+            n = _nms_rows(dets, sizes, step, octave, thr, out_f, out_i, n, S, geom, fgeom, lazy,
+                          done, full_factor, stats, l, r0, r1, A, b, M, flag, cand)
+            if n < 0:
+                break
+    return n
 
 
 @njit(**_NB)
@@ -331,118 +396,131 @@ def find_maxima(dets, sizes, step, octave, thr, out_f, out_i, n0, S, geom, fgeom
     nl = dets.shape[0]
     R = dets.shape[1]
     C = dets.shape[2]
-    H1, W1 = S.shape
-    Sf = S.ravel()
     n = n0
-    cap = out_f.shape[0]
     A = np.empty((3, 3))
     b = np.empty(3)
     M = np.empty((3, 4))
     flag = np.zeros(8 * ((max(C, 1) + 7) // 8), np.uint8)
-    band = 32                       # rows per candidate batch (small scratch, no big allocation)
-    cand = np.empty(band * C // 2 + 1, np.int64)
+    cand = np.empty(_NMS_BAND * C // 2 + 1, np.int64)
     for l in range(1, nl - 1):
-        size = sizes[l]
-        margin = (sizes[l + 1] // 2) // step + 1
-        D0 = dets[l - 1]
-        D1 = dets[l]
-        D2 = dets[l + 1]
-        nj = C - 2 * margin
-        if nj <= 0:
-            continue
-        lz0 = lazy[l - 1] >= 0
-        lz2 = lazy[l + 1] >= 0
-        budget = full_factor * (R * C)
-        off0 = _corner_offsets(geom[l - 1], W1)
-        off2 = _corner_offsets(geom[l + 1], W1)
-        sz0 = geom[l - 1, 0]
-        sz2 = geom[l + 1, 0]
-        for i0 in range(margin, R - margin, band):
-            # vectorised pre-pass: above threshold and above its 4 neighbours in the layer
-            nc = _nms_candidates(D1, margin, i0, min(i0 + band, R - margin), thr, flag, cand)
-            for ic in range(nc):
-                i = cand[ic] // C
-                j = cand[ic] - i * C
-                v = D1[i, j]
-                if not (v > D1[i - 1, j - 1] and v > D1[i - 1, j + 1]
-                        and v > D1[i + 1, j - 1] and v > D1[i + 1, j + 1]):
+        n = _nms_rows(dets, sizes, step, octave, thr, out_f, out_i, n, S, geom, fgeom, lazy, done,
+                      full_factor, stats, l, 0, R, A, b, M, flag, cand)
+        if n < 0:
+            return -1
+    return n
+
+
+@njit(**_NB)
+def _nms_rows(dets, sizes, step, octave, thr, out_f, out_i, n, S, geom, fgeom, lazy, done,
+              full_factor, stats, l, r0, r1, A, b, M, flag, cand):
+    """:func:`find_maxima` of middle layer ``l`` on rows r0 .. r1-1 (clipped to its margins;
+    scratch passed in). Returns the new row count, or -1 when the output arrays are full."""
+    R = dets.shape[1]
+    C = dets.shape[2]
+    H1, W1 = S.shape
+    Sf = S.ravel()
+    cap = out_f.shape[0]
+    size = sizes[l]
+    margin = (sizes[l + 1] // 2) // step + 1
+    D0 = dets[l - 1]
+    D1 = dets[l]
+    D2 = dets[l + 1]
+    nj = C - 2 * margin
+    if nj <= 0:
+        return n
+    lz0 = lazy[l - 1] >= 0
+    lz2 = lazy[l + 1] >= 0
+    budget = full_factor * (R * C)
+    off0 = _corner_offsets(geom[l - 1], W1)
+    off2 = _corner_offsets(geom[l + 1], W1)
+    sz0 = geom[l - 1, 0]
+    sz2 = geom[l + 1, 0]
+    for i0 in range(max(margin, r0), min(R - margin, r1), _NMS_BAND):
+        # vectorised pre-pass: above threshold and above its 4 neighbours in the layer
+        nc = _nms_candidates(D1, margin, i0, min(i0 + _NMS_BAND, R - margin, r1), thr, flag, cand)
+        for ic in range(nc):
+            i = cand[ic] // C
+            j = cand[ic] - i * C
+            v = D1[i, j]
+            if not (v > D1[i - 1, j - 1] and v > D1[i - 1, j + 1]
+                    and v > D1[i + 1, j - 1] and v > D1[i + 1, j + 1]):
+                continue
+            ismax = True
+            if not lz0:
+                for di in range(-1, 2):
+                    for dj in range(-1, 2):
+                        ismax &= v > D0[i + di, j + dj]
+                if not ismax:
                     continue
-                ismax = True
-                if not lz0:
-                    for di in range(-1, 2):
-                        for dj in range(-1, 2):
-                            ismax &= v > D0[i + di, j + dj]
-                    if not ismax:
-                        continue
-                if not lz2:
-                    for di in range(-1, 2):
-                        for dj in range(-1, 2):
-                            ismax &= v > D2[i + di, j + dj]
-                    if not ismax:
-                        continue
-                if lz0:
-                    nf = _fill3x3(D0, done[0], Sf, H1, W1, i, j, step, sz0, off0, fgeom[l - 1, 0], fgeom[l - 1, 1])
-                    stats[0] += nf
-                    lazy[l - 1] += nf
-                    if lazy[l - 1] > budget:
-                        _whole_layer(S, step, geom[l - 1], fgeom[l - 1], D0)
-                        lazy[l - 1] = -1
-                        lz0 = False
-                        stats[1] += 1
-                    for di in range(-1, 2):
-                        for dj in range(-1, 2):
-                            ismax &= v > D0[i + di, j + dj]
-                    if not ismax:
-                        continue
-                if lz2:
-                    nf = _fill3x3(D2, done[1], Sf, H1, W1, i, j, step, sz2, off2, fgeom[l + 1, 0], fgeom[l + 1, 1])
-                    stats[0] += nf
-                    lazy[l + 1] += nf
-                    if lazy[l + 1] > budget:
-                        _whole_layer(S, step, geom[l + 1], fgeom[l + 1], D2)
-                        lazy[l + 1] = -1
-                        lz2 = False
-                        stats[1] += 1
-                    for di in range(-1, 2):
-                        for dj in range(-1, 2):
-                            ismax &= v > D2[i + di, j + dj]
-                    if not ismax:
-                        continue
-                # Brown & Lowe: one Newton step on a 3D quadratic (central differences)
-                b[0] = -(D1[i, j + 1] - D1[i, j - 1]) / 2.0
-                b[1] = -(D1[i + 1, j] - D1[i - 1, j]) / 2.0
-                b[2] = -(D2[i, j] - D0[i, j]) / 2.0
-                dxy = (D1[i + 1, j + 1] - D1[i + 1, j - 1] - D1[i - 1, j + 1] + D1[i - 1, j - 1]) / 4.0
-                dxs = (D2[i, j + 1] - D2[i, j - 1] - D0[i, j + 1] + D0[i, j - 1]) / 4.0
-                dys = (D2[i + 1, j] - D2[i - 1, j] - D0[i + 1, j] + D0[i - 1, j]) / 4.0
-                A[0, 0] = D1[i, j - 1] - 2.0 * v + D1[i, j + 1]
-                A[1, 1] = D1[i - 1, j] - 2.0 * v + D1[i + 1, j]
-                A[2, 2] = D0[i, j] - 2.0 * v + D2[i, j]
-                A[0, 1] = dxy
-                A[1, 0] = dxy
-                A[0, 2] = dxs
-                A[2, 0] = dxs
-                A[1, 2] = dys
-                A[2, 1] = dys
-                ok, x0, x1, x2 = _solve3(A, b, M)
-                if not ok or (x0 == 0.0 and x1 == 0.0 and x2 == 0.0):
+            if not lz2:
+                for di in range(-1, 2):
+                    for dj in range(-1, 2):
+                        ismax &= v > D2[i + di, j + dj]
+                if not ismax:
                     continue
-                if abs(x0) > 1.0 or abs(x1) > 1.0 or abs(x2) > 1.0:
+            if lz0:
+                nf = _fill3x3(D0, done[0], Sf, H1, W1, i, j, step, sz0, off0, fgeom[l - 1, 0], fgeom[l - 1, 1])
+                stats[0] += nf
+                lazy[l - 1] += nf
+                if lazy[l - 1] > budget:
+                    _whole_layer(S, step, geom[l - 1], fgeom[l - 1], D0)
+                    lazy[l - 1] = -1
+                    lz0 = False
+                    stats[1] += 1
+                for di in range(-1, 2):
+                    for dj in range(-1, 2):
+                        ismax &= v > D0[i + di, j + dj]
+                if not ismax:
                     continue
-                if n >= cap:
-                    return -1
-                sum_i = step * (i - (size // 2) // step)
-                sum_j = step * (j - (size // 2) // step)
-                ds = size - sizes[l - 1]
-                out_f[n, 0] = sum_j + (size - 1) * 0.5 + x0 * step
-                out_f[n, 1] = sum_i + (size - 1) * 0.5 + x1 * step
-                out_f[n, 2] = np.rint(size + x2 * ds)
-                out_f[n, 3] = v
-                out_i[n, 0] = octave
-                out_i[n, 1] = size
-                out_i[n, 2] = sum_i
-                out_i[n, 3] = sum_j
-                n += 1
+            if lz2:
+                nf = _fill3x3(D2, done[1], Sf, H1, W1, i, j, step, sz2, off2, fgeom[l + 1, 0], fgeom[l + 1, 1])
+                stats[0] += nf
+                lazy[l + 1] += nf
+                if lazy[l + 1] > budget:
+                    _whole_layer(S, step, geom[l + 1], fgeom[l + 1], D2)
+                    lazy[l + 1] = -1
+                    lz2 = False
+                    stats[1] += 1
+                for di in range(-1, 2):
+                    for dj in range(-1, 2):
+                        ismax &= v > D2[i + di, j + dj]
+                if not ismax:
+                    continue
+            # Brown & Lowe: one Newton step on a 3D quadratic (central differences)
+            b[0] = -(D1[i, j + 1] - D1[i, j - 1]) / 2.0
+            b[1] = -(D1[i + 1, j] - D1[i - 1, j]) / 2.0
+            b[2] = -(D2[i, j] - D0[i, j]) / 2.0
+            dxy = (D1[i + 1, j + 1] - D1[i + 1, j - 1] - D1[i - 1, j + 1] + D1[i - 1, j - 1]) / 4.0
+            dxs = (D2[i, j + 1] - D2[i, j - 1] - D0[i, j + 1] + D0[i, j - 1]) / 4.0
+            dys = (D2[i + 1, j] - D2[i - 1, j] - D0[i + 1, j] + D0[i - 1, j]) / 4.0
+            A[0, 0] = D1[i, j - 1] - 2.0 * v + D1[i, j + 1]
+            A[1, 1] = D1[i - 1, j] - 2.0 * v + D1[i + 1, j]
+            A[2, 2] = D0[i, j] - 2.0 * v + D2[i, j]
+            A[0, 1] = dxy
+            A[1, 0] = dxy
+            A[0, 2] = dxs
+            A[2, 0] = dxs
+            A[1, 2] = dys
+            A[2, 1] = dys
+            ok, x0, x1, x2 = _solve3(A, b, M)
+            if not ok or (x0 == 0.0 and x1 == 0.0 and x2 == 0.0):
+                continue
+            if abs(x0) > 1.0 or abs(x1) > 1.0 or abs(x2) > 1.0:
+                continue
+            if n >= cap:
+                return -1
+            sum_i = step * (i - (size // 2) // step)
+            sum_j = step * (j - (size // 2) // step)
+            ds = size - sizes[l - 1]
+            out_f[n, 0] = sum_j + (size - 1) * 0.5 + x0 * step
+            out_f[n, 1] = sum_i + (size - 1) * 0.5 + x1 * step
+            out_f[n, 2] = np.rint(size + x2 * ds)
+            out_f[n, 3] = v
+            out_i[n, 0] = octave
+            out_i[n, 1] = size
+            out_i[n, 2] = sum_i
+            out_i[n, 3] = sum_j
+            n += 1
     return n
 
 
@@ -563,6 +641,8 @@ def orientation(S, xs, ys, sizes, apt, aptw, angles, valid):
     loy = np.zeros(72)
     DX = np.zeros((5, 72))
     DY = np.zeros((5, 72))
+    DXf = DX.ravel()             # views (C-contiguous)
+    DYf = DY.ravel()
     X = np.empty(ns)
     Y = np.empty(ns)
     A = np.empty(ns, np.int64)
@@ -612,10 +692,16 @@ def orientation(S, xs, ys, sizes, apt, aptw, angles, valid):
             X[na] = vx
             Y[na] = vy
             na += 1
-        # angles of all samples in one branch-free (vectorisable) loop, whole degrees
+        # angles of all samples in one branch-free (vectorisable) loop, whole degrees, and
+        # their bin (see below) as a flat index r * 72 + b into DX/DY; x // 5 = (x * 13108)
+        # >> 16 for 0 <= x < 400 (a signed // would stop the vectorisation)
         for q in range(na):
             ia = int(_atan2_deg_nb(Y[q], X[q]) + 0.5)
-            A[q] = ia - 360 * (ia >= 360)
+            ia -= 360 * (ia >= 360)
+            bq = ((ia + 2) * 13108) >> 16
+            r = ia - 5 * bq + 2
+            bq -= 72 * (bq >= 72)
+            A[q] = r * 72 + bq
         if na == 0:
             valid[k] = False
             continue
@@ -629,12 +715,9 @@ def orientation(S, xs, ys, sizes, apt, aptw, angles, valid):
         DX[:, :] = 0.0
         DY[:, :] = 0.0
         for q in range(na):
-            ia = A[q]
-            bq = (ia + 2) // 5
-            r = ia - 5 * bq + 2
-            bq -= 72 * (bq >= 72)
-            DX[r, bq] += X[q]
-            DY[r, bq] += Y[q]
+            kq = A[q]
+            DXf[kq] += X[q]
+            DYf[kq] += Y[q]
         for q in range(72):
             lox[q] = DX[0, q] + DX[1, q]
             loy[q] = DY[0, q] + DY[1, q]

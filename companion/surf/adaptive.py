@@ -159,9 +159,16 @@ class SurfDetector:
         mask = _check_mask(mask, img.shape)
         cfg = self.adaptive
         ctl = self.controller
-        pyr = HessianPyramid(img, self.surf.octaves, self.surf.layers)
-        dist = self._window_mask(mask)
         mode = cfg.mode
+        # the first threshold each mode queries is known up front: the pyramid then runs that
+        # NMS fused with the Hessian rows (cache-resident bands; same result, less time). The
+        # grid mode queries lower thresholds first: unfused.
+        first = None
+        if cfg.grid == (0, 0) or cfg.grid[0] <= 0:
+            first = {"fixed": float(cfg.initial), "per-frame": ctl.h, "in-frame": ctl.h,
+                     "one-pass": max(ctl.h * cfg.k, cfg.h_min)}.get(mode)
+        pyr = HessianPyramid(img, self.surf.octaves, self.surf.layers, threshold=first)
+        dist = self._window_mask(mask)
         passes = 1
         if mode == "fixed":
             h = float(cfg.initial)

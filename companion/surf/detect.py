@@ -26,6 +26,10 @@ _INT32_LIMIT = (2 ** 31 - 1) // 255
 # (low thresholds; one entry alone costs ~20x its share of the vectorised layer).
 _LAZY = True
 _LAZY_FULL = 1.0 / 16
+# rows per band of the fused Hessian + NMS (HessianPyramid(threshold=...)): ~3 layers x 32 rows x
+# 2.5 KB at 640 px plus the integral rows the filters span stay in L1/L2
+_FUSED_BAND = 32
+_NMS_CAP = 16384           # first candidate buffer rows (grown x4 when full)
 
 
 def check_image(image, name: str = "image") -> np.ndarray:
@@ -124,7 +128,11 @@ class HessianPyramid:
     entries are valid, ``complete()`` computes the rest.
     """
 
-    def __init__(self, image, octaves: int = 4, layers: int = 3):
+    def __init__(self, image, octaves: int = 4, layers: int = 3, *, threshold: float | None = None):
+        # threshold: known up front (detect): each octave's NMS runs right after its Hessian,
+        # while its layers and the integral image rows are still in cache (same result as the
+        # NMS at the first query; re-thresholding is unchanged)
+        thr0 = None if threshold is None else _check_threshold(threshold)
         self.image = check_image(image)
         self.octaves, self.layers = check_pyramid_args(octaves, layers)
         self.shape = self.image.shape
@@ -135,7 +143,6 @@ class HessianPyramid:
         self._geom: list[tuple] = []
         self._lazy: list[np.ndarray] = []
         self._done: list[np.ndarray] = []      # per octave: which entries of layers 0, L+1 exist
-        self.lazy_stats = np.zeros(2, np.int64)   # entries computed one by one, whole layers
         H1, W1 = self.sum.shape
         # one allocation for all layers and one scratch for the column phases: few, equal-sized
         # large blocks per frame let the allocator reuse them (no fresh pages to fault in)
@@ -144,28 +151,44 @@ class HessianPyramid:
         self._buf = np.empty(int(offs[-1]), np.float32)
         pscratch = np.empty(max([K.phase_split_size(self.sum.shape, 1 << o)
                                  for o in range(1, self.octaves)], default=0), self.sum.dtype)
+        self.lazy_stats = np.zeros(2, np.int64)
+        self.nms_passes = 0           # how often the NMS ran (tests/benchmarks)
+        if thr0 is not None:
+            cf = np.empty((_NMS_CAP, 4), np.float32)
+            ci = np.empty((_NMS_CAP, 4), np.int64)
+            n = 0
         for o in range(self.octaves):
             step = 1 << o
             sizes = np.array([(9 + 6 * l) << o for l in range(self.layers + 2)], np.int64)
             d = self._buf[offs[o]:offs[o + 1]].reshape(shapes[o])
             P = self.sum[None] if step == 1 else K.phase_split(self.sum, step, pscratch)
             geom, fgeom = _octave_geometry(tuple(int(v) for v in sizes))
-            K.hessian_octave(P, H1, W1, step, geom, fgeom, d, _LAZY)
             lz = np.full(self.layers + 2, -1, np.int64)     # -1: complete, >= 0: lazy
             if _LAZY:
                 lz[0] = lz[-1] = 0
-            self._done.append(np.zeros((2,) + shapes[o][1:] if _LAZY else (2, 1, 1), np.uint8))
+            done = np.zeros((2,) + shapes[o][1:] if _LAZY else (2, 1, 1), np.uint8)
+            if thr0 is not None and n >= 0 and _LAZY:
+                # Hessian rows and their NMS in bands (cache-resident), same result
+                n = K.hessian_nms_octave(P, H1, W1, step, geom, fgeom, d, sizes, o, np.float32(thr0),
+                                         cf, ci, n, self.sum, lz, done, _LAZY_FULL, self.lazy_stats,
+                                         _FUSED_BAND)
+            else:
+                K.hessian_octave(P, H1, W1, step, geom, fgeom, d, _LAZY)
+            self._done.append(done)
             self.dets.append(d)
             self.sizes.append(sizes)
             self._geom.append((geom, fgeom))
             self._lazy.append(lz)
+            if thr0 is not None and n >= 0 and not _LAZY:
+                n = self._nms_octave(o, thr0, cf, ci, n)
         self._floor = np.inf          # candidates cached for responses > _floor
         self._cf = np.zeros((0, 4), np.float32)
         self._ci = np.zeros((0, 4), np.int64)
         self._lap = np.zeros(0, np.int8)
         self._neg_resp = np.zeros(0, np.float32)
         self._mask_cache: tuple | None = None
-        self.nms_passes = 0           # how often the NMS ran (tests/benchmarks)
+        if thr0 is not None and n >= 0:     # (n < 0: capacity exceeded, the first query redoes it)
+            self._store(cf[:n], ci[:n], thr0)
 
     def computed(self, o: int) -> np.ndarray:
         """(L+2, H>>o, W>>o) bool: which entries of ``dets[o]`` hold their response (all of the
@@ -187,27 +210,36 @@ class HessianPyramid:
                 self._lazy[o][l] = -1
 
     # ------------------------------------------------------------------------------------
+    def _nms_octave(self, o: int, thr: float, cf: np.ndarray, ci: np.ndarray, n: int) -> int:
+        """NMS of octave o at thr, candidates appended to cf/ci from row n; returns the new
+        count, -1 when cf/ci are full."""
+        if self.dets[o].shape[1] < 3 or self.dets[o].shape[2] < 3:
+            return n
+        return K.find_maxima(self.dets[o], self.sizes[o], 1 << o, o, np.float32(thr), cf, ci, n,
+                             self.sum, *self._geom[o], self._lazy[o], self._done[o],
+                             _LAZY_FULL, self.lazy_stats)
+
     def _ensure(self, thr: float) -> None:
         if thr >= self._floor:
             return
-        cap = 16384
+        cap = _NMS_CAP
         while True:
             cf = np.empty((cap, 4), np.float32)
             ci = np.empty((cap, 4), np.int64)
             n = 0
             for o in range(self.octaves):
-                if self.dets[o].shape[1] < 3 or self.dets[o].shape[2] < 3:
-                    continue
-                n = K.find_maxima(self.dets[o], self.sizes[o], 1 << o, o, np.float32(thr), cf, ci, n,
-                                  self.sum, *self._geom[o], self._lazy[o], self._done[o],
-                                  _LAZY_FULL, self.lazy_stats)
+                n = self._nms_octave(o, thr, cf, ci, n)
                 if n < 0:
                     break
             if n >= 0:
                 break
             cap *= 4
+        self._store(cf[:n], ci[:n], thr)
+
+    def _store(self, cf: np.ndarray, ci: np.ndarray, thr: float) -> None:
+        """Cache the NMS candidates found at ``thr``: Laplacian sign, OpenCV's order."""
+        n = len(cf)
         self.nms_passes += 1
-        cf, ci = cf[:n], ci[:n]
         keep = np.empty(n, np.bool_)
         lap = np.empty(n, np.int8)
         K.mask_and_sign(self.sum, self.sum, ci, False, keep, lap)
@@ -340,5 +372,5 @@ def detect(image, threshold: float, octaves: int = 4, layers: int = 3,
     ``mask`` (uint8, same shape, 0 = excluded): OpenCV's test plus a valid centre pixel.
     Images too small for the first filters give an empty result."""
     thr = _check_threshold(threshold)
-    pyr = HessianPyramid(image, octaves, layers)
+    pyr = HessianPyramid(image, octaves, layers, threshold=thr)
     return pyr.keypoints(thr, mask, upright=upright)
