@@ -271,6 +271,24 @@ class OdometryConfig:
                               "does not predict (relief)", "", min=0.0)
     alt_scale_noise: float = param(0.002, "altitude filter process noise per frame: 1-sigma "
                                    "relative error of the image depth ratio", "", min=0.0)
+    min_altitude_m: float = param(2.0, "below this height above ground (rangefinder) the image is "
+                                  "too magnified and blurred to track (and the climb changes its "
+                                  "scale too fast): no tracking, the last good pose (the origin "
+                                  "before the first) is held with its altitude from the "
+                                  "rangefinder, and tracking restarts above it at that pose "
+                                  "without a jump; 0 = off", "m", min=0.0)
+    scale_prediction: str = param("image", "predict the image scale change keyframe -> frame "
+                                  "for the tracker (climbs, descents): 'image' = the smoothed "
+                                  "per-frame scale rate of the fits (like the image velocity); "
+                                  "'range' = last height / this range reading (wrong over "
+                                  "relief and buildings: the reading changes under the nadir, "
+                                  "the view's mean depth does not); 'off'",
+                                  choices=("image", "range", "off"))
+    range_scale_max: float = param(1.3, "scale_prediction 'range': a per-frame height ratio "
+                                   "beyond this factor (either way) is taken as a glitch and "
+                                   "not used", "", min=1.0, min_open=True)
+    hold_sigma_m: float = param(0.3, "1-sigma horizontal uncertainty added to a pose held below "
+                                "min_altitude_m (the vehicle's unobserved drift)", "m", min=0.0)
     timings: bool = param(True, "measure per-stage times (the only clock use of the core)")
 
 

@@ -207,3 +207,44 @@ def test_partial_rangefinder_glitch_below_the_fraction_gate_is_rejected(world):
                                                          "alt_filter": False}), cam))
     assert st.max() < 0.1
     assert st_old.max() > 3 * st.max()        # the fraction gate alone lets it through
+
+
+@pytest.mark.parametrize("direction", ["take-off", "landing"])
+def test_below_min_altitude_the_pose_is_held_and_tracking_restarts_without_a_jump(world, direction):
+    """Lift-off from 0.3 m (and the reverse, a landing): below min_altitude_m the magnified,
+    fast-zooming ground is not tracked; the last good pose (the origin before the first) is
+    held, and tracking starts/stops there without a jump or a reset."""
+    c = cfg()
+    oc = c.odometry
+    assert oc.min_altitude_m > 1.0
+    cam = Camera.from_config(c.camera)
+    seq = make_flight("hover", 120, cam, world, seed=7, fps=30.0, altitude=0.3, tilt_deg=3.0,
+                      climb_m=9.7, alt_noise=0.02, att_noise_deg=0.3, pixel_noise=3.0)
+    if direction == "landing":
+        frames = [(s.frame, s.attitude, s.altitude, s.truth_pos) for s in reversed(seq)]
+        for s, (f, a, h, p) in zip(seq, frames):
+            s.frame, s.attitude, s.altitude, s.truth_pos = f, a, h, p
+    vo = VisualOdometry(c, cam)
+    res = run(vo, seq)
+    assert all(e.status.has_position for e, _ in res), [e.message for e, _ in res]
+    assert vo.reset_counter == 0
+    low = [i for i, s in enumerate(seq) if s.altitude < oc.min_altitude_m]
+    high = [i for i, s in enumerate(seq) if s.altitude >= oc.min_altitude_m]
+    assert len(low) >= 10 and len(high) >= 60
+    for i in low:
+        e, _ = res[i]
+        assert "held" in e.message
+        assert abs(-e.position[2] - seq[i].altitude) < 1e-9      # altitude from the rangefinder
+    pos = np.array([e.position[:2] for e, _ in res])
+    truth = np.array([t[:2] for _, t in res])
+    err = np.linalg.norm(pos - truth, axis=1)
+    assert err.max() < 0.2
+    if direction == "take-off":
+        assert np.allclose(pos[low], 0.0)                       # the origin, held
+    else:
+        assert np.allclose(pos[low], pos[high[-1]])             # the last tracked pose, held
+    step = np.linalg.norm(np.diff(pos, axis=0), axis=1)
+    assert step.max() < 0.15
+    # the held pose is less certain than a tracked one
+    e_low = res[low[-1]][0]
+    assert e_low.covariance[0] > 0.3 ** 2 * 0.9

@@ -181,6 +181,8 @@ class VisualOdometry:
         self._since_kf = 0
         self._s_loc = 1.0                # local scale keyframe -> last frame at its nadir
         self._glitches = 0               # range readings rejected in a row
+        self._held = False               # the pose is held (below min_altitude_m)
+        self._lscale = 0.0               # image log-scale change per frame (smoothed)
 
     def reset(self) -> None:
         """Forget everything; the next frame starts a new origin (counted as a reset)."""
@@ -347,6 +349,39 @@ class VisualOdometry:
             return self._result(t if isinstance(t, (int, float)) else float("nan"), Status.LOST,
                                 f"internal error, tracking dropped: {type(e).__name__}: {e}")
 
+    def _hold_low(self, t, altitude, sw) -> Estimate:
+        """Below ``min_altitude_m``: no tracking; hold the last good pose (the origin before the
+        first), its altitude from the rangefinder. A downward camera at < 1-2 m sees the ground
+        texture too magnified and blurred to track, and a take-off climb changes the image
+        scale (and the range) by a large factor within a second; a position chained through
+        that drifts, and a keyframe made at the drifted pose would carry the error for the
+        whole flight. Approximation: the vehicle is taken to climb/descend vertically there
+        (the held pose gets ``hold_sigma_m`` more horizontal sigma)."""
+        oc = self.oc
+        self._kf = None
+        if not self._held:
+            base = self._cov.copy()
+            if not np.all(np.isfinite(base)):
+                base, _ = self._covariance(altitude, 1.0, float("nan"), 0, 0.0, 0.0, 0.0)
+            base[0] += oc.hold_sigma_m ** 2
+            base[6] += oc.hold_sigma_m ** 2
+            self._cov = base
+            self._held = True
+        # a LOST before the hold made the next keyframe a re-initialisation: the held pose is
+        # that last good pose, and restarting there is continuous (no reset counted)
+        self._need_reset = False
+        self._good = True
+        self._alt = altitude
+        self._alt_var = self._range_var(altitude)
+        self._glitches = 0
+        self._M = np.eye(3)
+        self._vel_px = np.zeros(2)
+        self._lscale = 0.0
+        self._s_loc = 1.0
+        self._last_good_t = t
+        return self._result(t, Status.INIT, f"altitude {altitude:.2f} m below min_altitude_m "
+                            f"{oc.min_altitude_m:g} m: not tracked, last good pose held", sw)
+
     def _lost(self, t, msg, sw, **kw) -> Estimate:
         self._kf = None
         self._need_reset = self._good
@@ -385,6 +420,8 @@ class VisualOdometry:
         self._prev_t = t
         self._frames += 1
         sw.lap("validate")
+        if altitude < oc.min_altitude_m:
+            return self._hold_low(t, altitude, sw)
 
         # ---------------------------------------------------------------- 2. first / re-init keyframe
         if self._kf is None:
@@ -392,16 +429,18 @@ class VisualOdometry:
             image = rf.image
             sw.lap("rectify")
             reinit = self._need_reset
-            pos = self._pos.copy() if reinit else np.zeros(2)
+            held = self._held
+            pos = self._pos.copy() if (reinit or held) else np.zeros(2)
             # re-initialisation: the altitude of the last good pose carries the scale over
             d0 = altitude
             kf, feats = self._make_keyframe(image, rf.mask, t, pos, d0, 1.0, np.zeros(2), 0.0,
-                                            float(self._cov[0]) if reinit and np.isfinite(self._cov[0]) else 0.0)
+                                            float(self._cov[0]) if (reinit or held) and np.isfinite(self._cov[0]) else 0.0)
             sw.lap("features")
             if kf is None:
                 return self._result(t, Status.BLANK, f"only {feats.n} keypoints, need {oc.min_inliers}: "
                                     "textureless view", sw, features=feats.n, threshold=feats.threshold)
             self._kf = kf
+            self._held = False
             if reinit:
                 self.reset_counter += 1
                 self._need_reset = False
@@ -410,13 +449,16 @@ class VisualOdometry:
             self._yaw = att.yaw
             self._M = np.eye(3)
             self._vel_px = np.zeros(2)
+            self._lscale = 0.0
             self._s_loc = 1.0
             self._good = True
             self._since_kf = 0
             self._last_good_t = t
             cov, _ = self._covariance(altitude, 1.0, float("nan"), 0, 0.0, 0.0, kf.var_chain)
             self._cov = cov
-            msg = "re-initialised at the last good pose" if reinit else "first keyframe: origin"
+            msg = ("re-initialised at the last good pose" if reinit else
+                   "first keyframe above min_altitude_m at the held pose" if held else
+                   "first keyframe: origin")
             return self._result(t, Status.INIT, msg, sw, keyframe=True, features=feats.n,
                                 threshold=feats.threshold)
 
@@ -424,6 +466,26 @@ class VisualOdometry:
         # ---------------------------------------------------------------- 3. track / match
         M_pred = self._M.copy()
         M_pred[:2, 2] += self._vel_px
+        if oc.scale_prediction == "image" and self._lscale != 0.0:
+            r = math.exp(self._lscale)
+            Z = np.array([[r, 0.0, (1.0 - r) * self.c[0]], [0.0, r, (1.0 - r) * self.c[1]],
+                          [0.0, 0.0, 1.0]])
+            M_pred = Z @ M_pred
+        elif oc.scale_prediction == "range" and math.isfinite(self._alt) and self._alt > 0:
+            # a climb/descent zooms the view by (last height / this reading) about the nadir
+            # (~ the principal point of the de-tilted view): at 2 m and 1.5 m/s that is 7 % a
+            # frame at 10 fps, 30 px at the image edge, beyond what KLT finds unaided. Only
+            # the prediction: a glitch reading is caught by the ratio bound, the tracking and
+            # the altitude gate.
+            # the change is shrunk by dh^2 / (dh^2 + its noise variance): at a hover the
+            # rangefinder's noise (1 % of h at 40 m) stays out of the prediction
+            dh = altitude - self._alt
+            var_dh = self._range_var(altitude) + self._range_var(self._alt)
+            r = self._alt / (self._alt + dh * dh * dh / (dh * dh + var_dh))
+            if 1.0 / oc.range_scale_max < r < oc.range_scale_max and abs(r - 1.0) > 1e-3:
+                Z = np.array([[r, 0.0, (1.0 - r) * self.c[0]], [0.0, r, (1.0 - r) * self.c[1]],
+                              [0.0, 0.0, 1.0]])
+                M_pred = Z @ M_pred
         klt = oc.tracker == "klt"
         if klt:
             s = math.hypot(M_pred[0, 0], M_pred[1, 0])
@@ -636,7 +698,11 @@ class VisualOdometry:
         s_loc = math.sqrt(abs(float(np.linalg.det(Hn))) / abs(wk) ** 3)
         # the range reading, gated against and fused with the image-predicted altitude
         pred = self._alt * self._s_loc / s_loc if math.isfinite(self._alt) else altitude
-        step_px = float(np.linalg.norm(fit.M[:2, 2] - self._M[:2, 2]))
+        # image motion at the principal point (the similarities' translation also holds the
+        # zoom/rotation about the image origin, tens of px a frame in a climb)
+        c_now = apply(fit.M, self.c[None])[0]
+        c_last = apply(self._M, self.c[None])[0]
+        step_px = float(np.linalg.norm(c_now - c_last))
         h, glitch = self._altitude(altitude, pred, step_px * pred / self.f)
         ray = R_BC_DEFAULT @ D_kf @ np.array([(x_k[0] - self.c[0]) / self.f,
                                              (x_k[1] - self.c[1]) / self.f, 1.0])
@@ -676,7 +742,10 @@ class VisualOdometry:
         # image velocity for the prediction, smoothed: the telemetry's attitude noise makes the
         # per-frame translation jitter by pixels (a raw difference doubles it)
         a_v = oc.velocity_smoothing
-        vel_px = (1.0 - a_v) * (Ms[:2, 2] - self._M[:2, 2]) + a_v * self._vel_px
+        vel_px = (1.0 - a_v) * (c_now - c_last) + a_v * self._vel_px
+        ls_now = math.log(max(math.hypot(Ms[0, 0], Ms[1, 0]), 1e-6))
+        ls_last = math.log(max(math.hypot(self._M[0, 0], self._M[1, 0]), 1e-6))
+        lscale = (1.0 - a_v) * (ls_now - ls_last) + a_v * self._lscale
         made_kf = False
         if new_kf:
             rf_kf = rf if V is None else self.rectifier.rectify(frame, att)
@@ -700,9 +769,11 @@ class VisualOdometry:
                 # the image velocity carries over; the new keyframe's view is the current one
                 self._M = np.eye(3)
                 self._vel_px = Ms[:2, :2] @ np.zeros(2) + vel_px if self._frames > 2 else np.zeros(2)
+                self._lscale = lscale if self._frames > 2 else 0.0
         if not made_kf:
             self._M = Ms
             self._vel_px = vel_px
+            self._lscale = lscale
             self._s_loc = s_loc
         else:
             self._s_loc = 1.0
