@@ -183,6 +183,7 @@ class VisualOdometry:
         self._glitches = 0               # range readings rejected in a row
         self._held = False               # the pose is held (below min_altitude_m)
         self._lscale = 0.0               # image log-scale change per frame (smoothed)
+        self._fresh = False              # the keyframe is a first/re-init one (no rates yet)
 
     def reset(self) -> None:
         """Forget everything; the next frame starts a new origin (counted as a reset)."""
@@ -450,6 +451,7 @@ class VisualOdometry:
             self._M = np.eye(3)
             self._vel_px = np.zeros(2)
             self._lscale = 0.0
+            self._fresh = True
             self._s_loc = 1.0
             self._good = True
             self._since_kf = 0
@@ -466,12 +468,16 @@ class VisualOdometry:
         # ---------------------------------------------------------------- 3. track / match
         M_pred = self._M.copy()
         M_pred[:2, 2] += self._vel_px
-        if oc.scale_prediction == "image" and self._lscale != 0.0:
+        use_range = oc.scale_prediction == "range" or (oc.scale_prediction == "image"
+                                                       and self._since_kf == 0 and self._fresh)
+        if oc.scale_prediction == "image" and not use_range and self._lscale != 0.0:
             r = math.exp(self._lscale)
             Z = np.array([[r, 0.0, (1.0 - r) * self.c[0]], [0.0, r, (1.0 - r) * self.c[1]],
                           [0.0, 0.0, 1.0]])
             M_pred = Z @ M_pred
-        elif oc.scale_prediction == "range" and math.isfinite(self._alt) and self._alt > 0:
+        elif use_range and math.isfinite(self._alt) and self._alt > 0:
+            # ("image" mode: the first frame on a fresh keyframe, whose image scale rate is
+            # not known yet: the take-off climb at 2 m zooms 11 % a frame at 10 fps)
             # a climb/descent zooms the view by (last height / this reading) about the nadir
             # (~ the principal point of the de-tilted view): at 2 m and 1.5 m/s that is 7 % a
             # frame at 10 fps, 30 px at the image edge, beyond what KLT finds unaided. Only
@@ -770,6 +776,7 @@ class VisualOdometry:
                 self._M = np.eye(3)
                 self._vel_px = Ms[:2, :2] @ np.zeros(2) + vel_px if self._frames > 2 else np.zeros(2)
                 self._lscale = lscale if self._frames > 2 else 0.0
+        self._fresh = False
         if not made_kf:
             self._M = Ms
             self._vel_px = vel_px
