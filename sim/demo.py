@@ -437,7 +437,8 @@ def compare(mission: str, variants: list[str], out_root: Path, extra: list[str],
             name = v if r == 0 else f"{v}-{r + 1}"
             p = argparse.ArgumentParser()
             add_demo_arguments(p)
-            args = p.parse_args(["--mission", mission, "--out", str(out_root / name), "--json", *flags, *extra])
+            args = p.parse_args([*(["--mission", mission] if mission else []), "--out", str(out_root / name),
+                                 "--json", *flags, *extra])
             print(f"--- {name}: {desc}", file=sys.stderr, flush=True)
             rc = run_demo(args)
             mp = out_root / name / "metrics.json"
@@ -497,7 +498,7 @@ def _budget_fly(mission: str, vision, delay_frames: int = 1, fps: float = 10.0, 
     more SimSettings fields (height_source, hard_stops, ...)."""
     from sim.world import SimCore, SimSettings
     c = SimCore(SimSettings(mission=mission, t_max=200.0, seed=seed, fps=fps, **settings),
-                ground=_terrain_ground(0) if relief else None)
+                ground=_terrain_ground(seed) if relief else None)
     rng = np.random.default_rng(seed + 5)
     state = dict(drift=np.zeros(2))
     queue: list = []
@@ -563,7 +564,7 @@ def error_budget(mission: str = "square") -> str:
     for name, v, kw in cases:
         try:
             m = _budget_fly(mission, v, **kw)
-        except (FloatingPointError, ArithmeticError, ValueError, npl.LinAlgError) as ex:
+        except (ArithmeticError, npl.LinAlgError) as ex:      # not ValueError: a bad setting is an error
             # the loop ran away until the numbers broke (a real vehicle would have crashed)
             out.append(f"| {name} | diverged ({type(ex).__name__}) | - | - | - | - |")
             print(out[-1], file=sys.stderr, flush=True)
@@ -581,7 +582,7 @@ def main(argv=None) -> int:
                                 "--compare runs several companion settings side by side")
     p.add_argument("--compare", nargs="+", choices=sorted(VARIANTS), metavar="VARIANT",
                    help=f"variants: {', '.join(VARIANTS)}")
-    p.add_argument("--mission", default="square")
+    p.add_argument("--mission", default=None, help="default: the airframe's own (square / racetrack)")
     p.add_argument("--out", default="out/compare")
     p.add_argument("--repeat", type=int, default=1, help="--compare: runs per variant (single runs "
                    "vary by +-1 waypoint and +-0.4 m)")
@@ -589,7 +590,7 @@ def main(argv=None) -> int:
                    "synthetic vision (in-process, no MAVLink, no rendering)")
     args, extra = p.parse_known_args(argv)
     if args.budget:
-        print(error_budget(args.mission))
+        print(error_budget(args.mission or "square"))
         return 0
     if not args.compare:
         q = argparse.ArgumentParser(prog="python -m sim.demo")

@@ -677,6 +677,7 @@ class FixedWingCore(_fw_core_base()):
             out["vo_horizontal_m"]["max_pct_of_path"] = round(float(100 * np.max(err[d > 50] / d[d > 50])), 3) if (d > 50).any() else None
             out["vo_horizontal_m"]["path_m"] = round(float(d[-1]), 1)
         if self.log_est:
+            from sim.world import _wrap
             es = np.array(self.log_est, float)
             ti = np.clip(np.searchsorted(tr[:, 0], es[:, 0]), 0, len(tr) - 1)
             err = np.linalg.norm(es[:, 1:3] - tr[ti, 1:3], axis=1)
@@ -686,10 +687,6 @@ class FixedWingCore(_fw_core_base()):
             ah = np.degrees(np.abs(_wrap(es[:, 10:12] - tr[ti, 7:9]))).max(axis=1)
             out["ahrs2_tilt_deg"] = _split(ah, np.degrees(np.abs(tr[ti, 7])))
         return out
-
-
-def _wrap(a):
-    return (a + np.pi) % (2 * np.pi) - np.pi
 
 
 def _split(err: np.ndarray, bank_deg: np.ndarray) -> dict:

@@ -272,7 +272,6 @@ def evaluate_flight(path, n=None, odometry=None, baseline=True) -> dict:
     companion.replay/companion.evaluation; NEES = mean over frames of e_x^2/var_x (per axis,
     after removing the first pose), 1 for an honest covariance."""
     from companion.config import Config
-    from companion.evaluation import evaluate
     from companion.flight import load_flight, read_tum
     from companion.odometry import VisualOdometry
     from companion.odometry.baseline import BaselineOdometry
@@ -286,16 +285,8 @@ def evaluate_flight(path, n=None, odometry=None, baseline=True) -> dict:
     out = {"flight": str(path), "odometry_overrides": odometry or {}}
     for name, vo in cands:
         r = replay(fl, vo, progress=True, stop=n)
-        m = evaluate(r.t, r.positions, r.yaws, gt, statuses=r.statuses, keyframes=r.keyframes)
-        m.pop("errors", None)
-        keep = {k: m[k] for k in ("frames", "frames_lost", "keyframes", "path_length_m", "ate_rmse_m",
-                                  "ate_pct", "final_drift_m", "final_drift_pct", "max_frame_error_m")
-                if k in m}
-        for k in ("ate_xy_rmse_m", "ate_xy_pct", "final_drift_xy_m", "final_drift_xy_pct"):
-            if k in m:
-                keep[k] = m[k]
-        keep.update(_horizontal(r, gt))
-        keep["ms_per_frame"] = float(np.mean(r.wall_ms))
+        keep = _accuracy(r, gt)
+        keep.pop("median_ms", None)
         if name == "vo":
             gi = _gt_at(gt, r.t)
             ok = np.isfinite(r.positions[:, 0])
