@@ -42,35 +42,109 @@ def hessian_geometry(size: int) -> tuple:
     return (t, y0, y1, a1, a4, a5, a8, 1.0 / (t * (y1 - y0)), 1.0 / ((a4 - a1) * (a4 - a1)))
 
 
-def phase_split_size(shape: tuple, step: int) -> int:
+def phase_plan(step: int, geoms) -> np.ndarray:
+    """(step*step,) int64 plane index of each (row phase, column phase) pair ``rp*step + cp``
+    that the box corners of the layer geometries ``geoms`` (rows (size, t, y0, y1, a1, a4, a5,
+    a8)) read, -1 for pairs no corner reads (not copied by :func:`phase_split`)."""
+    pm = np.full(step * step, -1, np.int64)
+    used = set()
+    for g in geoms:
+        size, t, y0, y1, a1, a4, a5, a8 = (int(v) for v in g[:8])
+        ds = (0, size, t, 2 * t, y0, y1)
+        for dr, dc in ([(y0, c) for c in ds[:4]] + [(y1, c) for c in ds[:4]]
+                       + [(c, y0) for c in ds[:4]] + [(c, y1) for c in ds[:4]]
+                       + [(r, c) for r in (a1, a4, a5, a8) for c in (a1, a4, a5, a8)]):
+            used.add((dr % step) * step + dc % step)
+    for k, u in enumerate(sorted(used)):
+        pm[u] = k
+    return pm
+
+
+def phase_split_size(shape: tuple, step: int, nplanes: int) -> int:
     """Number of elements of :func:`phase_split` of an integral image of ``shape``."""
     H1, W1 = shape
-    return step * H1 * (-(-W1 // step))
+    return nplanes * (-(-H1 // step)) * (-(-W1 // step))
 
 
-def phase_split(S: np.ndarray, step: int, scratch: np.ndarray | None = None) -> np.ndarray:
-    """(step, H+1, ceil((W+1)/step)) column phases of ``S``: ``P[p, r, k] = S[r, p + k*step]``,
-    so a filter sampled every ``step`` columns reads contiguous memory (vectorisable).
+def phase_split(S: np.ndarray, step: int, pm: np.ndarray, scratch: np.ndarray | None = None) -> np.ndarray:
+    """(nplanes, ceil((H+1)/step), ceil((W+1)/step)) row-and-column phases of ``S``:
+    ``P[pm[rp*step + cp], r, k] = S[rp + r*step, cp + k*step]`` (zero-padded) for the pairs of
+    :func:`phase_plan` only, so a filter sampled every ``step`` px reads contiguous memory
+    (vectorisable) and only the phases its corners touch are copied (octave 3: 9 of 64).
     ``scratch``: a flat array of S's dtype with at least :func:`phase_split_size` elements to
     fill instead of allocating."""
     H1, W1 = S.shape
-    wp = -(-W1 // step)
-    n = step * H1 * wp
-    P = (np.empty((step, H1, wp), S.dtype) if scratch is None
-         else scratch[:n].reshape(step, H1, wp))
-    for p in range(step):
-        col = S[:, p::step]
-        P[p, :, :col.shape[1]] = col
-        P[p, :, col.shape[1]:] = 0
+    hp, wp = -(-H1 // step), -(-W1 // step)
+    npl = int(pm.max()) + 1
+    n = npl * hp * wp
+    P = (np.empty((npl, hp, wp), S.dtype) if scratch is None
+         else scratch[:n].reshape(npl, hp, wp))
+    if step == 2 and (pm >= 0).all():
+        _split2(S, pm, P)            # (numpy's four strided copies: 2x slower)
+    else:
+        _split_rows(S, step, pm, P)
     return P
 
 
 @njit(**_NB)
-def hessian_layer(P, H1, W1, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_xy, out):
+def _split2(S, pm, P):
+    """:func:`phase_split` for step 2 with all four phases: each row read once, deinterleaved."""
+    H1, W1 = S.shape
+    n = W1 // 2
+    for r in range(H1):
+        rp = r & 1
+        d0 = P[pm[rp * 2], r >> 1]
+        d1 = P[pm[rp * 2 + 1], r >> 1]
+        s = S[r]
+        for k in range(n):
+            d0[k] = s[2 * k]
+            d1[k] = s[2 * k + 1]
+        if W1 & 1:
+            d0[n] = s[2 * n]
+            d1[n] = 0
+    if H1 & 1:
+        P[pm[2], H1 >> 1, :] = 0
+        P[pm[3], H1 >> 1, :] = 0
+
+
+@njit(**_NB)
+def _split_rows(S, step, pm, P):
+    """:func:`phase_split`, any step and plan: row by row, only the rows/phases in the plan."""
+    H1, W1 = S.shape
+    for r in range(H1):
+        rp = r % step
+        ri = r // step
+        for cp in range(step):
+            pl = pm[rp * step + cp]
+            if pl < 0:
+                continue
+            n = (W1 - cp + step - 1) // step
+            d = P[pl, ri]
+            for k in range(n):
+                d[k] = S[r, cp + k * step]
+            for k in range(n, P.shape[2]):
+                d[k] = 0
+    hp = P.shape[1]
+    for u in range(step * step):
+        pl = pm[u]
+        if pl >= 0 and (H1 - u // step + step - 1) // step < hp:
+            P[pl, hp - 1, :] = 0
+
+
+@njit(fastmath=False, inline="always", **_NB)
+def _po(pm, step, plane, wp, dr, dc):
+    """Flat offset in the phases of :func:`phase_split` of the integral entry (dr, dc)
+    relative to a filter's top-left corner (row/column multiples of step)."""
+    return np.uint64(pm[(dr % step) * step + dc % step] * plane + (dr // step) * wp + (dc // step))
+
+
+@njit(**_NB)
+def hessian_layer(P, pm, H1, W1, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_xy, out):
     """Fill ``out`` (H//step, W//step) float32 with det(H) = Dxx*Dyy - 0.81*Dxy**2 of one layer;
     entries whose filter does not fit in the image are set to 0.
 
-    ``P`` = :func:`phase_split` of the (H1, W1) integral image for this ``step``.
+    ``P``, ``pm`` = :func:`phase_split`, :func:`phase_plan` of the (H1, W1) integral image for
+    this ``step`` (step 1: ``S[None]``, ``[0]``).
     Dxx = (whole 3-lobe box - 3 x middle lobe) / lobe area (the 1,-2,1 weights normalised by
     area as OpenCV does); Dyy likewise transposed; Dxy = 4 boxes +1,-1,-1,+1 / box area.
     The inner loop runs along a row with flat unsigned offsets (contiguous per column phase)
@@ -79,7 +153,7 @@ def hessian_layer(P, H1, W1, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_
     bit-identical values; the speed is the same.
     """
     ni = _hessian_zero(H1, W1, size, step, out)
-    _hessian_rows(P, H1, W1, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_xy, out, 0, ni)
+    _hessian_rows(P, pm, H1, W1, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_xy, out, 0, ni)
 
 
 @njit(**_NB)
@@ -100,7 +174,7 @@ def _hessian_zero(H1, W1, size, step, out):
 
 
 @njit(**_NB)
-def _hessian_rows(P, H1, W1, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_xy, out, i0, i1):
+def _hessian_rows(P, pm, H1, W1, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_xy, out, i0, i1):
     """Rows i0 .. i1-1 (of the ni rows of :func:`_hessian_zero`; out rows i + m) of
     :func:`hessian_layer` (the same operations: bit-identical whichever rows are computed
     together)."""
@@ -118,41 +192,41 @@ def _hessian_rows(P, H1, W1, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_
     wp = P.shape[2]
     # flat unsigned offsets of the 32 box corners (row dr, col dc: column phase dc % step,
     # shifted by dc // step); unsigned indices need no negative-index handling -> vectorises
-    c0 = np.uint64((0 % step) * plane + (y0) * wp + (0 // step))
-    c1 = np.uint64((size % step) * plane + (y1) * wp + (size // step))
-    c2 = np.uint64((0 % step) * plane + (y1) * wp + (0 // step))
-    c3 = np.uint64((size % step) * plane + (y0) * wp + (size // step))
-    c4 = np.uint64((t % step) * plane + (y0) * wp + (t // step))
-    c5 = np.uint64((t2 % step) * plane + (y1) * wp + (t2 // step))
-    c6 = np.uint64((t % step) * plane + (y1) * wp + (t // step))
-    c7 = np.uint64((t2 % step) * plane + (y0) * wp + (t2 // step))
-    c8 = np.uint64((y0 % step) * plane + (0) * wp + (y0 // step))
-    c9 = np.uint64((y1 % step) * plane + (size) * wp + (y1 // step))
-    c10 = np.uint64((y0 % step) * plane + (size) * wp + (y0 // step))
-    c11 = np.uint64((y1 % step) * plane + (0) * wp + (y1 // step))
-    c12 = np.uint64((y0 % step) * plane + (t) * wp + (y0 // step))
-    c13 = np.uint64((y1 % step) * plane + (t2) * wp + (y1 // step))
-    c14 = np.uint64((y0 % step) * plane + (t2) * wp + (y0 // step))
-    c15 = np.uint64((y1 % step) * plane + (t) * wp + (y1 // step))
-    c16 = np.uint64((a1 % step) * plane + (a1) * wp + (a1 // step))
-    c17 = np.uint64((a4 % step) * plane + (a4) * wp + (a4 // step))
-    c18 = np.uint64((a1 % step) * plane + (a4) * wp + (a1 // step))
-    c19 = np.uint64((a4 % step) * plane + (a1) * wp + (a4 // step))
-    c20 = np.uint64((a5 % step) * plane + (a1) * wp + (a5 // step))
-    c21 = np.uint64((a8 % step) * plane + (a4) * wp + (a8 // step))
-    c22 = np.uint64((a5 % step) * plane + (a4) * wp + (a5 // step))
-    c23 = np.uint64((a8 % step) * plane + (a1) * wp + (a8 // step))
-    c24 = np.uint64((a1 % step) * plane + (a5) * wp + (a1 // step))
-    c25 = np.uint64((a4 % step) * plane + (a8) * wp + (a4 // step))
-    c26 = np.uint64((a1 % step) * plane + (a8) * wp + (a1 // step))
-    c27 = np.uint64((a4 % step) * plane + (a5) * wp + (a4 // step))
-    c28 = np.uint64((a5 % step) * plane + (a5) * wp + (a5 // step))
-    c29 = np.uint64((a8 % step) * plane + (a8) * wp + (a8 // step))
-    c30 = np.uint64((a5 % step) * plane + (a8) * wp + (a5 // step))
-    c31 = np.uint64((a8 % step) * plane + (a5) * wp + (a8 // step))
+    c0 = _po(pm, step, plane, wp, y0, 0)
+    c1 = _po(pm, step, plane, wp, y1, size)
+    c2 = _po(pm, step, plane, wp, y1, 0)
+    c3 = _po(pm, step, plane, wp, y0, size)
+    c4 = _po(pm, step, plane, wp, y0, t)
+    c5 = _po(pm, step, plane, wp, y1, t2)
+    c6 = _po(pm, step, plane, wp, y1, t)
+    c7 = _po(pm, step, plane, wp, y0, t2)
+    c8 = _po(pm, step, plane, wp, 0, y0)
+    c9 = _po(pm, step, plane, wp, size, y1)
+    c10 = _po(pm, step, plane, wp, size, y0)
+    c11 = _po(pm, step, plane, wp, 0, y1)
+    c12 = _po(pm, step, plane, wp, t, y0)
+    c13 = _po(pm, step, plane, wp, t2, y1)
+    c14 = _po(pm, step, plane, wp, t2, y0)
+    c15 = _po(pm, step, plane, wp, t, y1)
+    c16 = _po(pm, step, plane, wp, a1, a1)
+    c17 = _po(pm, step, plane, wp, a4, a4)
+    c18 = _po(pm, step, plane, wp, a4, a1)
+    c19 = _po(pm, step, plane, wp, a1, a4)
+    c20 = _po(pm, step, plane, wp, a1, a5)
+    c21 = _po(pm, step, plane, wp, a4, a8)
+    c22 = _po(pm, step, plane, wp, a4, a5)
+    c23 = _po(pm, step, plane, wp, a1, a8)
+    c24 = _po(pm, step, plane, wp, a5, a1)
+    c25 = _po(pm, step, plane, wp, a8, a4)
+    c26 = _po(pm, step, plane, wp, a8, a1)
+    c27 = _po(pm, step, plane, wp, a5, a4)
+    c28 = _po(pm, step, plane, wp, a5, a5)
+    c29 = _po(pm, step, plane, wp, a8, a8)
+    c30 = _po(pm, step, plane, wp, a8, a5)
+    c31 = _po(pm, step, plane, wp, a5, a8)
     nju = np.uint64(nj)
     for i in range(max(i0, 0), min(i1, ni)):
-        base = np.uint64(i * step * wp)
+        base = np.uint64(i * wp)
         orow = out[i + m]
         mo = np.uint64(m)
         for j in range(nju):
@@ -165,7 +239,7 @@ def _hessian_rows(P, H1, W1, size, step, t, y0, y1, a1, a4, a5, a8, inv_xx, inv_
 
 
 @njit(**_NB)
-def hessian_octave(P, H1, W1, step, geom, fgeom, out, lazy):
+def hessian_octave(P, pm, H1, W1, step, geom, fgeom, out, lazy):
     """All layers of one octave: ``out[l]`` = :func:`hessian_layer` with ``geom[l]`` = (size, t,
     y0, y1, a1, a4, a5, a8) int64 and ``fgeom[l]`` = (inv_xx, inv_xy) (one call instead of one
     per layer). ``lazy``: the outer layers (0 and L+1), which the NMS only reads as neighbours of
@@ -177,12 +251,12 @@ def hessian_octave(P, H1, W1, step, geom, fgeom, out, lazy):
         if lazy and (l == 0 or l == nl - 1):
             continue
         g = geom[l]
-        hessian_layer(P, H1, W1, g[0], step, g[1], g[2], g[3], g[4], g[5], g[6], g[7],
+        hessian_layer(P, pm, H1, W1, g[0], step, g[1], g[2], g[3], g[4], g[5], g[6], g[7],
                       fgeom[l, 0], fgeom[l, 1], out[l])
 
 
 @njit(**_NB)
-def hessian_nms_octave(P, H1, W1, step, geom, fgeom, dets, sizes, octave, thr, out_f, out_i, n0,
+def hessian_nms_octave(P, pm, H1, W1, step, geom, fgeom, dets, sizes, octave, thr, out_f, out_i, n0,
                        S, lazy, done, full_factor, stats, band):
     """:func:`hessian_octave` (lazy outer layers) and :func:`find_maxima` at ``thr`` fused: the
     middle layers are computed in bands of ``band`` rows, and each band's NMS runs right after
@@ -212,7 +286,7 @@ def hessian_nms_octave(P, H1, W1, step, geom, fgeom, dets, sizes, octave, thr, o
             i1 = min(ni[l], r1 + 1 - m[l])
             if i1 > nxt[l]:
                 g = geom[l]
-                _hessian_rows(P, H1, W1, g[0], step, g[1], g[2], g[3], g[4], g[5], g[6], g[7],
+                _hessian_rows(P, pm, H1, W1, g[0], step, g[1], g[2], g[3], g[4], g[5], g[6], g[7],
                               fgeom[l, 0], fgeom[l, 1], dets[l], nxt[l], i1)
                 nxt[l] = i1
         if n < 0 or R < 3 or C < 3:
@@ -362,15 +436,14 @@ def _whole_layer(S, step, g, fg, out):
     """One whole layer (:func:`hessian_layer`) from the integral image, column phases made here
     (the lazy NMS's fallback at low thresholds)."""
     H1, W1 = S.shape
-    if step == 1:
-        P = S.reshape((1, H1, W1))
-    else:
-        wp = (W1 + step - 1) // step
-        P = np.zeros((step, H1, wp), S.dtype)
-        for r in range(H1):
-            for c in range(W1):
-                P[c % step, r, c // step] = S[r, c]
-    hessian_layer(P, H1, W1, g[0], step, g[1], g[2], g[3], g[4], g[5], g[6], g[7], fg[0], fg[1], out)
+    hp = (H1 + step - 1) // step
+    wp = (W1 + step - 1) // step
+    P = np.zeros((step * step, hp, wp), S.dtype)     # all phases (pm = identity)
+    for r in range(H1):
+        for c in range(W1):
+            P[(r % step) * step + c % step, r // step, c // step] = S[r, c]
+    pm = np.arange(step * step)
+    hessian_layer(P, pm, H1, W1, g[0], step, g[1], g[2], g[3], g[4], g[5], g[6], g[7], fg[0], fg[1], out)
 
 
 @njit(**_NB)

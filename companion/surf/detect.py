@@ -115,6 +115,21 @@ def _octave_geometry(sizes: tuple) -> tuple[np.ndarray, np.ndarray]:
     return geom, fgeom
 
 
+@functools.lru_cache(maxsize=64)
+def _phase_plan(step: int, layers: int, lazy: bool) -> np.ndarray:
+    """Phase plan (:func:`companion.surf._kernels.phase_plan`) of the layers the full-layer
+    Hessian computes in an octave of sampling ``step``: the middle ones when the outer layers
+    are lazy, all otherwise. Read-only, shared."""
+    if step == 1:
+        pm = np.zeros(1, np.int64)
+    else:
+        o = step.bit_length() - 1
+        sizes = [(9 + 6 * l) << o for l in (range(1, layers + 1) if lazy else range(layers + 2))]
+        pm = K.phase_plan(step, [(s,) + K.hessian_geometry(s)[:7] for s in sizes])
+    pm.flags.writeable = False
+    return pm
+
+
 class HessianPyramid:
     """The determinant-of-Hessian response pyramid of one image, computed once.
 
@@ -149,7 +164,9 @@ class HessianPyramid:
         shapes = [(self.layers + 2, H >> o, W >> o) for o in range(self.octaves)]
         offs = np.cumsum([0] + [int(np.prod(sh)) for sh in shapes])
         self._buf = np.empty(int(offs[-1]), np.float32)
-        pscratch = np.empty(max([K.phase_split_size(self.sum.shape, 1 << o)
+        # row-and-column phases per octave, only those the computed layers' corners read
+        plans = [_phase_plan(1 << o, self.layers, _LAZY) for o in range(self.octaves)]
+        pscratch = np.empty(max([K.phase_split_size(self.sum.shape, 1 << o, int(plans[o].max()) + 1)
                                  for o in range(1, self.octaves)], default=0), self.sum.dtype)
         self.lazy_stats = np.zeros(2, np.int64)
         self.nms_passes = 0           # how often the NMS ran (tests/benchmarks)
@@ -161,7 +178,8 @@ class HessianPyramid:
             step = 1 << o
             sizes = np.array([(9 + 6 * l) << o for l in range(self.layers + 2)], np.int64)
             d = self._buf[offs[o]:offs[o + 1]].reshape(shapes[o])
-            P = self.sum[None] if step == 1 else K.phase_split(self.sum, step, pscratch)
+            pm = plans[o]
+            P = self.sum[None] if step == 1 else K.phase_split(self.sum, step, pm, pscratch)
             geom, fgeom = _octave_geometry(tuple(int(v) for v in sizes))
             lz = np.full(self.layers + 2, -1, np.int64)     # -1: complete, >= 0: lazy
             if _LAZY:
@@ -169,11 +187,11 @@ class HessianPyramid:
             done = np.zeros((2,) + shapes[o][1:] if _LAZY else (2, 1, 1), np.uint8)
             if thr0 is not None and n >= 0 and _LAZY:
                 # Hessian rows and their NMS in bands (cache-resident), same result
-                n = K.hessian_nms_octave(P, H1, W1, step, geom, fgeom, d, sizes, o, np.float32(thr0),
+                n = K.hessian_nms_octave(P, pm, H1, W1, step, geom, fgeom, d, sizes, o, np.float32(thr0),
                                          cf, ci, n, self.sum, lz, done, _LAZY_FULL, self.lazy_stats,
                                          _FUSED_BAND)
             else:
-                K.hessian_octave(P, H1, W1, step, geom, fgeom, d, _LAZY)
+                K.hessian_octave(P, pm, H1, W1, step, geom, fgeom, d, _LAZY)
             self._done.append(done)
             self.dets.append(d)
             self.sizes.append(sizes)
