@@ -82,17 +82,26 @@ def _merge_rare(res: np.ndarray, k: np.ndarray, least: float) -> None:
     move to the nearest full-resolution level that has at least that many (a whole image pass
     for a handful of keypoints is not worth its cost; they get 1/3 octave or so more or less
     smoothing). Levels without such a neighbour stay."""
-    for r in (1,):                  # full resolution only: there a level costs most (and merging
-        sel = res == r              # coarser levels measurably lost matching)
-        ks, cnt = np.unique(k[sel], return_counts=True)
-        keep = ks[(cnt >= least) & (ks != -99)]
-        if len(keep) == 0 or len(keep) == len(ks):
-            continue
-        kr = k[sel]
-        rare = np.isin(kr, keep, invert=True) & (kr != -99)
-        near = keep[np.abs(kr[rare][:, None] - keep[None, :]).argmin(axis=1)]
-        kr[rare] = near
-        k[sel] = kr
+    # full resolution only: there a level costs most (and merging coarser levels measurably
+    # lost matching). Counts and nearest used level by table lookups over the k range (the
+    # same result as np.unique / isin / argmin, whose first minimum = the lower k on ties).
+    sel = res == 1
+    kr = k[sel]
+    real = kr != -99
+    if not real.any():
+        return
+    kmin = int(kr[real].min())
+    cnt = np.bincount(kr[real] - kmin)
+    present = cnt > 0
+    used = cnt >= least
+    if not used.any() or used.sum() == present.sum():
+        return
+    ku = np.flatnonzero(used)
+    near = ku[np.abs(np.arange(len(cnt))[:, None] - ku[None, :]).argmin(axis=1)] + kmin
+    rare = real.copy()
+    rare[real] = ~used[kr[real] - kmin]
+    kr[rare] = near[kr[rare] - kmin]
+    k[sel] = kr
 
 
 @functools.lru_cache(maxsize=64)
