@@ -39,7 +39,7 @@ from .link import MavlinkLink, load_signing_key, mavlink2
 from .sdnotify import Notifier
 from .timesync import ClockFilter, RebootDetector
 
-__all__ = ["Service", "ServiceError", "sanitize_covariance", "COV_DIAG"]
+__all__ = ["Service", "ServiceError", "sanitize_covariance", "slant_to_height", "COV_DIAG"]
 
 log = logging.getLogger("companion.service")
 M = mavlink2
@@ -96,6 +96,15 @@ def sanitize_covariance(cov, altitude: float, sigma_att_deg: float, min_sigma_m:
             c[i] = max(default, 1e-8)
     c[~np.isfinite(c)] = 0.0
     return [float(x) for x in c], bool(replaced)
+
+
+def slant_to_height(slant_m: float, roll: float, pitch: float, min_factor: float = 0.2) -> float:
+    """Height above flat ground (m) from a body-z rangefinder's slant range (m) at roll and
+    pitch (rad): slant x cos(roll) cos(pitch), the factor floored at ``min_factor`` (beyond
+    ~78 deg of tilt the beam misses anything useful). DISTANCE_SENSOR is measured along the
+    sensor axis. Approximation: flat ground under the beam (over a slope the true height differs
+    by slope x the beam's horizontal offset, h tan(tilt))."""
+    return slant_m * max(math.cos(roll) * math.cos(pitch), min_factor)
 
 
 def _finite3(v) -> bool:
@@ -703,7 +712,7 @@ class Service:
             if (self.mc.range_tilt_correction and att is not None and math.isfinite(altitude)
                     and self.mc.altitude_source == "DISTANCE_SENSOR"):
                 # the rangefinder looks along body z: slant range -> height (flat ground)
-                altitude *= max(math.cos(att.roll) * math.cos(att.pitch), 0.2)
+                altitude = slant_to_height(altitude, att.roll, att.pitch)
             # The VO's time: the frame's own clock (strictly increasing for one source; not the
             # mapped one, which moves when the clock filter updates), shifted forward if that
             # clock restarts (autopilot reboot) so the VO does not see time going back.
