@@ -21,12 +21,12 @@ _DESC_SIGMA = 3.3
 _g = cv2.getGaussianKernel(_PATCH, _DESC_SIGMA, ktype=cv2.CV_32F)[:, 0]
 _DW = np.outer(_g, _g).astype(np.float32)
 # Fast descriptor smoothing (see level_plan): total variance 1.35 x OpenCV's + 1/12 px^2,
-# Gaussian levels spaced 2^(1/3) in sigma, coarser resolutions where their sigma >= 0.5.
+# Gaussian levels spaced 2^(1/3) in sigma, coarser resolutions where their sigma >= 0.45 (pass 5; 0.5 before).
 _SMOOTH_FAC = 1.35
 _SMOOTH_ADD = 1.0 / 12.0
 _SIGMA_BASE = 0.5
 _SIGMA_STEPS = 3          # levels per octave of sigma
-_SIGMA_SWITCH = 0.5       # a coarser resolution is used when its sigma would be >= this
+_SIGMA_SWITCH = 0.45       # a coarser resolution is used when its sigma would be >= this
 _MAX_RES = 16
 _MERGE_SHARE = 0.05        # levels used by fewer keypoints than this share (and _MERGE_MIN) ...
 _MERGE_MIN = 8             # ... are merged into the nearest used level (level_plan)
@@ -47,9 +47,9 @@ def level_plan(sizes: np.ndarray, upright: bool, shape: tuple) -> tuple[np.ndarr
     (c**2 - 1)/12). We aim at T = 1.35 v + 1/12 with a Gaussian: a little more, and smoother,
     smoothing than OpenCV's box-like cell, which matches at least as well between views (the
     nearest-variance box levels matched ~0.3 points worse than OpenCV; measured in
-    docs/results.md) while the descriptors stay within median L2 <= 0.046 of OpenCV's. A level
+    docs/results.md) while the descriptors stay within median L2 <= 0.050 (0.0494 max, pass 5) of OpenCV's. A level
     at resolution 1/r has r x r means ((r**2 - 1)/12), its bilinear tent (r**2/6) and the
-    Gaussian (r**2 sigma**2): the coarsest r whose sigma is >= 0.5 is taken (cheap levels),
+    Gaussian (r**2 sigma**2): the coarsest r whose sigma is >= 0.45 is taken (cheap levels),
     sigma snapped to the nearest of 0.5 * 2**(k/3) (for r >= 4, few large keypoints: of
     0.5 * 2**k). An approximation: the snapping is off by up to 1/6 octave in sigma."""
     s32 = np.asarray(sizes, np.float32) * np.float32(1.2) / np.float32(9.0)
