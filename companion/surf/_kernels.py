@@ -1294,3 +1294,37 @@ def _accumulate(DXa, DYa, extended, out, k):
     sc = 1.0 / (math.sqrt(sq) + 1.1920929e-07)
     for q in range(dsize):
         out[k, q] *= sc
+
+
+@njit(**_NB)
+def level_plan_kernel(sizes, upright, ncoarse, fac, add, switch, base, steps, coarse_res, res, k):
+    """Per keypoint (res, k) of :func:`companion.surf.describe.level_plan` before the rare-level
+    merge (the same float64 operations in the same order as the former numpy code; ``sizes``
+    float32; ``ncoarse`` coarser resolutions 2, 4, .. 2**ncoarse are available)."""
+    for q in range(sizes.shape[0]):
+        s32 = sizes[q] * np.float32(1.2) / np.float32(9.0)
+        c = max(math.floor(21 * np.float64(s32)), 1.0) / 21
+        if upright:
+            v = max((c * c - 1.0) / 12.0, 0.0)
+        else:
+            v = c * c / 12.0 + 1.0 / 6.0
+        T = fac * v + add
+        rq = 1
+        sig2 = max(T - 1.0 / 6.0, 0.0)
+        r = 2
+        for _ in range(ncoarse):
+            s2 = (T - (r * r - 1) / 12.0 - r * r / 6.0) / (r * r)
+            if s2 >= switch ** 2:
+                rq = r
+                sig2 = s2
+            r *= 2
+        sig = math.sqrt(sig2)
+        lg = np.log2(max(sig, 1e-6) / base)
+        if rq >= coarse_res:
+            kq = steps * np.int64(np.rint(lg))
+        else:
+            kq = np.int64(np.rint(steps * lg))
+        if sig < 0.3:
+            kq = -99
+        res[q] = rq
+        k[q] = kq

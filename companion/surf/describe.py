@@ -52,26 +52,15 @@ def level_plan(sizes: np.ndarray, upright: bool, shape: tuple) -> tuple[np.ndarr
     Gaussian (r**2 sigma**2): the coarsest r whose sigma is >= 0.45 is taken (cheap levels),
     sigma snapped to the nearest of 0.5 * 2**(k/3) (for r >= 4, few large keypoints: of
     0.5 * 2**k). An approximation: the snapping is off by up to 1/6 octave in sigma."""
-    s32 = np.asarray(sizes, np.float32) * np.float32(1.2) / np.float32(9.0)
-    c = np.maximum(np.floor(21 * s32.astype(np.float64)), 1) / 21
-    v = np.maximum((c * c - 1.0) / 12.0, 0.0) if upright else c * c / 12.0 + 1.0 / 6.0
-    T = _SMOOTH_FAC * v + _SMOOTH_ADD
     H, W = shape
-    res = np.ones(len(T), np.int64)
-    sig2 = np.maximum(T - 1.0 / 6.0, 0.0)
-    r = 2
-    while r <= _MAX_RES and H // r >= 2 and W // r >= 2:
-        s2 = (T - (r * r - 1) / 12.0 - r * r / 6.0) / (r * r)
-        ok = s2 >= _SIGMA_SWITCH ** 2
-        res[ok] = r
-        sig2[ok] = s2[ok]
-        r *= 2
-    sig = np.sqrt(sig2)
-    lg = np.log2(np.maximum(sig, 1e-6) / _SIGMA_BASE)
-    k = np.rint(_SIGMA_STEPS * lg).astype(np.int64)
-    few = res >= _COARSE_RES      # fewer, larger keypoints: one level per octave of sigma
-    k[few] = _SIGMA_STEPS * np.rint(lg[few]).astype(np.int64)
-    k[sig < 0.3] = -99
+    nr = 1                        # coarser resolutions available: 2, 4, .. <= _MAX_RES
+    while 2 ** nr <= _MAX_RES and H // 2 ** nr >= 2 and W // 2 ** nr >= 2:
+        nr += 1
+    res = np.empty(len(sizes), np.int64)
+    k = np.empty(len(sizes), np.int64)
+    K.level_plan_kernel(np.ascontiguousarray(sizes, np.float32), bool(upright), nr - 1,
+                        _SMOOTH_FAC, _SMOOTH_ADD, _SIGMA_SWITCH, _SIGMA_BASE, _SIGMA_STEPS,
+                        _COARSE_RES, res, k)
     if _MERGE_SHARE > 0 and len(k) > 1:
         _merge_rare(res, k, max(_MERGE_MIN, _MERGE_SHARE * len(k)))
     return res, k
