@@ -334,10 +334,12 @@ class MavlinkConfig:
                                       min=0.0, min_open=True)
     altitude_max_rate_mps: float = param(30.0, "altitude changes faster than this are glitches",
                                          "m/s", min=0.0, min_open=True)
-    range_tilt_correction: bool = param(False, "DISTANCE_SENSOR: use range x cos(roll) cos(pitch) "
+    range_tilt_correction: bool = param(True, "DISTANCE_SENSOR: use range x cos(roll) cos(pitch) "
                                         "(the frame's attitude; flat ground) as the height instead "
-                                        "of the slant range itself -- needed on a fixed-wing, whose "
-                                        "30 deg banks make the slant range 15 % long")
+                                        "of the slant range itself (DISTANCE_SENSOR is measured "
+                                        "along the sensor axis) -- needed on a fixed-wing, whose "
+                                        "30 deg banks make the slant range 15 % long; false for a "
+                                        "rangefinder that reports a height already")
     imu_kp: float = param(0.5, "own IMU filter: Mahony proportional gain on the accelerometer", "1/s",
                           min=0.0)
     imu_ki: float = param(0.02, "own IMU filter: Mahony integral gain (gyro bias)", "1/s^2", min=0.0)

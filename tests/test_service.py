@@ -111,8 +111,11 @@ def test_streams_timesync_and_estimates_on_the_wire():
         for t_recv, m in vpe:
             t_capture = T0 + m.x                           # the stand-in's x encodes its t
             assert 0 <= t_recv - t_capture < 0.2            # on the wire soon after capture
-            assert m.y == pytest.approx(2.0) and m.z == pytest.approx(-20.0, abs=1e-4)  # cm -> m, NED
             r, p, _ = peer.attitude(m.usec / 1e6)
+            # cm -> m, NED; the 20 m slant range de-tilted to a height (range_tilt_correction)
+            assert m.y == pytest.approx(2.0)
+            assert m.z == pytest.approx(-20.0 * math.cos(r) * math.cos(p), abs=2e-3)
+            assert m.z > -20.0 + 1e-4 or abs(r) + abs(p) < 3e-3
             assert m.roll == pytest.approx(r, abs=2e-3) and m.pitch == pytest.approx(p, abs=2e-3)
             assert m.yaw == pytest.approx(0.5)
             assert m.covariance[0] == pytest.approx(0.09, rel=1e-5)
@@ -123,7 +126,8 @@ def test_streams_timesync_and_estimates_on_the_wire():
         span = (vpe[-1][0] - vpe[len(vpe) // 2][0])
         assert (len(vpe) - len(vpe) // 2 - 1) / span > 25.0     # ~30 Hz output
         # the stand-in got the altitude in metres and the attitude at the frame time
-        assert all(a is None or alt == pytest.approx(20.0) for _, a, alt, _ in est.calls)
+        assert all(a is None or alt == pytest.approx(20.0 * math.cos(a.roll) * math.cos(a.pitch))
+                   for _, a, alt, _ in est.calls)
         assert est.calls[-1][3] == (48, 64)
     finally:
         peer.close()

@@ -71,7 +71,9 @@ def test_zenoh_frames_in_autopilot_time_lockstep_one_output_per_frame():
         assert len(ok) >= 15
         for s in ok:                                          # usec = the frame's own time stamp
             assert sent[s] in by_usec
-            assert tel[s]["pos"][2] == pytest.approx(-20.0) and tel[s]["sent"] == "vpe"
+            # the 20 m slant range de-tilted by the peer's ~1 deg attitude (range_tilt_correction)
+            assert -20.0 < tel[s]["pos"][2] == pytest.approx(-20.0, rel=1e-3)
+            assert tel[s]["sent"] == "vpe"
         assert svc.stats["vpe_fill"] == 0 and len(vpe) == len(ok)
         assert {m.reset_counter for m in vpe} == {0} and svc.stats["jump_resets"] == 0
         assert all(tel[s]["latency_from"] == "read" for s in ok)
