@@ -287,8 +287,10 @@ class OdometryConfig:
     range_scale_max: float = param(1.3, "scale_prediction 'range': a per-frame height ratio "
                                    "beyond this factor (either way) is taken as a glitch and "
                                    "not used", "", min=1.0, min_open=True)
-    hold_sigma_m: float = param(0.3, "1-sigma horizontal uncertainty added to a pose held below "
-                                "min_altitude_m (the vehicle's unobserved drift)", "m", min=0.0)
+    hold_sigma_m: float = param(2.0, "1-sigma horizontal uncertainty added to a pose held below "
+                                "min_altitude_m (the vehicle's unobserved motion during the "
+                                "take-off climb, ~1 m at 30 fps in the SITL: a tight hold made "
+                                "the EKF ignore it)", "m", min=0.0)
     timings: bool = param(True, "measure per-stage times (the only clock use of the core)")
 
 

@@ -247,4 +247,4 @@ def test_below_min_altitude_the_pose_is_held_and_tracking_restarts_without_a_jum
     assert step.max() < 0.15
     # the held pose is less certain than a tracked one
     e_low = res[low[-1]][0]
-    assert e_low.covariance[0] > 0.3 ** 2 * 0.9
+    assert e_low.covariance[0] > 0.9 * oc.hold_sigma_m ** 2
