@@ -79,7 +79,15 @@ def plot_trajectory(path, runs, groundtruth=None, title: str = "") -> Path:
         c = COLORS[i % len(COLORS)]
         if m and "errors" in m:
             ax_err.plot(m["errors"]["t"], m["errors"]["ate"], color=c, lw=1.0,
-                        label=f"{label}: ATE {m['ate_rmse_m']:.2f} m RMSE")
+                        label=f"{label}: 3-D, ATE {m['ate_rmse_m']:.2f} m RMSE")
+            if gt is not None:
+                # horizontal: the 3-D error also holds the relief under the vehicle (the VO's z is
+                # -AGL by contract, the truth's z is against the datum)
+                P, ok = _aligned(res, gt)
+                g = np.column_stack([np.interp(res.t, gt[:, 0], gt[:, k]) for k in (1, 2)])
+                exy = np.where(ok, np.linalg.norm(P[:, :2] - g, axis=1), np.nan)
+                ax_err.plot(res.t, exy, color=c, lw=1.0, ls="--", alpha=0.8,
+                            label=f"{label}: horizontal, RMSE {np.sqrt(np.nanmean(exy ** 2)):.2f} m")
             lost = ~res.valid
             if lost.any():
                 ax_err.plot(res.t[lost], np.zeros(lost.sum()), "x", color=c, ms=4,
