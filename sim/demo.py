@@ -375,7 +375,8 @@ def format_table(m: dict) -> str:
                                                  f"{g(m, 'vision', 'resets')}"),
         ("fps (answered frames per wall s)", f"{(fr.get('answered') or 0) / wall:.1f}" if wall else "-"),
         ("latency frame -> VPE, ms", f"p50 {lat.get('p50')}  p99 {lat.get('p99')}"),
-        ("keyframes with N in band (SURF 700-1300)", g(vo, "features_in_band")),
+        ("keyframes with N in band (SURF 700-1300; 0 when the KLT tracks Shi-Tomasi corners, "
+         "the default)", g(vo, "features_in_band")),
         ("keyframes", g(vo, "keyframes")),
         ("estimates malformed / non-monotonic / late", f"{g(m, 'link', 'malformed')} / "
                                                         f"{g(m, 'link', 'non_monotonic')} / {g(m, 'link', 'usec_late')}"),
