@@ -51,7 +51,8 @@ def level_plan(sizes: np.ndarray, upright: bool, shape: tuple) -> tuple[np.ndarr
     at resolution 1/r has r x r means ((r**2 - 1)/12), its bilinear tent (r**2/6) and the
     Gaussian (r**2 sigma**2): the coarsest r whose sigma is >= 0.45 is taken (cheap levels),
     sigma snapped to the nearest of 0.5 * 2**(k/3) (for r >= 4, few large keypoints: of
-    0.5 * 2**k). An approximation: the snapping is off by up to 1/6 octave in sigma."""
+    0.5 * 2**k). An approximation: the snapping is off by up to 1/6 octave in sigma (1/2 octave
+    for r >= 4), and the rare-level merge makes a keypoint's level depend on the batch."""
     H, W = shape
     nr = 1                        # coarser resolutions available: 2, 4, .. <= _MAX_RES
     while 2 ** nr <= _MAX_RES and H // 2 ** nr >= 2 and W // 2 ** nr >= 2:
