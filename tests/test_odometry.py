@@ -209,6 +209,23 @@ def test_partial_rangefinder_glitch_below_the_fraction_gate_is_rejected(world):
     assert st_old.max() > 3 * st.max()        # the fraction gate alone lets it through
 
 
+def test_a_low_range_glitch_at_altitude_is_not_taken_for_the_ground(world):
+    """A single reading below min_altitude_m while tracking at 25 m is a rangefinder glitch: it
+    must not drop the keyframe and hold the pose (which loses the motion since the keyframe)."""
+    c = cfg(detector="orb")
+    cam = Camera.from_config(c.camera)
+    seq = make_flight("line", 50, cam, world, seed=3, speed=8.0, altitude=25.0, alt_noise=0.05)
+    for i in (20, 33):
+        seq[i].altitude = 0.5 * c.odometry.min_altitude_m
+    vo = VisualOdometry(c, cam)
+    res = run(vo, seq)
+    assert not any("held" in e.message for e, _ in res), [e.message for e, _ in res if "held" in e.message]
+    assert all(e.status.has_position for e, _ in res)
+    err = np.array([e.position[:2] - t[:2] for e, t in res])
+    assert np.linalg.norm(np.diff(err, axis=0), axis=1).max() < 0.1
+    assert vo.reset_counter == 0
+
+
 @pytest.mark.parametrize("direction", ["take-off", "landing"])
 def test_below_min_altitude_the_pose_is_held_and_tracking_restarts_without_a_jump(world, direction):
     """Lift-off from 0.3 m (and the reverse, a landing): below min_altitude_m the magnified,

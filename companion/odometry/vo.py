@@ -368,9 +368,9 @@ class VisualOdometry:
             base[6] += oc.hold_sigma_m ** 2
             self._cov = base
             self._held = True
-        # a LOST before the hold made the next keyframe a re-initialisation: the held pose is
-        # that last good pose, and restarting there is continuous (no reset counted)
-        self._need_reset = False
+        # a LOST before the hold stays pending (self._need_reset): the held pose is then the last
+        # good pose from before the loss, and the vehicle may have moved since, so the restart
+        # above min_altitude_m counts as a reset. A hold after good tracking restarts without one.
         self._good = True
         self._alt = altitude
         self._alt_var = self._range_var(altitude)
@@ -421,7 +421,11 @@ class VisualOdometry:
         self._prev_t = t
         self._frames += 1
         sw.lap("validate")
-        if altitude < oc.min_altitude_m:
+        if altitude < oc.min_altitude_m and (self._kf is None or not math.isfinite(self._alt)
+                                             or self._alt < 2.0 * oc.min_altitude_m):
+            # only near the ground: a low reading while tracking well above it is a rangefinder
+            # glitch, left to the altitude gate below (holding there would drop the keyframe and
+            # lose the motion since it)
             return self._hold_low(t, altitude, sw)
 
         # ---------------------------------------------------------------- 2. first / re-init keyframe
