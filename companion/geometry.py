@@ -485,20 +485,26 @@ def _same_post(a, b) -> bool:
     return bool(np.array_equal(a, b))
 
 
-@dataclass
 class RectifiedFrame:
     """A frame drawn with the virtual nadir camera.
 
     image: uint8 (Hv, Wv). mask: uint8 (Hv, Wv), 255 = pixel interpolated entirely from the real
     image (eroded by ``mask_erode_px`` so border blends are excluded), 0 = outside (image is 0
-    there). H: (3, 3) real-undistorted -> virtual pixels. virtual: the virtual camera.
-    cache_hit: the warp maps were reused from the previous attitude.
+    there); made on first access (the VO needs it on keyframes only) and then cached with the
+    warp for the same attitude. H: (3, 3) real-undistorted -> virtual pixels. virtual: the
+    virtual camera. cache_hit: the warp maps were reused from the previous attitude.
     """
-    image: np.ndarray
-    mask: np.ndarray
-    H: np.ndarray
-    virtual: Camera
-    cache_hit: bool = False
+    __slots__ = ("image", "_mask", "H", "virtual", "cache_hit")
+
+    def __init__(self, image: np.ndarray, mask, H: np.ndarray, virtual: Camera, cache_hit: bool = False):
+        self.image, self._mask, self.H, self.virtual, self.cache_hit = image, mask, H, virtual, cache_hit
+
+    @property
+    def mask(self) -> np.ndarray:
+        """uint8 (Hv, Wv) validity mask (computed on first access when given as a callable)."""
+        if callable(self._mask):
+            self._mask = self._mask()
+        return self._mask
 
 
 class Rectifier:
@@ -583,10 +589,10 @@ class Rectifier:
         y = (und[:, 1] - c.cy) / c.fy
         return float(np.max(x * x + y * y)) * 1.21
 
-    def _polygon_mask(self, H: np.ndarray) -> np.ndarray | None:
-        """Validity mask as the filled image of the real image's border under H, or None when the
-        border does not map to a bounded polygon on/near the canvas (horizon in view)."""
-        import cv2
+    def _polygon(self, H: np.ndarray) -> np.ndarray | None:
+        """The real image's border under H ((N, 2) virtual px; its filled image is the validity
+        mask), or None when it does not map to a bounded polygon on/near the canvas (horizon in
+        view)."""
         v = self.virtual
         b = self._border_und
         w = b @ H[2, :2] + H[2, 2]
@@ -596,6 +602,11 @@ class Rectifier:
         lim = 8.0 * max(v.width, v.height)
         if not np.all(np.abs(q) < lim):
             return None
+        return q
+
+    def _fill(self, q: np.ndarray) -> np.ndarray:
+        import cv2
+        v = self.virtual
         mask = np.zeros((v.height, v.width), np.uint8)
         cv2.fillPoly(mask, [np.round(q * 16).astype(np.int32)], 255, lineType=cv2.LINE_8, shift=4)
         return mask
@@ -625,21 +636,27 @@ class Rectifier:
         H = rectifying_homography(c, key[0], key[1], yaw, v, self.method)
         if post is not None:
             H = post @ H
-        entry: dict = {"H": H, "post": post}
-        mask = self._polygon_mask(H)
-        if not c.distorted and mask is not None:
+        entry: dict = {"H": H, "post": post, "mask": None}
+        q = self._polygon(H)
+        entry["polygon"] = q
+        if not c.distorted and q is not None:
             entry["mode"] = "warp"
         else:
-            m = self._map(H, self.map_step)
-            if mask is None:
-                mask = _mask_from_map(m, c.width, c.height)
-            entry.update(mode="remap", map=m)
-        if self.mask_erode_px:
-            import cv2
-            mask = cv2.erode(mask, self._kernel, iterations=self.mask_erode_px,
-                             borderType=cv2.BORDER_CONSTANT, borderValue=0)
-        entry["mask"] = mask
+            entry.update(mode="remap", map=self._map(H, self.map_step))
         return entry
+
+    def _mask_of(self, entry: dict) -> np.ndarray:
+        """The entry's validity mask, made once (lazily: most frames never ask for it)."""
+        if entry["mask"] is None:
+            c = self.camera
+            q = entry["polygon"]
+            mask = self._fill(q) if q is not None else _mask_from_map(entry["map"], c.width, c.height)
+            if self.mask_erode_px:
+                import cv2
+                mask = cv2.erode(mask, self._kernel, iterations=self.mask_erode_px,
+                                 borderType=cv2.BORDER_CONSTANT, borderValue=0)
+            entry["mask"] = mask
+        return entry["mask"]
 
     def _map(self, H: np.ndarray, step: int) -> np.ndarray:
         """(Hv, Wv, 2) float32 remap of the virtual canvas for homography H (see map_step)."""
@@ -716,4 +733,4 @@ class Rectifier:
         else:
             out = cv2.remap(image, e["map"], None, cv2.INTER_LINEAR,
                             borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        return RectifiedFrame(out, e["mask"], e["H"], v, hit)
+        return RectifiedFrame(out, (lambda e=e: self._mask_of(e)), e["H"], v, hit)
