@@ -74,7 +74,50 @@ def _quiet_fds():
             os.close(fd)
 
 
-class F450:
+class _JsbsimBody:
+    """What the JSBSim airframes share: the local NED origin at the start (flat-earth projection
+    of the geodetic position), the ground height under the vehicle, the step and the TrueState.
+    Subclasses set ``fdm``, ``dt`` and ``t`` and call :meth:`_set_origin` after ``run_ic``."""
+
+    def _set_origin(self) -> None:
+        fdm = self.fdm
+        lat0 = math.radians(fdm["position/lat-geod-deg"])
+        self._lat0 = lat0
+        self._lon0 = math.radians(fdm["position/long-gc-deg"])
+        s2 = math.sin(lat0) ** 2
+        self._rn = _A_WGS84 * (1 - _E2_WGS84) / (1 - _E2_WGS84 * s2) ** 1.5   # meridian radius
+        self._re = _A_WGS84 / math.sqrt(1 - _E2_WGS84 * s2) * math.cos(lat0)  # parallel radius
+        self._h0 = fdm["position/terrain-elevation-asl-ft"] * FT
+
+    def set_ground_height(self, h: float) -> None:
+        """Height (m, up) of the ground under the vehicle relative to the start point's ground,
+        so the gear (and the altitude above ground) meets the terrain's relief (JSBSim's terrain
+        is otherwise flat)."""
+        self.fdm["position/terrain-elevation-asl-ft"] = (self._h0 + float(h)) / FT
+
+    def step(self) -> None:
+        self.fdm.run()
+        self.t += self.dt
+
+    def state(self) -> TrueState:
+        f = self.fdm
+        lat = math.radians(f["position/lat-geod-deg"])
+        lon = math.radians(f["position/long-gc-deg"])
+        pos = np.array([(lat - self._lat0) * self._rn, (lon - self._lon0) * self._re,
+                        -(f["position/h-sl-meters"] - self._h0)])
+        vel = np.array([f["velocities/v-north-fps"], f["velocities/v-east-fps"],
+                        f["velocities/v-down-fps"]]) * FT
+        att = (f["attitude/phi-rad"], f["attitude/theta-rad"], wrap_pi(f["attitude/psi-rad"]))
+        rates = np.array([f["velocities/p-rad_sec"], f["velocities/q-rad_sec"], f["velocities/r-rad_sec"]])
+        m = f["inertia/mass-slugs"]
+        # JSBSim's forces/fb?-total-lbs (aero + propulsion + gear + external) exclude weight,
+        # so total / mass is what an accelerometer measures (ft/s^2 -> m/s^2).
+        fb = np.array([f["forces/fbx-total-lbs"], f["forces/fby-total-lbs"],
+                       f["forces/fbz-total-lbs"]]) / m * FT
+        return TrueState(self.t, pos, vel, att, rates, fb, bool(f["gear/wow"]))
+
+
+class F450(_JsbsimBody):
     """JSBSim F450 at a fixed physics step.
 
     ``dt``: physics step in s (0.002-0.004; default 1/400). Starts landed at the origin with
@@ -114,13 +157,7 @@ class F450:
         for i in range(4):
             fdm[f"propulsion/engine[{i}]/set-running"] = 1
         fdm["fcs/ScasEngage"] = 0.0
-        lat0 = math.radians(fdm["position/lat-geod-deg"])
-        self._lat0 = lat0
-        self._lon0 = math.radians(fdm["position/long-gc-deg"])
-        s2 = math.sin(lat0) ** 2
-        self._rn = _A_WGS84 * (1 - _E2_WGS84) / (1 - _E2_WGS84 * s2) ** 1.5   # meridian radius
-        self._re = _A_WGS84 / math.sqrt(1 - _E2_WGS84 * s2) * math.cos(lat0)  # parallel radius
-        self._h0 = fdm["position/terrain-elevation-asl-ft"] * FT
+        self._set_origin()
         self.set_motors(0.0, 0.0, 0.0, 0.0)
         if start_agl <= 0.0:
             # let the gear take the weight (the model starts with a contact transient), then
@@ -139,32 +176,6 @@ class F450:
         f["fcs/cmdAL_ext_nd"] = roll - pitch + yaw
         f["fcs/cmdFL_ext_nd"] = roll + pitch - yaw
         f["fcs/cmdAR_ext_nd"] = -roll - pitch - yaw
-
-    def set_ground_height(self, h: float) -> None:
-        """Height (m, up) of the ground under the vehicle relative to the start point's ground,
-        so the gear meets the terrain's relief (JSBSim's terrain is otherwise flat)."""
-        self.fdm["position/terrain-elevation-asl-ft"] = (self._h0 + float(h)) / FT
-
-    def step(self) -> None:
-        self.fdm.run()
-        self.t += self.dt
-
-    def state(self) -> TrueState:
-        f = self.fdm
-        lat = math.radians(f["position/lat-geod-deg"])
-        lon = math.radians(f["position/long-gc-deg"])
-        pos = np.array([(lat - self._lat0) * self._rn, (lon - self._lon0) * self._re,
-                        -(f["position/h-sl-meters"] - self._h0)])
-        vel = np.array([f["velocities/v-north-fps"], f["velocities/v-east-fps"],
-                        f["velocities/v-down-fps"]]) * FT
-        att = (f["attitude/phi-rad"], f["attitude/theta-rad"], wrap_pi(f["attitude/psi-rad"]))
-        rates = np.array([f["velocities/p-rad_sec"], f["velocities/q-rad_sec"], f["velocities/r-rad_sec"]])
-        m = f["inertia/mass-slugs"]
-        # JSBSim's forces/fb?-total-lbs (aero + propulsion + gear + external) exclude weight,
-        # so total / mass is what an accelerometer measures (ft/s^2 -> m/s^2).
-        fb = np.array([f["forces/fbx-total-lbs"], f["forces/fby-total-lbs"],
-                       f["forces/fbz-total-lbs"]]) / m * FT
-        return TrueState(self.t, pos, vel, att, rates, fb, bool(f["gear/wow"]))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -42,7 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.airframe import G, FT, NavState, TrueState, _quiet_fds, wrap_pi, _A_WGS84, _E2_WGS84
+from sim.airframe import G, FT, NavState, _JsbsimBody, _quiet_fds, wrap_pi
 
 __all__ = ["FixedWing", "FwGains", "FixedWingAutopilot", "FwPath", "FwMission", "FwRunner",
            "FW_MISSIONS", "AIRFRAMES", "get_fw_mission", "FixedWingCore", "fw_turn_mask"]
@@ -51,7 +51,7 @@ AIRFRAMES = ("f450", "c172x")
 KT = 0.514444
 
 
-class FixedWing:
+class FixedWing(_JsbsimBody):
     """JSBSim fixed-wing (default ``c172x``) at a fixed physics step, starting trimmed in flight.
 
     ``dt``: physics step in s (1/500 to 1/60; default 1/200). ``agl``: start height above the
@@ -118,13 +118,7 @@ class FixedWing:
                          aileron=float(fdm["fcs/aileron-cmd-norm"]),
                          rudder=float(fdm["fcs/rudder-cmd-norm"]),
                          pitch=float(fdm["attitude/theta-rad"]), alpha=float(fdm["aero/alpha-rad"]))
-        lat0 = math.radians(fdm["position/lat-geod-deg"])
-        self._lat0 = lat0
-        self._lon0 = math.radians(fdm["position/long-gc-deg"])
-        s2 = math.sin(lat0) ** 2
-        self._rn = _A_WGS84 * (1 - _E2_WGS84) / (1 - _E2_WGS84 * s2) ** 1.5
-        self._re = _A_WGS84 / math.sqrt(1 - _E2_WGS84 * s2) * math.cos(lat0)
-        self._h0 = fdm["position/terrain-elevation-asl-ft"] * FT
+        self._set_origin()
         self.t = 0.0
 
     def set_controls(self, aileron: float, elevator: float, rudder: float, throttle: float) -> None:
@@ -137,33 +131,10 @@ class FixedWing:
     # the F450's name for its actuator input, so SimCore can call either
     set_motors = set_controls
 
-    def set_ground_height(self, h: float) -> None:
-        """Height (m, up) of the ground under the vehicle relative to the start point's ground."""
-        self.fdm["position/terrain-elevation-asl-ft"] = (self._h0 + float(h)) / FT
-
-    def step(self) -> None:
-        self.fdm.run()
-        self.t += self.dt
-
     @property
     def airspeed(self) -> float:
         """True airspeed, m/s."""
         return float(self.fdm["velocities/vt-fps"]) * FT
-
-    def state(self) -> TrueState:
-        f = self.fdm
-        lat = math.radians(f["position/lat-geod-deg"])
-        lon = math.radians(f["position/long-gc-deg"])
-        pos = np.array([(lat - self._lat0) * self._rn, (lon - self._lon0) * self._re,
-                        -(f["position/h-sl-meters"] - self._h0)])
-        vel = np.array([f["velocities/v-north-fps"], f["velocities/v-east-fps"],
-                        f["velocities/v-down-fps"]]) * FT
-        att = (f["attitude/phi-rad"], f["attitude/theta-rad"], wrap_pi(f["attitude/psi-rad"]))
-        rates = np.array([f["velocities/p-rad_sec"], f["velocities/q-rad_sec"], f["velocities/r-rad_sec"]])
-        m = f["inertia/mass-slugs"]
-        fb = np.array([f["forces/fbx-total-lbs"], f["forces/fby-total-lbs"],
-                       f["forces/fbz-total-lbs"]]) / m * FT
-        return TrueState(self.t, pos, vel, att, rates, fb, bool(f["gear/wow"]))
 
 
 # ----------------------------------------------------------------------------------------------
