@@ -230,11 +230,18 @@ def build_commands(args, out: Path, pm: int, pz: int) -> tuple[list, list]:
     comp_cmd = [py, "-m", "companion.cli", "run", "--mavlink", f"udpout:127.0.0.1:{pm}",
                 "--frames", f"zenoh:companion/{VEHICLE}/camera/down",
                 "--zenoh-connect", f"tcp/127.0.0.1:{pz}", "--log-dir", str(out / "flightlog")]
+    sets = list(args.set)
     if not args.realtime:
         comp_cmd.append("--lockstep")
+    else:
+        # realtime: the companion's per-frame VO telemetry tells the sim which frames it
+        # processed (the others were dropped while its VO was busy); not rate-limited below
+        # the camera rate
+        comp_cmd.append("--telemetry")
+        if not any(s.startswith("telemetry.rate_hz") for s in sets):
+            sets.append(f"telemetry.rate_hz={max(100.0, 4 * float(args.fps)):g}")
     if args.config:
         comp_cmd += ["--config", args.config]
-    sets = list(args.set)
     if getattr(args, "airframe", "f450") != "f450" and not any("range_tilt_correction" in s for s in sets):
         sets.append("mavlink.range_tilt_correction=true")     # 30 deg banks: de-tilt the range
     if args.attitude_source:
@@ -332,6 +339,12 @@ def run_demo(args) -> int:
     metrics["demo_wall_s"] = round(wall, 1)
     metrics.setdefault("profile", {})["companion_cpu_s"] = cpu.get("companion")
     metrics["companion_cmd"] = " ".join(comp_cmd)
+    try:
+        kp = keyframe_points(out / "flightlog")
+        if kp:
+            metrics.setdefault("vo", {})["keyframe_points"] = kp
+    except OSError:
+        pass
     mpath.write_text(json.dumps(metrics, indent=1))
     if args.json:
         print(json.dumps(metrics, indent=1))
@@ -345,6 +358,74 @@ def run_demo(args) -> int:
     return 0 if ok else 1
 
 
+def _frames_row(m: dict) -> str:
+    """published / processed / dropped, and where the drops happened. Lockstep: dropped = frames
+    the companion did not answer within the timeout. Realtime: frames the companion never
+    processed (its one-frame mailbox replaced them while the VO was busy, or they were lost on
+    the bus), plus the frames the sim did not render because it ran behind the wall clock."""
+    fr, vo = m.get("frames") or {}, m.get("vo") or {}
+    pub, ans = fr.get("published") or 0, fr.get("answered") or 0
+    if m.get("clock") == "realtime":
+        skipped = fr.get("render_skipped") or 0
+        return (f"{pub} / {ans} / {max(0, pub - ans) + skipped}  ({max(0, pub - ans)} not processed by the "
+                f"companion -- its own count {vo.get('dropped', '-')} --, {skipped} not rendered: sim "
+                f"behind the wall clock, at most {fr.get('realtime_behind_max_s', '-')} s)")
+    return f"{pub} / {ans} / {(fr.get('unanswered') or 0) + (vo.get('dropped') or 0)}"
+
+
+def _fps_row(m: dict) -> str:
+    fr = m.get("frames") or {}
+    wall = m.get("flight_wall_s") or m.get("wall_s")
+    if not wall:
+        return "-"
+    return (f"{(fr.get('answered') or 0) / wall:.1f} over {wall:.0f} s of flight "
+            f"({m.get('sim_time_s', 0) / wall:.2f}x real time)")
+
+
+def _band_row(vo: dict) -> str:
+    kp = vo.get("keyframe_points") or {}
+    if not kp:
+        return f"share in the SURF band {vo.get('features_in_band', '-')}"
+    lo, hi = kp.get("band") or ("-", "-")
+    return (f"median {kp.get('median')} ({kp.get('min')}-{kp.get('max')}) on {kp.get('keyframes')} keyframes, "
+            f"{kp.get('in_band_pct')} % in [{lo}, {hi}]  -- {kp.get('detector')}")
+
+
+def keyframe_points(flightlog_dir: Path) -> dict:
+    """Keypoint counts N on the companion's keyframes, from its flight log (``est`` records),
+    against its adaptive SURF band ([adaptive] range_min..range_max, from the log's config), and
+    what detected them: the band is the SURF detector's target, so it says nothing when the
+    keyframe points are Shi-Tomasi corners (the KLT default) or ORB (the baseline)."""
+    cfg, n = {}, []
+    for f in sorted(Path(flightlog_dir).glob("*.jsonl")):
+        with open(f, errors="replace") as fh:
+            for ln in fh:
+                try:
+                    r = json.loads(ln)
+                except ValueError:
+                    continue
+                if r.get("k") == "start":          # a new run in the same folder: only the last
+                    cfg, n = r.get("config") or {}, []
+                elif r.get("k") == "est" and r.get("keyframe") and r.get("features") is not None:
+                    n.append(int(r["features"]))
+    if not cfg and not n:
+        return {}
+    od, ad, op = cfg.get("odometry", {}), cfg.get("adaptive", {}), cfg.get("output", {})
+    lo, hi = ad.get("range_min", 700), ad.get("range_max", 1300)
+    if op.get("estimator") == "baseline":
+        det = "ORB (the OpenCV baseline); the SURF band does not apply"
+    elif od.get("tracker", "klt") == "klt" and od.get("klt_points", "shi-tomasi") == "shi-tomasi":
+        det = (f"Shi-Tomasi corners (KLT default, at most odometry.klt_max_points = "
+               f"{od.get('klt_max_points')}); the SURF band applies with odometry.klt_points=surf")
+    else:
+        det = f"{od.get('detector', 'surf').upper()} keypoints, adaptive mode {ad.get('mode')}"
+    a = np.array(n, float)
+    return dict(keyframes=len(n), median=int(np.median(a)) if len(a) else None,
+                min=int(a.min()) if len(a) else None, max=int(a.max()) if len(a) else None,
+                band=[lo, hi], in_band_pct=round(100.0 * float(np.mean((a >= lo) & (a <= hi))), 1) if len(a) else None,
+                detector=det)
+
+
 def format_table(m: dict) -> str:
     def g(d, *ks, fmt="{}"):
         for k in ks:
@@ -352,8 +433,7 @@ def format_table(m: dict) -> str:
                 return "-"
             d = d[k]
         return fmt.format(d)
-    fr, vo, lat = m.get("frames", {}), m.get("vo", {}), m.get("latency_ms", {})
-    wall = m.get("wall_s") or 0
+    vo, lat = m.get("vo", {}), m.get("latency_ms", {})
     rows = [
         ("mission", f"{m.get('mission')} ({m.get('clock')}, {m.get('nav')}) -- {m.get('stop_reason')}"),
         ("waypoints reached", f"{m.get('waypoints_reached')}/{m.get('waypoints_total')}"),
@@ -369,14 +449,13 @@ def format_table(m: dict) -> str:
                                  f"{g(m, 'attitude_error_deg', 'ahrs2_tilt_rms')})"),
         ("landing error, m", g(m, "landing_error_m")),
         ("path length, m", g(m, "path_length_m")),
-        ("frames published / answered / dropped", f"{fr.get('published')} / {fr.get('answered')} / "
-                                                   f"{(fr.get('unanswered') or 0) + (vo.get('dropped') or 0)}"),
+        ("frames published / processed / dropped", _frames_row(m)),
         ("estimates fused / rejected / resets", f"{g(m, 'vision', 'fused')} / {g(m, 'vision', 'rejected')} / "
                                                  f"{g(m, 'vision', 'resets')}"),
-        ("fps (answered frames per wall s)", f"{(fr.get('answered') or 0) / wall:.1f}" if wall else "-"),
-        ("latency frame -> VPE, ms", f"p50 {lat.get('p50')}  p99 {lat.get('p99')}"),
-        ("keyframes with N in band (SURF 700-1300; 0 when the KLT tracks Shi-Tomasi corners, "
-         "the default)", g(vo, "features_in_band")),
+        ("fps (processed frames per wall s)", _fps_row(m)),
+        ("latency frame -> VPE, ms", f"p50 {lat.get('p50')}  p99 {lat.get('p99')}  (published -> "
+                                      f"received by the stand-in, wall)"),
+        ("keyframe points N (in band)", _band_row(vo)),
         ("keyframes", g(vo, "keyframes")),
         ("estimates malformed / non-monotonic / late", f"{g(m, 'link', 'malformed')} / "
                                                         f"{g(m, 'link', 'non_monotonic')} / {g(m, 'link', 'usec_late')}"),

@@ -146,6 +146,25 @@ class SimCore:
             idle = True
         return self.ctrl.update(nav, sp, yaw, ff, idle)
 
+    @property
+    def armed(self) -> bool:
+        """Armed once the arm delay is over (before: on the ground, disarmed, the EKF learning its
+        biases); disarmed again when the mission has landed."""
+        if self.s.airframe != "f450":
+            return True           # the fixed-wing starts in flight
+        return self.ekf.initialized and self.t >= self.s.arm_delay_s and not self.runner.done
+
+    @property
+    def landed_state(self) -> int:
+        """MAV_LANDED_STATE as an autopilot reports it: 1 ON_GROUND (disarmed), 3 TAKEOFF, 2 IN_AIR
+        (the mission's legs), 4 LANDING; from the mission phase (the autopilot's own state), not
+        from the truth."""
+        if not self.armed:
+            return 1
+        if self.s.airframe != "f450":
+            return 2
+        return {"takeoff": 3, "wp": 2, "land": 4}.get(self.runner.phase, 1)
+
     def prewarm_poses(self, h_home: float = 0.0) -> list:
         """Camera positions to render before take-off (terrain tiles), see :func:`prewarm_poses`."""
         return prewarm_poses(self.mission, h_home)
@@ -482,7 +501,8 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
     tel_sub = bus.session.declare_subscriber(f"companion/{opts.vehicle}/vo", on_telemetry)
     executor = None
     info = dict(frames_published=0, frames_answered=0, frames_unanswered=0, render_ms=[],
-                latency_ms=[], usec_mismatch=0, usec_late=0, render_skipped=0, stop_reason="")
+                latency_ms=[], usec_mismatch=0, usec_late=0, render_skipped=0, stop_reason="",
+                realtime_behind_max_s=0.0)
     pending: dict[int, tuple] = {}          # seq -> (t_capture, wall time published)
     prof = dict(physics_s=0.0, mavlink_out_s=0.0, wait_answer_s=0.0)
     vpe_by_usec: dict[int, object] = {}
@@ -497,6 +517,7 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
     next_systime = [0.0]
 
     def flush() -> None:
+        link.set_state(core.armed, core.landed_state)     # HEARTBEAT at once when it changes
         if core.t >= next_systime[0] or core.t < next_systime[0] - 1.0:
             next_systime[0] = core.t + 1.0        # 1 Hz of sim time, like the other streams
             link.send_system_time(core.t)
@@ -538,6 +559,22 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
                 if abs(t_cap - tc) * 1e3 > opts.max_latency_ms:
                     info["usec_late"] += 1
 
+    last_answer = [None]                # realtime: wall time of the last VPE or VO telemetry
+
+    def _realtime_answers() -> None:
+        """Realtime: take the estimates and the companion's per-frame telemetry that arrived;
+        every telemetry message with a frame sequence is one frame the companion processed
+        (the frames it had no time for never get one: dropped)."""
+        n0 = link.stats.get("vision_decoded", 0), len(vo_docs)
+        take_vision()
+        while not answers.empty():
+            d = answers.get_nowait()
+            vo_docs.append(d)
+            if d.get("wire_seq") is not None:
+                info["frames_answered"] += 1
+        if (link.stats.get("vision_decoded", 0), len(vo_docs)) != n0:
+            last_answer[0] = time.monotonic()
+
     def render(t_cap: float, k: int):
         s = core.truth
         p = s.position.copy()
@@ -553,6 +590,8 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
         m["wall_s"] = round(time.monotonic() - wall0, 2)
         m["frames"] = dict(published=info["frames_published"], answered=info["frames_answered"],
                            unanswered=info["frames_unanswered"], render_skipped=info["render_skipped"],
+                           realtime_behind_max_s=(round(info["realtime_behind_max_s"], 3)
+                                                  if realtime else None),
                            render_ms_p50=_percentile(info["render_ms"], 50),
                            render_ms_p90=_percentile(info["render_ms"], 90),
                            tiles_generated=getattr(getattr(terrain, "cache", None), "generated", None))
@@ -654,12 +693,11 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
                         await asyncio.sleep(0)
                 if realtime:
                     lag = core.t - (time.monotonic() - wall0)
+                    info["realtime_behind_max_s"] = max(info["realtime_behind_max_s"], -lag)
                     # always yield: MAVLink callbacks and the heartbeat must run even when the
                     # sim is catching up with the wall clock
                     await asyncio.sleep(max(lag, 0.0))
-                    take_vision()
-                    while not answers.empty():
-                        vo_docs.append(answers.get_nowait())
+                    _realtime_answers()
             if core.finished:
                 break
             if not core.camera.due(core.t):
@@ -721,6 +759,13 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
             if link.companion_seen and opts.wait_companion and time.monotonic() - link.companion_seen > 5.0:
                 raise WorldError("the companion's HEARTBEAT stopped (nothing for 5 s): it exited or "
                                  "the MAVLink link broke")
+            quiet_s = opts.answer_timeout_s * 2
+            if (realtime and opts.wait_companion and last_answer[0] is not None
+                    and time.monotonic() - last_answer[0] > quiet_s):
+                reason = (f"the companion stopped answering: no estimate and no VO telemetry for "
+                          f"{quiet_s:.0f} s while frames were published (is the Zenoh peer still "
+                          f"there?)")
+                raise WorldError(reason)
             if progress is not None and core.t >= next_progress:
                 next_progress = core.t + 1.0
                 progress(core, info)
@@ -732,6 +777,10 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
                 info["frames_answered"] += 1
             await asyncio.sleep(0.05)
             take_vision()
+        if realtime and not stop.is_set():
+            # the last frames' answers are still on their way (one VO time + transport)
+            await asyncio.sleep(0.3)
+            _realtime_answers()
     except WorldError as e:
         e.metrics = summary(str(e))
         e.core = core
