@@ -146,25 +146,6 @@ class SimCore:
             idle = True
         return self.ctrl.update(nav, sp, yaw, ff, idle)
 
-    @property
-    def armed(self) -> bool:
-        """Armed once the arm delay is over (before: on the ground, disarmed, the EKF learning its
-        biases); disarmed again when the mission has landed."""
-        if self.s.airframe != "f450":
-            return True           # the fixed-wing starts in flight
-        return self.ekf.initialized and self.t >= self.s.arm_delay_s and not self.runner.done
-
-    @property
-    def landed_state(self) -> int:
-        """MAV_LANDED_STATE as an autopilot reports it: 1 ON_GROUND (disarmed), 3 TAKEOFF, 2 IN_AIR
-        (the mission's legs), 4 LANDING; from the mission phase (the autopilot's own state), not
-        from the truth."""
-        if not self.armed:
-            return 1
-        if self.s.airframe != "f450":
-            return 2
-        return {"takeoff": 3, "wp": 2, "land": 4}.get(self.runner.phase, 1)
-
     def prewarm_poses(self, h_home: float = 0.0) -> list:
         """Camera positions to render before take-off (terrain tiles), see :func:`prewarm_poses`."""
         return prewarm_poses(self.mission, h_home)
@@ -517,7 +498,6 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
     next_systime = [0.0]
 
     def flush() -> None:
-        link.set_state(core.armed, core.landed_state)     # HEARTBEAT at once when it changes
         if core.t >= next_systime[0] or core.t < next_systime[0] - 1.0:
             next_systime[0] = core.t + 1.0        # 1 Hz of sim time, like the other streams
             link.send_system_time(core.t)
