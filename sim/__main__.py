@@ -14,23 +14,17 @@ import asyncio
 import json
 import signal
 import sys
+import time
 from pathlib import Path
 
-from sim.fixedwing import AIRFRAMES, FW_MISSIONS
-from sim.missions import MISSIONS
+from sim.demo import add_world_arguments
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m sim", description=__doc__.split("\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__.split("\n", 2)[2])
-    p.add_argument("--mission", default=None, choices=sorted(MISSIONS) + sorted(FW_MISSIONS),
-                   help="default: square (f450), racetrack (c172x)")
-    p.add_argument("--airframe", default="f450", choices=AIRFRAMES, help="f450 quadcopter (default) "
-                   "or the c172x fixed-wing (starts trimmed in flight; see sim/fixedwing.py)")
-    p.add_argument("--no-airspeed-fusion", action="store_true", help="fixed-wing: the stand-in EKF "
-                   "fuses no airspeed / synthetic sideslip (vision only)")
-    p.add_argument("--seconds", type=float, default=300.0, help="sim time limit, s")
+    add_world_arguments(p)          # the options `companion demo` shares (sim/demo.py)
     p.add_argument("--mavlink-port", type=int, default=14560, help="UDP port the autopilot stand-in "
                    "listens on (127.0.0.1)")
     p.add_argument("--mavlink-listen", metavar="HOST", default="127.0.0.1", help="address the "
@@ -40,36 +34,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-listen", metavar="ENDPOINT", help="Zenoh listen endpoint instead of "
                    "tcp/127.0.0.1:PORT (e.g. tcp/192.168.1.10:7447 for a companion on a real Pi)")
     p.add_argument("--vehicle", default="uav1")
-    p.add_argument("--realtime", action="store_true", help="sim time follows the wall clock "
-                   "(default: lockstep, waits for each frame's answer)")
-    p.add_argument("--fps", type=float, default=30.0)
     p.add_argument("--max-speed", type=float, default=0.0, help="lockstep: sim time at most this "
                    "many times the wall time (default 0 = as fast as rendering and the companion allow)")
-    p.add_argument("--map", metavar="PATH", help="orthophoto instead of the procedural terrain")
-    p.add_argument("--mpp", type=float, default=0.05, help="metres per pixel of --map / terrain")
     p.add_argument("--preset", choices=("hard", "clean"), default="hard", help="renderer preset")
-    p.add_argument("--relief-m", type=float, default=3.0, help="procedural terrain: amplitude of "
-                   "its hills, m (0 = flat ground; the camera, rangefinder and gear all see it)")
-    p.add_argument("--open-loop", action="store_true", help="fly on the truth, only log the vision")
     p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot")
-    p.add_argument("--vision-floor", type=float, default=0.2, help="VISO_POS_M_NSE, m")
     p.add_argument("--cov-mode", choices=("ardupilot", "diagonal"), default="ardupilot")
-    p.add_argument("--height-source", choices=("baro", "rangefinder", "vision"), default="baro",
-                   help="the stand-in EKF's height source, like EK3_SRC1_POSZ (default baro; "
-                   "rangefinder = flat-ground range height, wrong over relief)")
-    p.add_argument("--hard-stops", action="store_true", help="legs start and stop at full speed "
-                   "(no WPNAV_ACCEL/WPNAV_JERK-like S-curve)")
-    p.add_argument("--arm-delay", type=float, default=5.0, help="s on the ground (motors idle) "
-                   "before the take-off; the stand-in EKF converges its biases there (default 5)")
-    p.add_argument("--no-gyro-cal", action="store_true", help="no boot gyro calibration (the "
-                   "stand-in EKF then has to learn the full per-run gyro bias in flight)")
-    p.add_argument("--ekf-noise", choices=("matched", "ek3"), default="matched",
-                   help="the stand-in EKF's process noise: matched to the simulated IMU (default) "
-                   "or EKF3's defaults (EK3_ACC_P_NSE 0.35 m/s^2, EK3_GYRO_P_NSE 0.015 rad/s)")
     p.add_argument("--open-loop-aid", choices=("gps", "precise"), default="gps",
                    help="--open-loop: the EKF's aiding (gps = u-blox-class 5 Hz position + "
                    "velocity; precise = truth + 0.1 m at 10 Hz)")
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jpeg", type=int, metavar="QUALITY", help="JPEG frames on the bus (default raw gray8)")
     p.add_argument("--connect-timeout", type=float, default=60.0, help="s to wait for the companion")
     p.add_argument("--no-wait", action="store_true", help="fly without waiting for a companion")
@@ -121,7 +93,11 @@ def main(argv=None) -> int:
             print(f"sim: --camera-config: {e}", file=sys.stderr)
             return 2
 
+    fly_wall = []                     # wall time of the first frame: the flight's start
+
     def progress(core, info):
+        if not fly_wall:
+            fly_wall.append(time.monotonic())
         if args.progress_jsonl:
             p = core.truth.position
             print(json.dumps(dict(t=round(core.t, 2), phase=core.runner.phase, wp=len(core.runner.reached),
@@ -144,12 +120,17 @@ def main(argv=None) -> int:
         return await run_world(settings, opts, renderer=renderer, terrain=terrain, camera=camera, stop=stop,
                                progress=progress, log=lambda m: print(m, file=sys.stderr))
 
+    def flight_wall(m):
+        if m is not None and fly_wall:     # wall s from the first frame to the end (fps, speed-up)
+            m["flight_wall_s"] = round(time.monotonic() - fly_wall[0], 2)
+
     code = 0
     try:
         metrics = asyncio.run(amain())
     except WorldError as e:
         print(f"\nsim: {e}", file=sys.stderr)
         metrics = getattr(e, "metrics", None)
+        flight_wall(metrics)
         code = 3 if "no companion" in str(e) else 1
         if metrics is not None and args.out:
             write_outputs(Path(args.out), e.core, metrics)
@@ -158,6 +139,7 @@ def main(argv=None) -> int:
     else:
         print(file=sys.stderr)
         core = metrics.pop("_core")
+        flight_wall(metrics)
         if args.out:
             write_outputs(Path(args.out), core, metrics)
         if metrics["stop_reason"] == "interrupted":

@@ -101,6 +101,7 @@ def plot_track(path: Path, tr, es, vi, mission, metrics) -> Path:
 # `companion demo`: the sim and the companion service as two processes on free loopback ports
 # ================================================================================================
 
+import argparse
 import os
 import signal
 import socket
@@ -121,41 +122,80 @@ def free_port(kind=socket.SOCK_DGRAM) -> int:
     return p
 
 
-def add_demo_arguments(p) -> None:
+def _world_options() -> list:
+    """The SITL world's options, defined once: ``python -m sim`` and ``companion demo`` both add
+    them (:func:`add_world_arguments`) and the demo forwards them to the sim
+    (:func:`world_flags`). Rows: (flag, argparse keywords, demo overrides). The sim's default
+    is the one in the keywords; ``demo overrides`` holds what differs for the demo (default, help)."""
     from sim.fixedwing import AIRFRAMES, FW_MISSIONS
     from sim.missions import MISSIONS
-    p.add_argument("--mission", default=None, choices=sorted(MISSIONS) + sorted(FW_MISSIONS),
-                   help="f450: square (60 m at 40 m, default), urban, tilt, hover, short; "
-                   "c172x: racetrack (default), climb, fw-short")
-    p.add_argument("--seconds", type=float, default=None, help="sim time limit, s (default: the "
-                   "mission's estimated time + 60 s)")
-    p.add_argument("--map", metavar="PATH", help="your orthophoto instead of the procedural terrain")
-    p.add_argument("--mpp", type=float, default=0.05, help="metres per pixel of --map")
-    p.add_argument("--airframe", default="f450", choices=AIRFRAMES,
-                   help="JSBSim airframe: f450 quadcopter (default) or c172x fixed-wing (starts "
-                   "trimmed in flight at 100-120 m, 30 m/s, banked turns)")
-    p.add_argument("--no-airspeed-fusion", action="store_true", help="c172x: the stand-in EKF "
-                   "fuses no airspeed / synthetic sideslip (vision is its only aiding)")
-    p.add_argument("--realtime", action="store_true", help="sim time follows the wall clock "
-                   "(default: lockstep -- deterministic, waits for each frame's estimate)")
-    p.add_argument("--open-loop", action="store_true", help="fly on the truth, only log the VO")
-    p.add_argument("--fps", type=float, default=10.0, help="camera frame rate (default 10 so the "
-                   "default run fits in ~2 min on 2 cores; the sim supports 30)")
+    return [
+        ("--mission", dict(default=None, choices=sorted(MISSIONS) + sorted(FW_MISSIONS),
+                           help="f450: square (60 m at 40 m, default), urban, tilt, hover, short; "
+                                "c172x: racetrack (default), climb, fw-short"), {}),
+        ("--airframe", dict(default="f450", choices=AIRFRAMES,
+                            help="JSBSim airframe: f450 quadcopter (default) or c172x fixed-wing (starts "
+                                 "trimmed in flight at 100-120 m, 30 m/s, banked turns; sim/fixedwing.py)"), {}),
+        ("--no-airspeed-fusion", dict(action="store_true", help="c172x: the stand-in EKF fuses no "
+                                      "airspeed / synthetic sideslip (vision is its only aiding)"), {}),
+        ("--seconds", dict(type=float, default=300.0, help="sim time limit, s"),
+         dict(default=None, help="sim time limit, s (default: the mission's estimated time + 60 s)")),
+        ("--realtime", dict(action="store_true", help="sim time follows the wall clock; frames the "
+                            "companion has no time for are dropped and counted (default: lockstep -- "
+                            "deterministic, waits for each frame's estimate)"), {}),
+        ("--open-loop", dict(action="store_true", help="fly on the truth, only log the VO"), {}),
+        ("--fps", dict(type=float, default=30.0, help="camera frame rate, Hz"),
+         dict(default=10.0, help="camera frame rate, Hz (default 10 so the default run fits in "
+                                 "~2 min on 2 cores; the sim supports 30)")),
+        ("--map", dict(metavar="PATH", help="your orthophoto instead of the procedural terrain"), {}),
+        ("--mpp", dict(type=float, default=0.05, help="metres per pixel of --map / the terrain"), {}),
+        ("--relief-m", dict(type=float, default=3.0, help="procedural terrain: amplitude of its hills, m "
+                            "(0 = flat ground; the camera, rangefinder and gear all see it)"), {}),
+        ("--vision-floor", dict(type=float, default=0.2, help="the stand-in's VISO_POS_M_NSE, m"), {}),
+        ("--height-source", dict(choices=("baro", "rangefinder", "vision"), default="baro",
+                                 help="the stand-in EKF's height source, like EK3_SRC1_POSZ (default "
+                                      "baro; rangefinder = flat-ground range height, wrong over relief)"), {}),
+        ("--hard-stops", dict(action="store_true", help="legs start and stop at full speed (no "
+                              "WPNAV_ACCEL/WPNAV_JERK-like S-curve)"), {}),
+        ("--arm-delay", dict(type=float, default=5.0, help="s on the ground (motors idle) before the "
+                             "take-off; the stand-in EKF converges its biases there (default 5)"), {}),
+        ("--no-gyro-cal", dict(action="store_true", help="no boot gyro calibration (the stand-in EKF "
+                               "then has to learn the full per-run gyro bias in flight)"), {}),
+        ("--ekf-noise", dict(choices=("matched", "ek3"), default="matched",
+                             help="the stand-in EKF's process noise: matched to the simulated IMU "
+                                  "(default) or EKF3's defaults (EK3_ACC_P_NSE 0.35 m/s^2, "
+                                  "EK3_GYRO_P_NSE 0.015 rad/s)"), {}),
+        ("--seed", dict(type=int, default=0, help="random seed (terrain, sensors, noise)"), {}),
+    ]
+
+
+def add_world_arguments(p, demo: bool = False) -> None:
+    """Add the world's options to parser or group ``p`` (``demo``: with the demo's defaults)."""
+    for flag, kw, over in _world_options():
+        p.add_argument(flag, **dict(kw, **over) if demo else kw)
+
+
+def world_flags(args) -> list[str]:
+    """The world options of parsed ``args`` as ``python -m sim`` flags: booleans when set, values
+    when given (None = not given: the sim's own default or the caller's explicit flag)."""
+    out = []
+    for flag, kw, _ in _world_options():
+        v = getattr(args, flag[2:].replace("-", "_"), kw.get("default"))
+        if kw.get("action") == "store_true":
+            if v:
+                out.append(flag)
+        elif v is not None:
+            out += [flag, str(v)]
+    return out
+
+
+def add_demo_arguments(p) -> None:
+    add_world_arguments(p, demo=True)
     p.add_argument("--attitude-source", choices=("ATTITUDE", "AHRS2", "IMU"), default=None,
                    help="what the companion de-tilts with (default: its config, ATTITUDE)")
     p.add_argument("--config", metavar="FILE", help="companion TOML (also gives the camera the sim renders)")
     p.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[],
                    help="companion config override, passed to `companion run --set`")
-    p.add_argument("--vision-floor", type=float, default=0.2, help="stand-in's VISO_POS_M_NSE, m")
-    p.add_argument("--height-source", choices=("baro", "rangefinder", "vision"), default="baro",
-                   help="stand-in EKF's height source (EK3_SRC1_POSZ-like; default baro)")
-    p.add_argument("--hard-stops", action="store_true", help="legs without the WPNAV_ACCEL/JERK-like S-curve")
-    p.add_argument("--ekf-noise", choices=("matched", "ek3"), default="matched",
-                   help="stand-in EKF's process noise: matched to the simulated IMU, or EKF3's defaults")
-    p.add_argument("--relief-m", type=float, default=3.0, help="procedural terrain's hills, m (0 = flat)")
-    p.add_argument("--arm-delay", type=float, default=5.0, help="s on the ground before the take-off")
-    p.add_argument("--no-gyro-cal", action="store_true", help="stand-in without the boot gyro calibration")
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="output folder (default out/)")
     p.add_argument("--json", action="store_true", help="print metrics.json instead of the table")
 
@@ -200,31 +240,11 @@ def build_commands(args, out: Path, pm: int, pz: int) -> tuple[list, list]:
     py = sys.executable
     mission = resolve_mission(getattr(args, "airframe", "f450"), args.mission)
     seconds = args.seconds if args.seconds else mission.estimated_duration() + 60.0
-    sim_cmd = [py, "-m", "sim", "--mission", mission.name, "--seconds", f"{seconds:.1f}",
-               "--airframe", getattr(args, "airframe", "f450"),
+    world = vars(args).copy()
+    world.update(mission=mission.name, seconds=f"{seconds:.1f}")
+    sim_cmd = [py, "-m", "sim", *world_flags(argparse.Namespace(**world)),
                "--mavlink-port", str(pm), "--zenoh-port", str(pz), "--vehicle", VEHICLE,
-               "--fps", str(args.fps), "--seed", str(args.seed), "--out", str(out),
-               "--progress-jsonl", "--vision-floor", str(args.vision_floor), "--mpp", str(args.mpp)]
-    if args.map:
-        sim_cmd += ["--map", args.map]
-    if args.realtime:
-        sim_cmd.append("--realtime")
-    if args.open_loop:
-        sim_cmd.append("--open-loop")
-    if getattr(args, "no_airspeed_fusion", False):
-        sim_cmd.append("--no-airspeed-fusion")
-    if getattr(args, "height_source", "baro") != "baro":
-        sim_cmd += ["--height-source", args.height_source]
-    if getattr(args, "hard_stops", False):
-        sim_cmd.append("--hard-stops")
-    if getattr(args, "ekf_noise", "matched") != "matched":
-        sim_cmd += ["--ekf-noise", args.ekf_noise]
-    if getattr(args, "relief_m", 3.0) != 3.0:
-        sim_cmd += ["--relief-m", str(args.relief_m)]
-    if getattr(args, "arm_delay", 5.0) != 5.0:
-        sim_cmd += ["--arm-delay", str(args.arm_delay)]
-    if getattr(args, "no_gyro_cal", False):
-        sim_cmd.append("--no-gyro-cal")
+               "--out", str(out), "--progress-jsonl"]
     if args.config:
         sim_cmd += ["--camera-config", args.config]
     comp_cmd = [py, "-m", "companion.cli", "run", "--mavlink", f"udpout:127.0.0.1:{pm}",
@@ -462,7 +482,7 @@ def format_table(m: dict) -> str:
         ("wall time, s", g(m, "demo_wall_s")),
         ("sim loop: physics / render / waiting, s", f"{g(m, 'profile', 'physics_s')} / "
                                                      f"{g(m, 'profile', 'render_s')} / {g(m, 'profile', 'wait_answer_s')}"),
-        ("CPU: sim / companion (VO), s", f"{g(m, 'profile', 'sim_cpu_s')} / {g(m, 'profile', 'companion_cpu_s')} "
+        ("CPU: sim / companion, s (VO wall s)", f"{g(m, 'profile', 'sim_cpu_s')} / {g(m, 'profile', 'companion_cpu_s')} "
                                           f"({g(m, 'profile', 'vo_s')})"),
     ]
     tu = m.get("turns") or {}

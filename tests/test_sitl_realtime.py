@@ -1,0 +1,164 @@
+"""`companion demo --realtime` with the real processes: sim time follows the wall clock, frames
+the companion has no time for are dropped and counted, estimates arrive, the processes exit
+clean -- on a full short mission and on Ctrl-C.
+
+The companion is made slower than the camera on purpose (the paper's SURF matching on every
+frame, ``odometry.tracker=surf``, ~45-70 ms a frame here, at 30 fps = 33 ms a frame), so frames
+must be dropped. Behaviour is asserted, not speed: the drop share is only required when the
+measured VO time exceeds the frame period."""
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("jsbsim")
+pytest.importorskip("mavsdk")
+pytest.importorskip("zenoh")
+
+ROOT = Path(__file__).resolve().parents[1]
+PY = sys.executable
+FPS = 30.0
+DEMO = [PY, "-m", "companion.cli", "demo", "--realtime", "--mission", "short", "--fps", str(FPS),
+        "--set", "odometry.tracker=surf"]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:       # a zombie still answers kill 0
+        return "State:\tZ" not in Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+
+
+def _child_pids(err_path: Path) -> list[int]:
+    m = re.search(r"sim pid (\d+).*companion pid (\d+)", err_path.read_text(errors="replace"))
+    return [int(m.group(1)), int(m.group(2))] if m else []
+
+
+def _start(tmp_path: Path, *extra):
+    err = open(tmp_path / "demo.err", "w")
+    out = open(tmp_path / "demo.out", "w")
+    p = subprocess.Popen([*DEMO, "--out", str(tmp_path / "out"), *extra], cwd=ROOT, stdout=out,
+                         stderr=err, start_new_session=True,
+                         env=dict(os.environ, MPLBACKEND="Agg"))
+    return p, (err, out)
+
+
+def _stop(p: subprocess.Popen) -> None:
+    if p.poll() is None:          # only if the test failed before the demo ended
+        os.kill(p.pid, signal.SIGINT)
+        try:
+            p.wait(40)
+        except subprocess.TimeoutExpired:
+            os.kill(p.pid, signal.SIGKILL)
+            p.wait(5)
+
+
+def test_realtime_short_mission_drops_counted_estimates_arrive_exit_clean(tmp_path):
+    p, logs = _start(tmp_path)
+    try:
+        rc = p.wait(180)
+    finally:
+        _stop(p)
+        for f in logs:
+            f.close()
+    err = (tmp_path / "demo.err").read_text(errors="replace")
+    assert rc == 0, err[-3000:]
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert m["clock"] == "realtime" and m["mission_complete"]
+    assert m["waypoints_reached"] == m["waypoints_total"]
+    # sim time followed the wall clock (within 25 %: the sim may fall behind, never run ahead)
+    assert 0.75 < m["sim_time_s"] / m["flight_wall_s"] < 1.05
+    fr, vo = m["frames"], m["vo"]
+    pub, done = fr["published"], fr["answered"]
+    assert pub > 0.3 * FPS * m["sim_time_s"]
+    # every processed frame was reported, and no more than were published
+    assert 0 < done <= pub and vo["results"] >= done
+    # the frames the companion never processed are the ones its one-frame mailbox replaced
+    # (its own count), give or take the few in flight at the end / lost on the bus
+    assert vo["dropped"] <= pub - done <= vo["dropped"] + max(3, 0.02 * pub)
+    if vo["vo_ms_p50"] > 1.2e3 / FPS:       # slower than the camera: frames must be dropped
+        assert pub - done >= 0.1 * pub
+    assert fr["render_skipped"] >= 0 and fr["realtime_behind_max_s"] is not None
+    # estimates arrived, were fused, decoded, monotonic, timely; latency measured
+    assert m["vision"]["fused"] > 0.5 * done
+    link = m["link"]
+    assert link["vision_decoded"] == m["vision"]["received"]
+    assert link["malformed"] == 0 and link["non_monotonic"] == 0 and link["usec_late"] == 0
+    assert m["latency_ms"]["p50"] is not None and m["latency_ms"]["p50"] > 0
+    assert m["estimator_error_m"]["mean"] < 1.5 and m["landing_error_m"] < 3.0
+    # the table says it
+    table = (tmp_path / "demo.out").read_text()
+    assert re.search(rf"frames published / processed / dropped\s+{pub} / {done} / "
+                     rf"{pub - done + fr['render_skipped']}\b", table), table
+    # both children gone
+    pids = _child_pids(tmp_path / "demo.err")
+    assert len(pids) == 2 and not any(_alive(q) for q in pids)
+
+
+def test_realtime_ctrl_c_stops_both_and_keeps_outputs(tmp_path):
+    p, logs = _start(tmp_path)
+    try:
+        t_end = time.monotonic() + 120
+        # wait until the vehicle flies (the progress bar shows a waypoint phase)
+        while time.monotonic() < t_end and p.poll() is None:
+            if re.search(r"(wp|takeoff): waypoint", (tmp_path / "demo.err").read_text(errors="replace")):
+                break
+            time.sleep(0.5)
+        time.sleep(5.0)
+        assert p.poll() is None, (tmp_path / "demo.err").read_text()[-2000:]
+        t0 = time.monotonic()
+        os.kill(p.pid, signal.SIGINT)
+        rc = p.wait(45)
+        stop_s = time.monotonic() - t0
+    finally:
+        _stop(p)
+        for f in logs:
+            f.close()
+    assert rc == 130
+    assert stop_s < 40
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert m["clock"] == "realtime" and m["stop_reason"] == "interrupted"
+    assert m["frames"]["published"] > 0 and m["frames"]["answered"] > 0
+    for f in ("groundtruth.tum", "estimate.tum", "vo.tum"):
+        assert (tmp_path / "out" / f).stat().st_size > 0
+    pids = _child_pids(tmp_path / "demo.err")
+    assert len(pids) == 2 and not any(_alive(q) for q in pids)
+
+
+# ---- the world's flags: one definition for `python -m sim` and `companion demo` (no process)
+
+def test_demo_forwards_every_world_option_the_sim_parses_back():
+    import argparse
+    from sim.__main__ import build_parser
+    from sim.demo import _world_options, add_demo_arguments, build_commands
+    q = argparse.ArgumentParser()
+    add_demo_arguments(q)
+    given = ["--airframe", "c172x", "--mission", "climb", "--seconds", "77", "--fps", "7.5", "--realtime",
+             "--open-loop", "--no-airspeed-fusion", "--map", "m.png", "--mpp", "0.2", "--relief-m", "0",
+             "--vision-floor", "0.4", "--height-source", "rangefinder", "--hard-stops", "--arm-delay", "2",
+             "--no-gyro-cal", "--ekf-noise", "ek3", "--seed", "4"]
+    demo_args = q.parse_args(given)
+    sim_cmd, _ = build_commands(demo_args, Path("/tmp/x"), 1111, 2222)
+    sim_args = build_parser().parse_args(sim_cmd[3:])
+    names = [f[2:].replace("-", "_") for f, _, _ in _world_options()]
+    assert len(names) >= 17
+    for n in names:          # every shared option arrives with the value given to the demo
+        assert getattr(sim_args, n) == getattr(demo_args, n), n
+    assert (sim_args.mavlink_port, sim_args.zenoh_port, sim_args.out) == (1111, 2222, "/tmp/x")
+    # the demo's own defaults where they differ from the sim's, the same otherwise
+    d, s = q.parse_args([]), build_parser().parse_args([])
+    assert (d.fps, s.fps, d.seconds, s.seconds) == (10.0, 30.0, None, 300.0)
+    assert all(getattr(d, n) == getattr(s, n) for n in names if n not in ("fps", "seconds"))
+    # defaults forwarded: the sim flies what the demo would have (its time limit from the mission)
+    sim_default = build_parser().parse_args(build_commands(d, Path("/tmp/x"), 1, 2)[0][3:])
+    assert sim_default.fps == 10.0 and sim_default.mission == "square" and sim_default.seconds > 120
