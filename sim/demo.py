@@ -387,6 +387,9 @@ def _frames_row(m: dict) -> str:
     pub, ans = fr.get("published") or 0, fr.get("answered") or 0
     if m.get("clock") == "realtime":
         skipped = fr.get("render_skipped") or 0
+        if not vo:
+            return (f"{pub} / ? / ?  (the companion sent no VO telemetry: run it with --telemetry so "
+                    f"the sim can count the frames it processed; {skipped} not rendered)")
         return (f"{pub} / {ans} / {max(0, pub - ans) + skipped}  ({max(0, pub - ans)} not processed by the "
                 f"companion -- its own count {vo.get('dropped', '-')} --, {skipped} not rendered: sim "
                 f"behind the wall clock, at most {fr.get('realtime_behind_max_s', '-')} s)")
