@@ -351,6 +351,15 @@ class MavlinkConfig:
                             "ATTITUDE received just before it: a SITL that sends both at one "
                             "instant), 'auto' (attitude with --lockstep, else arrival)",
                             choices=("auto", "arrival", "attitude"))
+    landed_hold: bool = param(True, "while the autopilot says the vehicle is disarmed (HEARTBEAT) "
+                              "or on the ground (EXTENDED_SYS_STATE landed_state ON_GROUND), send "
+                              "the held pose (the last VO position, the origin before the first) "
+                              "with landed_sigma_m instead of what the VO has (nothing below the "
+                              "rangefinder's minimum): a landed vehicle does not translate, and "
+                              "the autopilot's EKF would otherwise drift on its IMU biases. "
+                              "Assumes nobody carries the vehicle while it is disarmed")
+    landed_sigma_m: float = param(0.1, "position 1-sigma of the held pose sent while landed "
+                                  "(landed_hold)", "m", min=0.0, min_open=True)
 
     def check(self) -> list[str]:
         errs = []

@@ -14,8 +14,12 @@ against a MAVLink stack we did not write. What goes through which MAVSDK API, an
 * HEARTBEAT -- MAVSDK sends its own once a peer is connected (MAV_TYPE set to QUADROTOR through
   the C API, but always MAV_AUTOPILOT_GENERIC: there is no API for the autopilot field). We also
   send one at 1 Hz that says ArduPilot (MAV_AUTOPILOT_ARDUPILOTMEGA, custom_mode GUIDED) or PX4
-  (MAV_AUTOPILOT_PX4, OFFBOARD), armed, MAV_STATE_ACTIVE. A companion therefore sees both; the
-  flavour is the one that is not GENERIC.
+  (MAV_AUTOPILOT_PX4, OFFBOARD), MAV_STATE_ACTIVE, and armed only once the vehicle arms (the
+  world sets :attr:`AutopilotLink.armed` at the end of the arm delay; before, MAV_MODE_FLAG_SAFETY_ARMED
+  is clear, as a real autopilot waiting on the ground says), re-sent at once when that changes.
+  A companion therefore sees both; the flavour is the one that is not GENERIC.
+* EXTENDED_SYS_STATE (landed_state ON_GROUND / TAKEOFF / IN_AIR / LANDING, as ArduCopter and PX4
+  report it) -- ``MavlinkDirectServer.send_message``, with every HEARTBEAT and on change.
 * Incoming VISION_POSITION_ESTIMATE / VISION_SPEED_ESTIMATE / ODOMETRY / TIMESYNC /
   SET_GPS_GLOBAL_ORIGIN / HEARTBEAT -- ``MavlinkDirectServer.subscribe_message`` (MAVSDK's
   server plugins have no receiver for vision messages; MAVSDK does not answer TIMESYNC).
@@ -91,6 +95,8 @@ class AutopilotLink:
                           commands=0, heartbeats_rx=0, by_type={})
         self.malformed_examples: list[str] = []
         self._last_usec: int | None = None
+        self.armed = False                 # HEARTBEAT MAV_MODE_FLAG_SAFETY_ARMED
+        self.landed_state = 1              # EXTENDED_SYS_STATE: MAV_LANDED_STATE_ON_GROUND
         self._mavsdk = None
         self._subs: list = []
 
@@ -155,10 +161,21 @@ class AutopilotLink:
         return int(round((self.clock() if t is None else t) * 1000.0)) & 0xFFFFFFFF
 
     def send_heartbeat(self) -> None:
+        """HEARTBEAT (armed flag from :attr:`armed`) and EXTENDED_SYS_STATE (:attr:`landed_state`)."""
         self._send("HEARTBEAT", dict(type=2, autopilot=MAV_AUTOPILOT[self.flavour],
-                                     base_mode=128 | 64 | 16 | 8 | 1,  # armed, stabilize, guided, custom
-                                     custom_mode=_CUSTOM_MODE[self.flavour], system_status=4,
+                                     # (armed), stabilize, guided, custom mode
+                                     base_mode=(128 if self.armed else 0) | 64 | 16 | 8 | 1,
+                                     custom_mode=_CUSTOM_MODE[self.flavour],
+                                     system_status=4 if self.armed else 3,   # ACTIVE / STANDBY
                                      mavlink_version=3))
+        self._send("EXTENDED_SYS_STATE", dict(vtol_state=0, landed_state=int(self.landed_state)))
+
+    def set_state(self, armed: bool, landed_state: int) -> None:
+        """The vehicle's armed state and MAV_LANDED_STATE; a change goes out at once."""
+        changed = bool(armed) != self.armed or int(landed_state) != self.landed_state
+        self.armed, self.landed_state = bool(armed), int(landed_state)
+        if changed and self._mavsdk is not None:
+            self.send_heartbeat()
 
     def send_attitude(self, t: float, att: tuple, rates: tuple) -> None:
         self._tel.publish_attitude(

@@ -22,7 +22,14 @@ dbg, dba]. The IMU drives the prediction; it fuses
   ground (EK3_RNG_USE_HGT switches to it low and slow);
 * a compass heading (EK3_SRC1_YAW=1);
 * when no position source is fused for a while, a fake "last known position" measurement
-  (EKF3's constant-position mode, AID_NONE), so it stays bounded on the ground.
+  (EKF3's constant-position mode, AID_NONE), so it stays bounded on the ground;
+* on the ground while disarmed, a zero-velocity measurement (:meth:`InsEkf.fuse_zero_velocity`,
+  called by the world at 5 Hz): PX4 EKF2's zero-velocity update (``controlZeroVelocityUpdate``:
+  zero NED velocity every 200 ms while ``vehicle_at_rest``, 0.2 m/s 1-sigma once tilt-aligned)
+  and ArduPilot EKF3's stationary zero-velocity fusion while ``onGround && !motorsArmed`` (recent
+  master; EKF3 4.x only fuses the constant position at 0.5 m when disarmed). The IMU biases stay
+  in the IMU: the constraint makes them observable (the EKF learns the accelerometer bias instead
+  of integrating it into a 0.3-0.6 m drift during the 5 s before take-off).
 
 Because velocity errors couple into tilt through the specific force (the [R f]x term), a vision
 position that is wrong in a way correlated with the tilt drags the estimated attitude -- the
@@ -113,6 +120,7 @@ class EkfParams:
     gate: float = 5.0                 # innovation gate, sigma
     reset_after_s: float = 3.0
     fake_pos_noise: float = 0.5       # m, constant-position mode
+    zupt_noise: float = 0.2           # m/s, zero-velocity update on the ground (EKF2: 0.2 m/s)
     aid_timeout_s: float = 1.0
 
 
@@ -135,7 +143,7 @@ class InsEkf:
         self._reject_since: float | None = None
         self._reset_counter: int | None = None
         self.stats = dict(vision_fused=0, vision_rejected=0, vision_resets=0, range_fused=0,
-                          range_rejected=0, fake_pos=0)
+                          range_rejected=0, fake_pos=0, zupt=0)
         self.last_gyro = np.zeros(3)
         self._fake_pos = np.zeros(3)
         self._fake_t = -1e9
@@ -328,6 +336,16 @@ class InsEkf:
         if ok:
             self.last_aid_t = self.t
             self.aiding = True
+        return ok
+
+    def fuse_zero_velocity(self, sigma: float | None = None) -> bool:
+        """Zero NED velocity (the vehicle stands on the ground), 1-sigma ``sigma`` m/s
+        (``zupt_noise``). No gate: the caller knows the vehicle is at rest."""
+        s = self.p.zupt_noise if sigma is None else float(sigma)
+        H = np.zeros((3, 15))
+        H[:, 3:6] = np.eye(3)
+        ok = self._fuse(-self.vel, H, np.full(3, s), gate=None)
+        self.stats["zupt"] += 1
         return ok
 
     def fuse_baro(self, height: float) -> bool:

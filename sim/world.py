@@ -69,6 +69,8 @@ class SimSettings:
     #                                    take-off: the EKF learns its gyro biases there (constant-
     #                                    position fusion), as a real autopilot does before arming
     gyro_cal: bool = True              # boot gyro calibration at rest (ArduPilot INS_GYR_CAL = 1)
+    ground_zupt: bool = True           # zero-velocity fusion at 5 Hz while disarmed on the ground
+    #                                    (PX4 EKF2's ZUPT; EKF3's stationary zero-velocity fusion)
     ekf_noise: str = "matched"         # the EKF's process noise: 'matched' to the simulated IMU,
     #                                    or 'ek3' = EKF3's defaults (EK3_ACC_P_NSE 0.35 m/s^2, ...)
 
@@ -107,6 +109,7 @@ class SimCore:
         self.ahrs = AttitudeFilter()
         self.k = 0
         self.imu_every = max(1, int(round(s.physics_hz / s.imu_hz)))
+        self._zupt_every = max(1, int(round(s.physics_hz / 5.0)) // self.imu_every) * self.imu_every
         self.rates = dict(attitude=s.attitude_hz, ahrs2=s.ahrs2_hz, imu=s.scaled_imu_hz,
                           distance=s.distance_hz)
         self._next = {k: 0.0 for k in self.rates}
@@ -145,6 +148,25 @@ class SimCore:
         if not self.ekf.initialized or t < self.s.arm_delay_s:
             idle = True
         return self.ctrl.update(nav, sp, yaw, ff, idle)
+
+    @property
+    def armed(self) -> bool:
+        """Armed once the arm delay is over (before: on the ground, disarmed, the EKF learning its
+        biases); disarmed again when the mission has landed."""
+        if self.s.airframe != "f450":
+            return True           # the fixed-wing starts in flight
+        return self.ekf.initialized and self.t >= self.s.arm_delay_s and not self.runner.done
+
+    @property
+    def landed_state(self) -> int:
+        """MAV_LANDED_STATE as an autopilot reports it: 1 ON_GROUND (disarmed), 3 TAKEOFF, 2 IN_AIR
+        (the mission's legs), 4 LANDING; from the mission phase (the autopilot's own state), not
+        from the truth."""
+        if not self.armed:
+            return 1
+        if self.s.airframe != "f450":
+            return 2
+        return {"takeoff": 3, "wp": 2, "land": 4}.get(self.runner.phase, 1)
 
     def prewarm_poses(self, h_home: float = 0.0) -> list:
         """Camera positions to render before take-off (terrain tiles), see :func:`prewarm_poses`."""
@@ -193,6 +215,10 @@ class SimCore:
                     self.ahrs.align(t, a0, y)
             else:
                 self.ekf.predict(t, im.gyro, im.accel)
+                if self.s.ground_zupt and not self.armed and self.k % self._zupt_every == 0:
+                    # disarmed = standing on the ground (the autopilot's own knowledge, not the
+                    # truth's): zero velocity, 5 Hz
+                    self.ekf.fuse_zero_velocity()
                 self.ahrs.update(t, im.gyro, im.accel, yaw_meas)
                 self.log_est.append((t, *self.ekf.pos, *self.ekf.vel, *self.ekf.attitude,
                                      *self.ahrs.attitude, self.ekf.aiding))
@@ -263,6 +289,8 @@ class SimCore:
     def fuse_vision(self, t_capture: float, pos, cov21, reset_counter: int, t_received: float | None = None) -> str:
         if self.s.nav == "truth":
             res = "open-loop"
+        elif not self.ekf.initialized:
+            res = "rejected"          # before the EKF's alignment (the first 0.5 s at rest)
         else:
             res = self.ekf.fuse_vision(t_capture, pos, cov21, reset_counter)
             if not (np.all(np.isfinite(self.ekf.pos)) and np.all(np.isfinite(self.ekf.P))):
@@ -498,6 +526,7 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
     next_systime = [0.0]
 
     def flush() -> None:
+        link.set_state(core.armed, core.landed_state)     # HEARTBEAT at once when it changes
         if core.t >= next_systime[0] or core.t < next_systime[0] - 1.0:
             next_systime[0] = core.t + 1.0        # 1 Hz of sim time, like the other streams
             link.send_system_time(core.t)

@@ -63,8 +63,8 @@ def test_gate_rejects_an_outlier_and_a_reset_counter_change_resets():
     assert ekf.pos[0] == pytest.approx(30.05, abs=0.05)
 
 
-def _fly(mission, vision, t_max=120.0, seed=0):
-    c = SimCore(SimSettings(mission=mission, t_max=t_max, seed=seed))
+def _fly(mission, vision, t_max=120.0, seed=0, **settings):
+    c = SimCore(SimSettings(mission=mission, t_max=t_max, seed=seed, **settings))
     rng = np.random.default_rng(seed + 5)
     state = dict(drift=np.zeros(2))
     while not c.finished:
@@ -114,8 +114,11 @@ def _vo_detilted_with_ekf(sigma_att_deg):
 
 
 def test_attitude_feedback_through_vision_drags_the_ekf_tilt_unless_weighted_honestly():
-    nan_cov = _fly("short", _vo_detilted_with_ekf(None))
-    honest = _fly("short", _vo_detilted_with_ekf(1.5))
+    # without the on-ground zero-velocity fusion: it aligns the EKF better before take-off,
+    # which weakens the loop on this short flight (NaN vs honest covariance: tilt 0.47 vs
+    # 0.22 deg rms, error 0.21 vs 0.155 m with it; 0.61 vs 0.21 deg, 0.26 vs 0.157 m without)
+    nan_cov = _fly("short", _vo_detilted_with_ekf(None), ground_zupt=False)
+    honest = _fly("short", _vo_detilted_with_ekf(1.5), ground_zupt=False)
     a, b = nan_cov["attitude_error_deg"], honest["attitude_error_deg"]
     # (measured 2.4x and 1.6x with the 5 s on the ground before take-off, where the EKF learns
     # its gyro biases; 2.9x and 3x when it took off right after the alignment)
@@ -158,3 +161,43 @@ def test_flat_ground_range_height_over_relief_costs_tilt_and_baro_height_does_no
     flat = _fly_open_loop("rangefinder", None)["attitude_error_deg"]
     assert baro["ekf_tilt_rms"] < 0.5 and flat["ekf_tilt_rms"] < 0.5
     assert rng_h["ekf_tilt_rms"] > 3.0 * baro["ekf_tilt_rms"]
+
+
+def test_disarmed_on_the_ground_zero_velocity_fusion_stops_the_drift():
+    """5 s on the ground, disarmed, fusing only a loose vision position (sigma 2 m, like the
+    VO's hold): with the zero-velocity fusion (PX4 EKF2's ZUPT) the EKF stays within a few mm,
+    without it it drifts on the IMU biases it has not learnt yet."""
+    cov = np.zeros(21)
+    cov[0] = cov[6] = 4.04
+    cov[11] = 0.0025
+    for seed in (1, 3):
+        drift = {}
+        for zupt in (False, True):
+            c = SimCore(SimSettings(mission="square", seed=seed, fps=10, ground_zupt=zupt))
+            states = set()
+            while c.t < 4.85:
+                c.advance_to(c.camera.next_t)
+                states.add((c.armed, c.landed_state))
+                if c.camera.due(c.t) and c.ekf.initialized:
+                    c.fuse_vision(c.camera.last, np.array([0.0, 0.0, -0.15]), cov, 0, c.t)
+            assert states == {(False, 1)}                     # disarmed, ON_GROUND
+            drift[zupt] = float(np.hypot(*(c.ekf.pos[:2] - c.truth.position[:2])))
+            assert (c.ekf.stats["zupt"] > 20) == zupt
+        # measured 0.018 / 0.017 m without, 0.001 m with
+        assert drift[True] < 0.005 and drift[False] > 2.5 * drift[True], drift
+
+
+def test_armed_and_landed_state_follow_the_mission():
+    c = SimCore(SimSettings(mission="short", t_max=120.0))
+    seen = []
+    while not c.finished:
+        c.step()
+        c.outbox.clear()
+        st = (c.armed, c.landed_state)
+        if not seen or seen[-1][1:] != st:
+            seen.append((round(c.t, 2), *st))
+    states = [s[1:] for s in seen]
+    # disarmed on the ground, armed for the take-off (TAKEOFF), IN_AIR on the legs, LANDING
+    assert states[:4] == [(False, 1), (True, 3), (True, 2), (True, 4)], seen
+    assert seen[1][0] == pytest.approx(c.s.arm_delay_s, abs=0.01)
+    assert c.runner.done and states[-1] == (False, 1)          # disarmed after the landing

@@ -126,8 +126,13 @@ def test_streams_timesync_and_estimates_on_the_wire():
         span = (vpe[-1][0] - vpe[len(vpe) // 2][0])
         assert (len(vpe) - len(vpe) // 2 - 1) / span > 25.0     # ~30 Hz output
         # the stand-in got the altitude in metres and the attitude at the frame time
-        assert all(a is None or alt == pytest.approx(20.0 * math.cos(a.roll) * math.cos(a.pitch))
-                   for _, a, alt, _ in est.calls)
+        # (the first DISTANCE_SENSOR waits for a second one to confirm it: NaN for the first
+        # frame or two with an attitude, then always the height)
+        calls = [(a, alt) for _, a, alt, _ in est.calls if a is not None]
+        n0 = next(i for i, (_, alt) in enumerate(calls) if math.isfinite(alt))
+        assert n0 <= 3 and all(not math.isfinite(alt) for _, alt in calls[:n0])
+        assert all(alt == pytest.approx(20.0 * math.cos(a.roll) * math.cos(a.pitch))
+                   for a, alt in calls[n0:])
         assert est.calls[-1][3] == (48, 64)
     finally:
         peer.close()
@@ -559,5 +564,55 @@ def test_slow_vo_does_not_stall_mavlink():
         assert {1000 + i for i in range(10)} <= answered
         assert svc.source.slot.dropped > 10                    # ~30 fps in, ~3 fps processed
         assert 5 <= svc.stats["frames_processed"] <= 13
+    finally:
+        peer.close()
+
+
+def test_landed_hold_sends_the_held_pose_while_disarmed_or_on_the_ground():
+    """[mavlink] landed_hold: while the HEARTBEAT says disarmed (or EXTENDED_SYS_STATE says
+    ON_GROUND) the service sends the held pose (the origin before any VO position, then the
+    last one) with landed_sigma_m, whatever the VO has; armed and in the air, the VO's."""
+    peer = Peer(armed=False)
+    est = StandIn()
+
+    async def during(svc):
+        await asyncio.sleep(2.0)
+        assert svc.ap_armed is False and svc.landed
+        peer.armed = True
+        peer.landed_state = M.MAV_LANDED_STATE_IN_AIR
+        peer.send_heartbeat()
+        await asyncio.sleep(1.5)
+        assert svc.ap_armed is True and not svc.landed
+        peer.landed_state = M.MAV_LANDED_STATE_ON_GROUND      # landed, still armed
+        peer.send_heartbeat()
+        await asyncio.sleep(1.0)
+        assert svc.landed
+
+    try:
+        svc = run_service(make_cfg(peer, mavlink={"landed_sigma_m": 0.07}), est, during)
+        vpe = [m for _, m in peer.timed("VISION_POSITION_ESTIMATE")]
+        held = [m for m in vpe if m.covariance[0] == pytest.approx(0.07 ** 2, rel=1e-5)]
+        vo = [m for m in vpe if m.covariance[0] == pytest.approx(0.09, rel=1e-5)]
+        assert len(held) > 20 and len(vo) > 20 and len(held) + len(vo) == len(vpe)
+        first = [m for m in vpe[:len(vpe) // 3]]
+        assert all(m in held for m in first[:20])                 # disarmed from boot
+        assert all(m.x == 0.0 and m.y == 0.0 and m.z == 0.0 for m in held[:20])   # the origin
+        assert all(m.yaw == pytest.approx(0.3, abs=1e-6) for m in held[:20])     # ATTITUDE yaw
+        # after the flight: the last VO position held, not the VO's newer ones
+        i_last_vo = max(i for i, m in enumerate(vpe) if m in vo)
+        after = vpe[i_last_vo + 1:]
+        assert len(after) > 10 and all(m in held for m in after)
+        assert all(m.x == pytest.approx(vpe[i_last_vo].x) and m.y == pytest.approx(2.0) for m in after)
+        assert svc.stats["vpe_landed"] == len(held)
+        usecs = [m.usec for m in vpe]
+        assert usecs == sorted(usecs)
+    finally:
+        peer.close()
+    # off: the VO's estimates also while disarmed
+    peer = Peer(armed=False)
+    try:
+        run_service(make_cfg(peer, mavlink={"landed_hold": False}), StandIn(), sleeper(2.0))
+        vpe = peer.msgs("VISION_POSITION_ESTIMATE")
+        assert len(vpe) > 20 and all(m.covariance[0] == pytest.approx(0.09, rel=1e-5) for m in vpe)
     finally:
         peer.close()

@@ -18,8 +18,10 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 class Peer:
     def __init__(self, mode="udpin", port=0, sysid=1, compid=1, key: bytes | None = None,
                  att_hz=50.0, dist_hz=20.0, altitude_m=20.0, attitude=None, boot_age=100.0,
-                 answer_timesync=True, send_gpi=False):
+                 answer_timesync=True, send_gpi=False, armed=True, landed_state=None):
         self.mode, self.sysid, self.compid, self.key = mode, sysid, compid, key
+        self.armed = armed                  # HEARTBEAT MAV_MODE_FLAG_SAFETY_ARMED
+        self.landed_state = landed_state    # EXTENDED_SYS_STATE with each HEARTBEAT if not None
         self.att_hz, self.dist_hz, self.altitude_m = att_hz, dist_hz, altitude_m
         self.attitude = attitude or (lambda tb: (0.02 * math.sin(tb), -0.01 * math.cos(tb), 0.3))
         self.answer_timesync = answer_timesync
@@ -78,6 +80,13 @@ class Peer:
     def clear(self):
         with self.lock:
             self.received.clear()
+
+    def send_heartbeat(self) -> None:
+        base = M.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0
+        self.send(M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                              base, 0, M.MAV_STATE_ACTIVE, 3))
+        if self.landed_state is not None:
+            self.send(M.MAVLink_extended_sys_state_message(0, self.landed_state))
 
     def send(self, msg, mav=None) -> None:
         buf = msg.pack(mav or self.mav)
@@ -165,8 +174,7 @@ class Peer:
             now = time.monotonic()
             if now >= next_hb:
                 next_hb += 1.0
-                self.send(M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA,
-                                                      0, 0, M.MAV_STATE_ACTIVE, 3))
+                self.send_heartbeat()
             if self.att_hz and now >= next_att:
                 next_att += 1.0 / self.att_hz
                 tb = self.tb()

@@ -157,6 +157,9 @@ def test_altitude_source_logic():
     with pytest.raises(AltitudeUnavailable, match="no DISTANCE_SENSOR"):
         a.at(0.0)
     d = lambda cm, orient=25: M.MAVLink_distance_sensor_message(0, 20, 4000, cm, 0, 0, orient, 0)
+    assert not a.update(d(2000), 0.95)                      # first reading: not yet confirmed
+    with pytest.raises(AltitudeUnavailable, match="confirm"):
+        a.at(1.0)
     assert a.update(d(2000), 1.0) and a.at(1.1) == pytest.approx(20.0)
     assert not a.update(d(1000, orient=0), 1.05)            # forward-looking: ignored
     assert not a.update(d(5000), 1.1)                       # 4000 cm is its max
@@ -167,8 +170,37 @@ def test_altitude_source_logic():
     with pytest.raises(AltitudeUnavailable, match="old"):
         a.at(2.0)
     b = AltitudeSource("ALTITUDE")
-    assert b.update(M.MAVLink_altitude_message(0, 0, 0, 0, 12.0, float("nan"), 0), 0.0)
+    assert not b.update(M.MAVLink_altitude_message(0, 0, 0, 0, 12.0, float("nan"), 0), 0.0)
+    assert b.update(M.MAVLink_altitude_message(0, 0, 0, 0, 12.0, float("nan"), 0), 0.05)
     assert b.at(0.1) == pytest.approx(12.0)
+
+
+def test_altitude_glitch_after_out_of_range_is_not_believed():
+    """The SITL's boot: on the ground the rangefinder reads below its minimum; one wild reading
+    (7.78 m) in between must not become the height, and the real readings once airborne must."""
+    a = AltitudeSource("DISTANCE_SENSOR", min_m=0.3, max_m=100, timeout_s=0.5, max_rate_mps=30)
+    d = lambda cm: M.MAVLink_distance_sensor_message(0, 30, 10000, cm, 0, 0, 25, 0)
+    t = 0.0
+    for _ in range(50):                                     # 2.5 s below the minimum
+        assert not a.update(d(29), t)
+        t += 0.05
+    assert not a.update(d(778), t)                          # the glitch, alone
+    for _ in range(10):
+        t += 0.05
+        assert not a.update(d(29), t)
+        with pytest.raises(AltitudeUnavailable):
+            a.at(t)
+    t += 0.05
+    assert not a.update(d(31), t)                           # lift-off: first in range ...
+    t += 0.05
+    assert a.update(d(34), t) and a.at(t) == pytest.approx(0.34)   # ... confirmed by the next
+    # a gap longer than the timeout needs a confirmation again
+    t += 1.0
+    assert not a.update(d(900), t)
+    t += 0.05
+    assert not a.update(d(2000), t)                         # not consistent with 9 m: pending
+    t += 0.05
+    assert a.update(d(2010), t) and a.at(t) == pytest.approx(20.1)
 
 
 def test_sd_notify_ready_and_watchdog_from_companion_run(tmp_path):

@@ -17,7 +17,13 @@ Sources and units (MAVLink common.xml):
 
 Plausibility: finite, inside ``[min_m, max_m]``, not older than ``timeout_s``, and not changing
 faster than ``max_rate_mps`` (a glitch is rejected; two consistent readings in a row after a real
-step are accepted).
+step are accepted). A reading with nothing recent to compare it with -- the first one, the first
+after the sensor reported out of range (e.g. below its minimum on the ground) or after a gap
+longer than ``timeout_s`` -- is taken only once a second reading confirms it (within
+``max_rate_mps``): a single wild reading there would otherwise be believed, and the VO would
+make its first keyframe with it (seen in the SITL: one 7.78 m glitch while standing at 0.15 m,
+below the rangefinder's 0.3 m minimum, taken as the height for 0.5 s at boot). Cost: one
+reading (50 ms at 20 Hz) of delay after each gap.
 """
 from __future__ import annotations
 
@@ -53,6 +59,7 @@ class AltitudeSource:
         self.last: _Reading | None = None
         self._hist: deque = deque(maxlen=16)     # accepted readings, oldest first
         self._pending: _Reading | None = None
+        self._gap = True            # nothing recent to check the next reading against
         self.rejected = 0
         self.last_reason = f"no {source} message received yet"
 
@@ -64,6 +71,7 @@ class AltitudeSource:
         self.last = None
         self._hist.clear()
         self._pending = None
+        self._gap = True
 
     def update(self, msg, t: float) -> bool:
         """Feed one message (any type; others are ignored). t: its time in the service's time
@@ -78,6 +86,10 @@ class AltitudeSource:
             d = float(msg.current_distance)
             lo, hi = float(msg.min_distance), float(msg.max_distance)
             if hi > 0 and not (lo <= d <= hi):
+                # out of range (no signal, or closer than its minimum): the next in-range
+                # reading has no recent one to be checked against
+                self._gap = True
+                self._pending = None
                 return self._reject(f"rangefinder {d:.0f} cm outside its range {lo:.0f}..{hi:.0f} cm")
             v = d / 100.0
         elif typ == "GLOBAL_POSITION_INT":
@@ -92,10 +104,25 @@ class AltitudeSource:
         if not math.isfinite(value) or not math.isfinite(t):
             return self._reject(f"{self.source} altitude is not finite ({value})")
         if not self.min_m <= value <= self.max_m:
+            self._gap = True
+            self._pending = None
             return self._reject(f"{self.source} altitude {value:.2f} m outside the plausible "
                                 f"{self.min_m:g}..{self.max_m:g} m")
         r = _Reading(t, value)
-        if self.last is not None and t > self.last.t:
+        if self._gap or self.last is None or t - self.last.t > self.timeout_s:
+            # nothing recent to compare with: wait for a second, consistent reading
+            p = self._pending
+            if p is not None and t > p.t and t - p.t <= self.timeout_s and \
+                    abs(value - p.value) <= self.max_rate_mps * max(t - p.t, 1e-3):
+                self._pending = None
+                self._gap = False
+                self.last = r
+                self._hist.append(r)
+                return True
+            self._pending = r
+            return self._reject(f"{self.source} altitude {value:.2f} m is the first reading after "
+                                "a gap or an out-of-range report: waiting for a second one to confirm it")
+        if t > self.last.t:
             rate = abs(value - self.last.value) / max(t - self.last.t, 1e-3)
             if rate > self.max_rate_mps and (t - self.last.t) < self.timeout_s:
                 p = self._pending

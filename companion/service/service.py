@@ -157,6 +157,11 @@ class Service:
         self._rates: dict[str, deque] = {}
         self._ap_now: float | None = None      # latest time_boot_ms seen, s (lockstep rates)
         self._last_att_tb: float | None = None  # time_boot_ms of the latest ATTITUDE, s
+        # the vehicle's state as the autopilot reports it (None = not reported)
+        self.ap_armed: bool | None = None       # HEARTBEAT MAV_MODE_FLAG_SAFETY_ARMED
+        self.ap_landed: int | None = None       # EXTENDED_SYS_STATE landed_state
+        self._ap_typed = False                  # a HEARTBEAT naming ArduPilot/PX4 was seen
+        self._landed_pose: dict | None = None   # the pose held while landed ([mavlink] landed_hold)
         self._last_ahrs2_tb: float | None = None
         # output
         self.reset_offset = 0
@@ -174,7 +179,8 @@ class Service:
         self.stats = dict(estimates=0, vpe_sent=0, vpe_inflated=0, vpe_fill=0, vpe_declined=0,
                           cov_replaced=0, jump_resets=0, other_systems=0, att_rejected=0,
                           reboots=0, stream_requests=0, origin_sent=0, statustext=0,
-                          frames_processed=0, link_lost=0, vo_errors=0, out_of_order=0)
+                          frames_processed=0, link_lost=0, vo_errors=0, out_of_order=0,
+                          vpe_landed=0)
         self.flightlog = None
         self.telemetry = None
         self.notifier = Notifier()
@@ -380,6 +386,16 @@ class Service:
         if stamp is not None:
             self._rates.setdefault(typ, deque(maxlen=256)).append(stamp)
         if typ == "HEARTBEAT":
+            # armed state: from the HEARTBEATs that name the autopilot (a MAVLink library in the
+            # autopilot's process may send GENERIC ones of its own, as MAVSDK does in the SITL)
+            typed = msg.autopilot not in (M.MAV_AUTOPILOT_GENERIC, M.MAV_AUTOPILOT_INVALID)
+            self._ap_typed = self._ap_typed or typed
+            if typed or not self._ap_typed:
+                armed = bool(msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+                if armed != self.ap_armed:
+                    if self.ap_armed is not None or armed:
+                        self._event(f"autopilot {'armed' if armed else 'disarmed'}")
+                    self.ap_armed = armed
             if not self.link_up:
                 self.link_up = True
                 if self.last_hb > 0:
@@ -437,6 +453,8 @@ class Service:
             self.origin_ok = True
             if self.mc.origin:
                 self._event("autopilot reports a global position: origin accepted")
+        elif typ == "EXTENDED_SYS_STATE":
+            self.ap_landed = int(msg.landed_state)
         elif typ == "STATUSTEXT":
             log.info("autopilot: %s", msg.text)
         elif typ == "COMMAND_ACK" and msg.command == M.MAV_CMD_SET_MESSAGE_INTERVAL and msg.result != 0:
@@ -779,6 +797,33 @@ class Service:
         self.last_send_local = time.monotonic()
         return True
 
+    @property
+    def landed(self) -> bool:
+        """The autopilot says the vehicle is disarmed or on the ground (and ``[mavlink]
+        landed_hold`` is on): :meth:`_on_estimate` then sends the held pose."""
+        if not self.mc.landed_hold:
+            return False
+        return self.ap_armed is False or self.ap_landed == M.MAV_LANDED_STATE_ON_GROUND
+
+    def _landed_output(self, est: Estimate) -> dict:
+        """The pose held while landed: the last VO position sent (the origin before the first),
+        fixed when the vehicle was first reported landed; z = that position's (0 before the
+        first: the camera is about on the ground). Approximation: a disarmed vehicle is not moved
+        (carried by hand it would be, unseen: the VO's re-start above min_altitude_m then sees
+        the new place, not the way there)."""
+        if self._landed_pose is None:
+            g = self.last_good
+            if g is not None:
+                pose = dict(pos=np.array(g["pos"], float), yaw=g["yaw"], reset=g["reset"])
+            else:
+                yaw = self._last_yaw if math.isfinite(self._last_yaw) else 0.0
+                pose = dict(pos=np.zeros(3), yaw=yaw,
+                            reset=(int(est.reset_counter) + self.reset_offset) & 0xFF)
+            self._landed_pose = pose
+            self._event(f"vehicle landed/disarmed: holding the pose "
+                        f"{np.round(pose['pos'], 2).tolist()} (sigma {self.mc.landed_sigma_m:g} m)")
+        return self._landed_pose
+
     def _on_estimate(self, frame, est: Estimate, t_local, t_ap, att, altitude, vo_ms, why,
                      t_vo: float | None = None) -> None:
         t_vo = t_local if t_vo is None else t_vo
@@ -794,7 +839,28 @@ class Service:
         if has_pos and usec is None:
             has_pos = False
             why = "no clock mapping to the autopilot for the timestamp"
-        if has_pos:
+        landed = None
+        if self.landed and usec is not None:
+            landed = self._landed_output(est)
+        else:
+            self._landed_pose = None
+        if landed is not None:
+            # landed: the held pose with a tight sigma, whatever the VO has (nothing, below the
+            # rangefinder's minimum); the VO's own state is untouched
+            v = self.mc.landed_sigma_m ** 2
+            cov = [0.0] * 21
+            cov[0] = cov[6] = cov[11] = v
+            a = math.radians(self.cfg.attitude.sigma_deg) ** 2
+            cov[15] = cov[18] = a
+            cov[20] = math.radians(5.0) ** 2
+            if self._send_vpe(usec, landed["pos"], att, landed["yaw"], cov, landed["reset"], None,
+                              [float("nan")] * 9, 0):
+                sent = "landed"
+                var3 = [v, v, v]
+                self.stats["vpe_landed"] += 1
+            has_pos = False
+            why = why or "landed: held pose sent"
+        elif has_pos:
             pos = np.asarray(est.position, dtype=float).reshape(3)
             vel = None
             if est.velocity is not None and _finite3(est.velocity):
@@ -867,6 +933,8 @@ class Service:
         if lat_ms is not None and frame.clock != CLOCK_AUTOPILOT:
             self.latencies.append(lat_ms)
         pos_out = [float(v) for v in np.asarray(est.position, dtype=float).reshape(-1)[:3]] if has_pos else [None] * 3
+        if landed is not None and sent:
+            pos_out = [float(v) for v in landed["pos"]]
         rec = dict(t=t_local, t_ap=t_ap, seq=frame.seq, status=st.value, x=pos_out[0], y=pos_out[1],
                    z=pos_out[2], roll=att.roll if att else None, pitch=att.pitch if att else None,
                    yaw=float(est.yaw) if has_pos else None, var=var3, features=est.features,
