@@ -38,7 +38,7 @@ from .estimators import Fit, apply, estimate, fit_homography_ls
 from .features import make_detector, shi_tomasi
 from .geometry2d import decompose_plane_homography, rotmat, rotvec
 from .matching import match_descriptors
-from .tracker import track_klt
+from .tracker import build_pyramid, klt_templates, track_klt
 
 __all__ = ["VisualOdometry", "VOState"]
 
@@ -76,6 +76,19 @@ class _KeyFrame:
     stats: tuple = (0.0, 1.0)   # grey mean / std (exposure compensation)
     track: np.ndarray | None = None   # the image KLT tracks from (band-passed if klt_highpass)
     coarse: np.ndarray | None = None  # the image the full-pyramid passes track from
+    track_pyr: object = None          # tracker.Pyramid of track (fine pass), built once
+    coarse_pyr: object = None         # tracker.Pyramid of coarse (full-pyramid passes)
+    templates: dict = field(default_factory=dict)   # (pass, n points) -> tracker.Templates
+
+    def klt_templates(self, which: str, n: int, window: int, levels: int):
+        """LK templates of the first n points in the track ('fine') or coarse image, made on
+        first use and kept for the keyframe's lifetime (its points do not change)."""
+        key = (which, n, window, levels)
+        tp = self.templates.get(key)
+        if tp is None:
+            pyr = self.track_pyr if which == "fine" else self.coarse_pyr
+            tp = self.templates[key] = klt_templates(pyr, self.pts[:n], window, levels)
+        return tp
 
     def depth(self, prior_w: float) -> float:
         return (self.d_prior * self.d_prior_w + self.d_sum) / (self.d_prior_w + self.d_w)
@@ -271,11 +284,16 @@ class VisualOdometry:
             pts, des, pyr = feats.pts, feats.descriptors, None
         valid = image[::4, ::4][mask[::4, ::4] > 0]
         stats = (float(valid.mean()), float(max(valid.std(), 1e-3))) if valid.size else (0.0, 1.0)
+        coarse = _highpass(image, oc.klt_coarse_highpass) if klt and oc.klt_coarse_highpass > 0 else image
         kf = _KeyFrame(self._n_kf, t, image, pyr, pts, des, feats.binary, feats.n, feats.threshold,
                        np.array(pos, float), float(d_prior), float(d_prior_w),
                        rho_prior=np.array(rho_prior, float), yaw_corr=float(yaw_corr),
-                       var_chain=float(var_chain), stats=stats, track=track,
-                       coarse=_highpass(image, oc.klt_coarse_highpass) if klt and oc.klt_coarse_highpass > 0 else image)
+                       var_chain=float(var_chain), stats=stats, track=track, coarse=coarse)
+        if klt:
+            # the keyframe side of every KLT pass, built once per keyframe (pyramid levels and
+            # Scharr derivatives); per frame only the current images' pyramids are built
+            kf.track_pyr = build_pyramid(track, oc.klt_fine_levels, oc.klt_fine_window)
+            kf.coarse_pyr = build_pyramid(coarse, oc.klt_levels, oc.klt_window)
         var_tel = math.radians(oc.tilt_sigma_deg) ** 2
         kf.yaw_prior, kf.yaw_var0 = kf.yaw_corr, (var_tel if yaw_var is None else yaw_var)
         kf.yaw_var = kf.yaw_var0
@@ -531,6 +549,9 @@ class VisualOdometry:
             image_g = (_highpass(image, oc.klt_coarse_highpass) if oc.klt_coarse_highpass > 0
                        else image_c)
             if 0 < nc < len(kf.pts):
+                # the current band-passed images' pyramids, built once and shared by the
+                # coarse, fallback and retry passes (full pyramid) and the fine pass
+                pyr_g = build_pyramid(image_g, oc.klt_levels, oc.klt_window)
                 # coarse pass: a well-spread subset (kf.pts is ordered by rank within grid cells)
                 # with the full pyramid refines the prediction; the fine pass then tracks all
                 # points with few levels, whose small windows stay off the black border of the
@@ -539,12 +560,16 @@ class VisualOdometry:
                 # (grey images, gain/offset compensated: the band-passed ones have no signal at
                 # the coarse levels); if it fails, all points, then the fine pass
                 sub = kf.pts[:nc]
-                tr_c, ok_c = track_klt(kf.coarse, image_g, sub, apply(Mp, sub), oc.klt_window,
-                                       oc.klt_levels, oc.klt_coarse_fb_px)
+                tr_c, ok_c = track_klt(kf.coarse_pyr, pyr_g, sub, apply(Mp, sub), oc.klt_window,
+                                       oc.klt_levels, oc.klt_coarse_fb_px,
+                                       kf_templates=kf.klt_templates("coarse", nc, oc.klt_window,
+                                                                     oc.klt_levels))
                 if np.count_nonzero(ok_c) < 16:
                     sub = kf.pts
-                    tr_c, ok_c = track_klt(kf.coarse, image_g, sub, apply(Mp, sub), oc.klt_window,
-                                           oc.klt_levels, oc.klt_coarse_fb_px)
+                    tr_c, ok_c = track_klt(kf.coarse_pyr, pyr_g, sub, apply(Mp, sub), oc.klt_window,
+                                           oc.klt_levels, oc.klt_coarse_fb_px,
+                                           kf_templates=kf.klt_templates("coarse", len(kf.pts),
+                                                                         oc.klt_window, oc.klt_levels))
                 if np.count_nonzero(ok_c) >= 8:
                     fc = estimate(oc.estimator, sub[ok_c].astype(np.float64),
                                   tr_c[ok_c].astype(np.float64), oc.inlier_px, Mp, 6)
@@ -554,15 +579,21 @@ class VisualOdometry:
                             Hc = fit_homography_ls(sub[ok_c][fc.inliers], tr_c[ok_c][fc.inliers])
                             if Hc is not None:
                                 Mp = Hc
-                tracked, ok = track_klt(kf.track, image_n, kf.pts, apply(Mp, kf.pts),
-                                        oc.klt_fine_window, oc.klt_fine_levels, oc.klt_fb_px)
+                pyr_n = build_pyramid(image_n, oc.klt_fine_levels, oc.klt_fine_window)
+                tracked, ok = track_klt(kf.track_pyr, pyr_n, kf.pts, apply(Mp, kf.pts),
+                                        oc.klt_fine_window, oc.klt_fine_levels, oc.klt_fb_px,
+                                        kf_templates=kf.klt_templates("fine", len(kf.pts),
+                                                                      oc.klt_fine_window,
+                                                                      oc.klt_fine_levels))
                 if np.count_nonzero(ok) < oc.klt_retry_frac * len(kf.pts):
                     # the fine pass lost most points (a bad refined prediction, a sudden
                     # attitude/velocity change): all points with the full pyramid from the
                     # motion prediction, kept if it tracks more
                     Mr = M_pred if V is None else V @ M_pred
-                    tr_r, ok_r = track_klt(kf.coarse, image_g, kf.pts, apply(Mr, kf.pts),
-                                           oc.klt_window, oc.klt_levels, oc.klt_coarse_fb_px)
+                    tr_r, ok_r = track_klt(kf.coarse_pyr, pyr_g, kf.pts, apply(Mr, kf.pts),
+                                           oc.klt_window, oc.klt_levels, oc.klt_coarse_fb_px,
+                                           kf_templates=kf.klt_templates("coarse", len(kf.pts),
+                                                                         oc.klt_window, oc.klt_levels))
                     if np.count_nonzero(ok_r) > np.count_nonzero(ok):
                         tracked, ok = tr_r, ok_r
             else:
