@@ -681,6 +681,11 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
         if realtime:
             wall0 = wall_fly0
         last_frame: tuple | None = None     # (seq, t_capture, image) rendered, not yet published
+        # realtime: while the sim is behind the wall clock it skips frames, but never leaves the
+        # companion longer than this without one (a 1.7 s gap under load made the VO lose track
+        # and re-initialise 3.7 m off; the sim then lags a little longer)
+        max_gap_s = max(0.2, 2.0 / settings.fps)
+        last_render_t = -1e9
         while not core.finished:
             if stop.is_set():
                 reason = "interrupted"
@@ -714,9 +719,11 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
             k, t_cap = core.camera.index, core.camera.last
             img = None
             if renderer is not None and opts.render:
-                if realtime and (time.monotonic() - wall0) - t_cap > 1.0 / settings.fps:
+                if (realtime and (time.monotonic() - wall0) - t_cap > 1.0 / settings.fps
+                        and t_cap - last_render_t < max_gap_s - 1e-6):
                     info["render_skipped"] += 1      # the sim fell behind the wall clock
                 else:
+                    last_render_t = t_cap
                     try:
                         img, ms = await loop.run_in_executor(executor, render, t_cap, k)
                     except Exception as e:
