@@ -255,11 +255,12 @@ def build_commands(args, out: Path, pm: int, pz: int) -> tuple[list, list]:
         comp_cmd.append("--lockstep")
     else:
         # realtime: the companion's per-frame VO telemetry tells the sim which frames it
-        # processed (the others were dropped while its VO was busy); not rate-limited below
-        # the camera rate
+        # processed (the others were dropped while its VO was busy). Its rate limit must not
+        # hold any back: after a busy spell two results can come < 5 ms apart (120 Hz lost 12
+        # of 3320 at 30 fps)
         comp_cmd.append("--telemetry")
         if not any(s.startswith("telemetry.rate_hz") for s in sets):
-            sets.append(f"telemetry.rate_hz={max(100.0, 4 * float(args.fps)):g}")
+            sets.append("telemetry.rate_hz=1000")
     if args.config:
         comp_cmd += ["--config", args.config]
     if getattr(args, "airframe", "f450") != "f450" and not any("range_tilt_correction" in s for s in sets):
