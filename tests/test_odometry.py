@@ -261,7 +261,55 @@ def test_below_min_altitude_the_pose_is_held_and_tracking_restarts_without_a_jum
     else:
         assert np.allclose(pos[low], pos[high[-1]])             # the last tracked pose, held
     step = np.linalg.norm(np.diff(pos, axis=0), axis=1)
-    assert step.max() < 0.15
+    # no jump where tracking starts (take-off) or stops (landing): the steps next to the hold
+    # boundary; elsewhere the climb's frame-to-frame noise (3 px pixel noise, 0.3 deg attitude
+    # noise, the truth does not move horizontally) is 0.10-0.16 m at 5-8 m AGL, and which frame
+    # peaks moves with LK's 0.02 px stopping tolerance (measured 2026-12-14 with cv2's and our
+    # own LK and homography fits)
+    b = low[-1] if direction == "take-off" else low[0] - 1     # step b crosses the boundary
+    assert step[max(b - 5, 0):b + 6].max() < 0.05
+    assert step.max() < 0.2
     # the held pose is less certain than a tracked one
     e_low = res[low[-1]][0]
     assert e_low.covariance[0] > 0.9 * oc.hold_sigma_m ** 2
+
+
+@pytest.mark.parametrize("window,levels,highpass", [(15, 3, 31), (9, 0, 9), (15, 3, 0)])
+def test_own_lk_equals_opencv_lk(window, levels, highpass):
+    """Our numba pyramidal LK (tracker.lk_track) does what cv2.calcOpticalFlowPyrLK does: same
+    status, same positions to within float rounding, from keyframe points, points near and off
+    the border, with a predicted start off by up to a few px; also from cached templates."""
+    import cv2
+
+    from companion.odometry.tracker import build_pyramid, klt_templates, lk_track
+    from companion.odometry.vo import _highpass
+    tex = procedural_texture(1024, seed=11)
+    a = np.ascontiguousarray(tex[200:680, 100:740])
+    M = cv2.getRotationMatrix2D((320.0, 240.0), 1.5, 1.02)
+    M[:, 2] += (4.3, -2.7)
+    b = cv2.warpAffine(tex[200:680, 100:740], M, (640, 480), flags=cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_REFLECT)
+    if highpass:
+        a, b = _highpass(a, highpass), _highpass(b, highpass)
+    rng = np.random.default_rng(3)
+    p0 = cv2.goodFeaturesToTrack(a, 250, 0.01, 8).reshape(-1, 2).astype(np.float32)
+    p0 = np.vstack([p0, rng.uniform([-4, -4], [644, 484], (30, 2)).astype(np.float32)])
+    truth = p0 @ M[:, :2].T.astype(np.float32) + M[:, 2].astype(np.float32)
+    guess = truth + rng.normal(0, 1.5 if levels else 0.3, p0.shape).astype(np.float32)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 10, 0.02)
+    q_cv, st_cv, _ = cv2.calcOpticalFlowPyrLK(a, b, p0.reshape(-1, 1, 2), guess.reshape(-1, 1, 2).copy(),
+                                              winSize=(window, window), maxLevel=levels, criteria=crit,
+                                              flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    st_cv = st_cv.ravel().astype(bool)
+    q_cv = q_cv.reshape(-1, 2)
+    q, st = lk_track(a, b, p0, guess, window, levels)
+    assert np.count_nonzero(st != st_cv) <= 2
+    both = st & st_cv
+    assert both.sum() > 200
+    d = np.abs(q[both] - q_cv[both]).max(1)
+    assert np.median(d) < 1e-4 and np.percentile(d, 99) < 0.02
+    # the tracks are right, too (not only equal): most within 0.1 px of the true motion
+    assert np.median(np.abs(q[both] - truth[both]).max(1)) < 0.1
+    tp = klt_templates(build_pyramid(a, levels, window), p0, window, levels)
+    q2, st2 = lk_track(None, build_pyramid(b, levels, window), p0, guess, window, levels, templates=tp)
+    assert np.array_equal(st2, st) and np.array_equal(q2, q)

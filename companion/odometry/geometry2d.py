@@ -12,7 +12,12 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["decompose_plane_homography", "rotvec", "rotmat"]
+__all__ = ["decompose_plane_homography", "rotvec", "rotmat", "cross3"]
+
+
+def cross3(a, b) -> np.ndarray:
+    """Cross product of two 3-vectors (np.cross costs ~15 us a call on 3-vectors)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def rotvec(R: np.ndarray) -> np.ndarray:
@@ -36,13 +41,13 @@ def decompose_plane_homography(A: np.ndarray, n: np.ndarray) -> tuple[np.ndarray
     e = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     u1 = e - n * (e @ n)
     u1 /= np.linalg.norm(u1)
-    u2 = np.cross(n, u1)
+    u2 = cross3(n, u1)
     a1, a2 = A @ u1, A @ u2
     if A[2, 2] < 0:                     # keep the sign that maps points in front of the camera
         a1, a2, A = -a1, -a2, -A
     lam = 2.0 / (np.linalg.norm(a1) + np.linalg.norm(a2))
     b1, b2 = lam * a1, lam * a2
-    B = np.stack([b1, b2, np.cross(b1, b2)], 1)
+    B = np.stack([b1, b2, cross3(b1, b2)], 1)
     U = np.stack([u1, u2, n], 1)
     M = B @ U.T
     W, _, Vt = np.linalg.svd(M)

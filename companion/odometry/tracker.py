@@ -31,13 +31,15 @@ class Pyramid:
     """Gaussian pyramid of one (H, W) uint8 image.
 
     ``base``: the image, flattened (a view when it is C-contiguous); ``buf``: levels 1.. in one
-    flat uint8 buffer, level l >= 1 at ``buf[offs[l]:offs[l] + hs[l] * ws[l]]`` as (hs[l],
-    ws[l]); level l+1 = cv2.pyrDown of level l (size ((W+1)//2, (H+1)//2)), as OpenCV's
-    buildOpticalFlowPyramid makes them."""
-    __slots__ = ("base", "buf", "offs", "hs", "ws")
+    flat uint8 buffer, each with a reflect-101 border of ``pads[l]`` px (so that LK windows at
+    the small levels need no border tests): level l >= 1 is
+    ``buf[offs[l]:...]`` as (hs[l] + 2 pads[l], ws[l] + 2 pads[l]); level l+1 = cv2.pyrDown of
+    level l (size ((W+1)//2, (H+1)//2)), as OpenCV's buildOpticalFlowPyramid makes them;
+    ``pads[0]`` = 0."""
+    __slots__ = ("base", "buf", "offs", "hs", "ws", "pads")
 
-    def __init__(self, base, buf, offs, hs, ws):
-        self.base, self.buf, self.offs, self.hs, self.ws = base, buf, offs, hs, ws
+    def __init__(self, base, buf, offs, hs, ws, pads):
+        self.base, self.buf, self.offs, self.hs, self.ws, self.pads = base, buf, offs, hs, ws, pads
 
     @property
     def levels(self) -> int:
@@ -49,12 +51,13 @@ class Pyramid:
         return int(self.hs[0]), int(self.ws[0])
 
     def level(self, k: int) -> np.ndarray:
-        """(hs[k], ws[k]) view of level k."""
+        """(hs[k], ws[k]) view of level k (without its border)."""
         h, w = int(self.hs[k]), int(self.ws[k])
         if k == 0:
             return self.base.reshape(h, w)
-        o = int(self.offs[k])
-        return self.buf[o:o + h * w].reshape(h, w)
+        p, o = int(self.pads[k]), int(self.offs[k])
+        full = self.buf[o:o + (h + 2 * p) * (w + 2 * p)].reshape(h + 2 * p, w + 2 * p)
+        return full[p:p + h, p:p + w]
 
 
 def _max_level(h: int, w: int, levels: int, window: int) -> int:
@@ -70,25 +73,30 @@ def _max_level(h: int, w: int, levels: int, window: int) -> int:
 
 def build_pyramid(image: np.ndarray, levels: int, window: int = 5) -> Pyramid:
     """Pyramid of ``levels`` levels above the base (fewer if a level's side would not exceed
-    ``window``, OpenCV's rule). image: (H, W) uint8 (not copied if C-contiguous: do not
-    modify it while the pyramid is in use)."""
+    ``window``, OpenCV's rule); levels >= 1 get a border of window + 1 px. image: (H, W) uint8
+    (not copied if C-contiguous: do not modify it while the pyramid is in use)."""
     image = np.ascontiguousarray(image, np.uint8)
     h, w = image.shape
     n = _max_level(h, w, int(levels), int(window))
+    p = int(window) + 1
     hs, ws = [h], [w]
     for _ in range(n):
         hs.append((hs[-1] + 1) // 2)
         ws.append((ws[-1] + 1) // 2)
+    pads = np.array([0] + [p] * n, np.int64)
     offs = np.zeros(n + 1, np.int64)
     for k in range(2, n + 1):
-        offs[k] = offs[k - 1] + hs[k - 1] * ws[k - 1]
-    buf = np.empty(int(offs[n] + hs[n] * ws[n]) if n else 0, np.uint8)
-    pyr = Pyramid(image.reshape(-1), buf, offs, np.array(hs, np.int64), np.array(ws, np.int64))
+        offs[k] = offs[k - 1] + (hs[k - 1] + 2 * p) * (ws[k - 1] + 2 * p)
+    size = int(offs[n] + (hs[n] + 2 * p) * (ws[n] + 2 * p)) if n else 0
+    buf = np.empty(size, np.uint8)
+    pyr = Pyramid(image.reshape(-1), buf, offs, np.array(hs, np.int64), np.array(ws, np.int64), pads)
+    prev = image
     for k in range(1, n + 1):
-        dst = pyr.level(k)
-        out = cv2.pyrDown(pyr.level(k - 1), dst, (ws[k], hs[k]))
-        if out is not dst and not np.shares_memory(out, dst):   # pragma: no cover (binding)
-            dst[...] = out
+        small = cv2.pyrDown(prev, dstsize=(ws[k], hs[k]))
+        o = int(offs[k])
+        full = buf[o:o + (hs[k] + 2 * p) * (ws[k] + 2 * p)].reshape(hs[k] + 2 * p, ws[k] + 2 * p)
+        full[...] = cv2.copyMakeBorder(small, p, p, p, p, cv2.BORDER_REFLECT_101)
+        prev = small
     return pyr
 
 
@@ -106,7 +114,7 @@ def _refl(i, n):
     return i
 
 
-def _templates_py(p_base, p_buf, po, ph, pw, p0, win, max_level, T, TX, TY, A, code):
+def _templates_py(p_base, p_buf, po, ph, pw, pp, p0, win, max_level, T, TX, TY, A, code):
     """LK templates of the points p0 (N, 2) float32 in a pyramid (p_base level 0, p_buf levels
     >= 1 at offsets po, sizes ph, pw; see :class:`Pyramid`), levels 0..max_level: T, TX, TY
     (N, L+1, win*win) float64 (passed flat) -- the window's grey values x 32 and Scharr derivatives,
@@ -130,8 +138,10 @@ def _templates_py(p_base, p_buf, po, ph, pw, p0, win, max_level, T, TX, TY, A, c
     fscale = np.float32(1.0 / (1 << 20))
     for level in range(max_level, -1, -1):
         pb = p_base if level == 0 else p_buf
-        o, H, W = po[level], ph[level], pw[level]
-        uW = _uintp(W)
+        o, H, W, pad = po[level], ph[level], pw[level], pp[level]
+        stride = W + 2 * pad                  # padded levels: reflect-101 border of pad px
+        org = o + pad * stride + pad          # index of pixel (0, 0)
+        uW = _uintp(stride)
         sc = np.float32(1.0 / (1 << level))
         for i in range(n):
             tb = _uintp((i * (max_level + 1) + level) * win * win)   # this window in T, TX, TY
@@ -144,9 +154,10 @@ def _templates_py(p_base, p_buf, po, ph, pw, p0, win, max_level, T, TX, TY, A, c
                 continue
             code[i, level] = 2
             # ---- template grid: grey and Scharr derivatives at (ix + xx, iy + yy), 0 <= xx, yy <= win
-            if ix >= 1 and iy >= 1 and ix + g < W and iy + g < H:
+            interior = ix >= 1 and iy >= 1 and ix + g < W and iy + g < H
+            if interior or pad > win:
                 for yy in range(g):
-                    rm = _uintp(o + (iy + yy - 1) * W + ix - 1)   # row above, from column ix - 1
+                    rm = _uintp(org + (iy + yy - 1) * stride + ix - 1)   # row above, from column ix - 1
                     r0 = rm + uW
                     rp = r0 + uW
                     k0 = _uintp(yy * g)
@@ -162,13 +173,21 @@ def _templates_py(p_base, p_buf, po, ph, pw, p0, win, max_level, T, TX, TY, A, c
                         gi[k0 + xx] = float(pb[r0 + xx + _U1])
                         gx[k0 + xx] = 3.0 * (ap + cp - am - cm) + 10.0 * (bp - bm)
                         gy[k0 + xx] = 3.0 * (cm - am + cp - ap) + 10.0 * (cc - ac)
+                if not interior:              # padded level: derivatives are 0 off the image
+                    for yy in range(g):
+                        y = iy + yy
+                        for xx in range(g):
+                            x = ix + xx
+                            if x < 0 or y < 0 or x >= W or y >= H:
+                                gx[yy * g + xx] = 0.0
+                                gy[yy * g + xx] = 0.0
             else:
                 for yy in range(g):
                     y = iy + yy
                     for xx in range(g):
                         x = ix + xx
                         k = yy * g + xx
-                        gi[k] = float(pb[o + _refl(y, H) * W + _refl(x, W)])
+                        gi[k] = float(pb[org + _refl(y, H) * stride + _refl(x, W)])
                         if x < 0 or y < 0 or x >= W or y >= H:
                             gx[k] = 0.0
                             gy[k] = 0.0
@@ -177,9 +196,9 @@ def _templates_py(p_base, p_buf, po, ph, pw, p0, win, max_level, T, TX, TY, A, c
                             yp = y + 1 if y < H - 1 else (H - 2 if H > 1 else 0)
                             xm = x - 1 if x > 0 else (1 if W > 1 else 0)
                             xp = x + 1 if x < W - 1 else (W - 2 if W > 1 else 0)
-                            a_ = o + ym * W
-                            b_ = o + y * W
-                            c_ = o + yp * W
+                            a_ = org + ym * stride
+                            b_ = org + y * stride
+                            c_ = org + yp * stride
                             gx[k] = (3.0 * (float(pb[a_ + xp]) + float(pb[c_ + xp])
                                             - float(pb[a_ + xm]) - float(pb[c_ + xm]))
                                      + 10.0 * (float(pb[b_ + xp]) - float(pb[b_ + xm])))
@@ -219,7 +238,7 @@ def _templates_py(p_base, p_buf, po, ph, pw, p0, win, max_level, T, TX, TY, A, c
             A[i, level, 2] = np.float32(a22) * fscale
 
 
-def _iterate_py(T, TX, TY, A, code, n_base, n_buf, no, nh, nw, p0, p1, status, win, max_level,
+def _iterate_py(T, TX, TY, A, code, n_base, n_buf, no, nh, nw, npd, p0, p1, status, win, max_level,
                 max_iter, eps2, min_eig):
     """The LK iterations of :func:`_templates_py`'s templates into the next pyramid (n_*),
     levels max_level..0 (coarse to fine), what cv2.calcOpticalFlowPyrLK does with
@@ -236,8 +255,10 @@ def _iterate_py(T, TX, TY, A, code, n_base, n_buf, no, nh, nw, p0, p1, status, w
     area2 = np.float32(2.0 * win * win)
     for level in range(max_level, -1, -1):
         nb = n_base if level == 0 else n_buf
-        oj, HJ, WJ = no[level], nh[level], nw[level]
-        uWJ = _uintp(WJ)
+        oj, HJ, WJ, padj = no[level], nh[level], nw[level], npd[level]
+        sj = WJ + 2 * padj
+        orgj = oj + padj * sj + padj
+        uWJ = _uintp(sj)
         sc = np.float32(1.0 / (1 << level))
         for i in range(n):
             if level == max_level:
@@ -283,9 +304,9 @@ def _iterate_py(T, TX, TY, A, code, n_base, n_buf, no, nh, nw, p0, p1, status, w
                 f00, f01, f10, f11 = float(w00), float(w01), float(w10), float(w11)
                 b1 = 0.0
                 b2 = 0.0
-                if jx >= 0 and jy >= 0 and jx + win < WJ and jy + win < HJ:
+                if padj >= win or (jx >= 0 and jy >= 0 and jx + win < WJ and jy + win < HJ):
                     for yy in range(win):
-                        r0 = _uintp(oj + (jy + yy) * WJ + jx)
+                        r0 = _uintp(orgj + (jy + yy) * sj + jx)
                         r1 = r0 + uWJ
                         t0 = _uintp(yy * win)
                         for xx in range(uwin):
@@ -299,8 +320,8 @@ def _iterate_py(T, TX, TY, A, code, n_base, n_buf, no, nh, nw, p0, p1, status, w
                 else:
                     for yy in range(win):
                         y = jy + yy
-                        ya = oj + _refl(y, HJ) * WJ
-                        yb = oj + _refl(y + 1, HJ) * WJ
+                        ya = orgj + _refl(y, HJ) * sj
+                        yb = orgj + _refl(y + 1, HJ) * sj
                         for xx in range(win):
                             x = jx + xx
                             xa = _refl(x, WJ)
@@ -369,7 +390,7 @@ def klt_templates(image, pts: np.ndarray, window: int, levels: int) -> Templates
     A = np.zeros((n, lv + 1, 3), np.float32)
     code = np.zeros((n, lv + 1), np.uint8)
     if n:
-        _templates(P.base, P.buf, P.offs, P.hs, P.ws, p0, int(window), lv, T.reshape(-1),
+        _templates(P.base, P.buf, P.offs, P.hs, P.ws, P.pads, p0, int(window), lv, T.reshape(-1),
                    TX.reshape(-1), TY.reshape(-1), A, code)
     return Templates(p0, int(window), lv, T, TX, TY, A, code, (h, w))
 
@@ -405,7 +426,7 @@ def lk_track(prev, nxt, pts: np.ndarray, guess: np.ndarray, window: int = 21, le
     st = np.ones(len(p0), np.uint8)
     if len(p0):
         tp = templates
-        _iterate(tp.T.reshape(-1), tp.TX.reshape(-1), tp.TY.reshape(-1), tp.A, tp.code, J.base, J.buf, J.offs, J.hs, J.ws, p0, p1, st,
+        _iterate(tp.T.reshape(-1), tp.TX.reshape(-1), tp.TY.reshape(-1), tp.A, tp.code, J.base, J.buf, J.offs, J.hs, J.ws, J.pads, p0, p1, st,
                  int(window), lv, int(max_iter), float(eps) ** 2, np.float32(min_eig))
     return p1, st.astype(bool)
 

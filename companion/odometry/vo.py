@@ -36,7 +36,7 @@ from ._timing import Stopwatch
 from .covariance import diagonal
 from .estimators import Fit, apply, estimate, fit_homography_ls
 from .features import make_detector, shi_tomasi
-from .geometry2d import decompose_plane_homography, rotmat, rotvec
+from .geometry2d import cross3, decompose_plane_homography, rotmat, rotvec
 from .matching import match_descriptors
 from .tracker import build_pyramid, klt_templates, track_klt
 
@@ -752,7 +752,7 @@ class VisualOdometry:
         # the keyframe's rays use the tilt it was made with (= the tilt its own position assumed,
         # so errors telescope from keyframe to keyframe)
         d_rho = np.array([rho_k_best[0] - rho_k[0], rho_k_best[1] - rho_k[1], 0.0])
-        pos = pos + (R_BC_DEFAULT @ np.cross(d_rho, np.array([0.0, 0.0, depth_k - h])))[:2]
+        pos = pos + (R_BC_DEFAULT @ cross3(d_rho, np.array([0.0, 0.0, depth_k - h])))[:2]
         del lam
         kf.frames += 1
         D_cur = rotmat([rho_i[0], rho_i[1], kf.yaw_corr - rv[2]])
