@@ -360,6 +360,11 @@ class MavlinkConfig:
                               "Assumes nobody carries the vehicle while it is disarmed")
     landed_sigma_m: float = param(0.1, "position 1-sigma of the held pose sent while landed "
                                   "(landed_hold)", "m", min=0.0, min_open=True)
+    cov_rate_ref_hz: float = param(0.0, "scale the position variance sent by max(1, frame rate / "
+                                   "this): an EKF that fuses every estimate as independent gets "
+                                   "the same information per second at any camera rate, although "
+                                   "the VO's errors are correlated from frame to frame; 0 = off "
+                                   "(the VO's covariance as it is)", "Hz", min=0.0)
 
     def check(self) -> list[str]:
         errs = []

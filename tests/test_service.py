@@ -616,3 +616,20 @@ def test_landed_hold_sends_the_held_pose_while_disarmed_or_on_the_ground():
         assert len(vpe) > 20 and all(m.covariance[0] == pytest.approx(0.09, rel=1e-5) for m in vpe)
     finally:
         peer.close()
+
+
+def test_cov_rate_ref_scales_the_sent_variance_with_the_frame_rate():
+    """[mavlink] cov_rate_ref_hz = 10 at 30 frames/s: the position variance sent is ~3x the VO's
+    (the EKF then gets the information of 10 independent estimates per second); off: as is."""
+    peer = Peer()
+    try:
+        svc = run_service(make_cfg(peer, mavlink={"cov_rate_ref_hz": 10.0}), StandIn(), sleeper(2.5))
+        vpe = peer.msgs("VISION_POSITION_ESTIMATE")[10:]
+        assert len(vpe) > 20
+        k = [m.covariance[0] / 0.09 for m in vpe]
+        assert 2.4 < float(np.median(k)) < 3.6, np.median(k)
+        assert all(m.covariance[6] == pytest.approx(m.covariance[0]) for m in vpe)
+        assert all(m.covariance[11] / 0.16 == pytest.approx(m.covariance[0] / 0.09, rel=1e-4) for m in vpe)
+        assert svc.cov_rate_factor() > 2.4
+    finally:
+        peer.close()

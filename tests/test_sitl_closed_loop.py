@@ -84,8 +84,22 @@ def test_closed_loop_short_mission_flies_on_vision(tmp_path):
     # flew the mission on its own estimate, fed by the companion's vision only
     assert m["nav"] == "ekf" and m["mission_complete"]
     assert m["waypoints_reached"] >= 2
-    assert m["estimator_error_m"]["mean"] < 1.5 and m["estimator_error_m"]["max"] < 4.0
-    assert m["landing_error_m"] < 3.0
+    # (measured 2026-12-14 with the boot fixes -- a lone rangefinder glitch on the ground is no
+    # longer taken as the height, the stand-in says disarmed until it arms, the companion holds
+    # the pose while landed: 0.12 m mean, 0.22 m max, landing 0.26 m; the margins were 1.5 / 4 / 3)
+    assert m["estimator_error_m"]["mean"] < 0.4 and m["estimator_error_m"]["max"] < 1.0
+    assert m["landing_error_m"] < 1.0
+    # the boot: disarmed on the ground, the companion sends the held origin, then the vehicle arms;
+    # nothing moved it before it was 2 m up (0.02-0.07 m measured; 0.25 m with the boot glitch)
+    clog_text = (tmp_path / "companion.log").read_text()
+    assert "holding the pose [0.0, 0.0, 0.0]" in clog_text and "autopilot armed" in clog_text
+    import numpy as np
+    tr = np.load(tmp_path / "out" / "truth.npz")
+    est = np.loadtxt(tmp_path / "out" / "estimate.tum", ndmin=2)
+    i2 = int(np.argmax(-tr["position"][:, 2] > 2.0))
+    t2 = tr["t"][i2]
+    e2 = est[np.searchsorted(est[:, 0], t2)]
+    assert np.hypot(*(e2[1:3] - tr["position"][i2, :2])) < 0.2
     assert m["vision"]["fused"] > 150
     # every estimate decoded, none malformed, monotonic, matched to its frame, timely
     link = m["link"]

@@ -187,6 +187,7 @@ class Service:
         self._executor = None
         self._vo_shift = 0.0
         self._last_t_vo: float | None = None
+        self._frame_dts: deque = deque(maxlen=15)   # frame intervals on the frames' clock, s
         self._frame_event: asyncio.Event | None = None
         self._stopping = False
         self.fatal: str | None = None
@@ -738,6 +739,8 @@ class Service:
             if self._last_t_vo is not None and t_vo < self._last_t_vo - 1.0:
                 self._vo_shift += self._last_t_vo - t_vo + 1.0 / max(self.cfg.frames.fps, 1.0)
                 t_vo = frame.t + self._vo_shift
+            if self._last_t_vo is not None and 0.0 < t_vo - self._last_t_vo < 1.0:
+                self._frame_dts.append(t_vo - self._last_t_vo)
             self._last_t_vo = t_vo if self._last_t_vo is None else max(self._last_t_vo, t_vo)
             t0 = time.perf_counter()
             try:
@@ -796,6 +799,14 @@ class Service:
                 M.MAV_ESTIMATOR_TYPE_VISION, int(quality)))
         self.last_send_local = time.monotonic()
         return True
+
+    def cov_rate_factor(self) -> float:
+        """``[mavlink] cov_rate_ref_hz``: max(1, frame rate / ref), the frame rate from the median
+        interval of the last frames processed (their own clock); 1 when off or unknown."""
+        ref = self.mc.cov_rate_ref_hz
+        if ref <= 0 or len(self._frame_dts) < 3:
+            return 1.0
+        return max(1.0, (1.0 / float(np.median(self._frame_dts))) / ref)
 
     @property
     def landed(self) -> bool:
@@ -867,6 +878,10 @@ class Service:
                 vel = np.asarray(est.velocity, dtype=float).reshape(3)
             cov, replaced = sanitize_covariance(est.covariance, altitude, self.cfg.attitude.sigma_deg,
                                                 self.oc.min_sigma_m, self.oc.fallback_sigma_m)
+            k = self.cov_rate_factor()
+            if k > 1.0:
+                for i in (0, 1, 2, 6, 7, 11):       # the position block
+                    cov[i] *= k
             if replaced:
                 self.stats["cov_replaced"] += 1
                 if self.stats["cov_replaced"] in (1, 10, 100, 1000):
