@@ -77,205 +77,13 @@ def fit_similarity_ls(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 
 
 def fit_homography_ls(src: np.ndarray, dst: np.ndarray) -> np.ndarray | None:
-    """Least-squares homography src -> dst (what cv2.findHomography does with method 0: points
-    rounded to float32, Hartley-normalised DLT, then at most 10 Levenberg-Marquardt steps on
-    the reprojection error in dst); None if degenerate. (3, 3) with H[2, 2] = 1. Needs >= 8
-    points."""
+    """Least-squares homography (normalised DLT, OpenCV method 0) src -> dst; None if degenerate."""
     if len(src) < 8:
         return None
-    if _homography_nb is not None:
-        H = np.empty((3, 3))
-        ok = _homography_nb(np.ascontiguousarray(src, np.float64),
-                            np.ascontiguousarray(dst, np.float64), H)
-        if not ok:
-            return None
-    else:  # pragma: no cover (no numba)
-        H, _ = cv2.findHomography(np.asarray(src, np.float64), np.asarray(dst, np.float64), 0)
-        if H is None:
-            return None
-    if not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-12:
+    H, _ = cv2.findHomography(np.asarray(src, np.float64), np.asarray(dst, np.float64), 0)
+    if H is None or not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-12:
         return None
     return H / H[2, 2]
-
-
-def _homography_py(src, dst, H):
-    """Kernel of :func:`fit_homography_ls`; writes H (3, 3), returns False if degenerate. Our
-    own implementation of OpenCV's method-0 homography (HomographyEstimatorCallback::runKernel
-    and the LM refinement of findHomography), ~8x faster than the cv2 call on ~300 points."""
-    n = src.shape[0]
-    S = np.empty((n, 2))
-    Dp = np.empty((n, 2))
-    for i in range(n):                       # findHomography converts the points to float32
-        S[i, 0] = np.float32(src[i, 0])
-        S[i, 1] = np.float32(src[i, 1])
-        Dp[i, 0] = np.float32(dst[i, 0])
-        Dp[i, 1] = np.float32(dst[i, 1])
-    cMx = cMy = cmx = cmy = 0.0
-    for i in range(n):
-        cMx += S[i, 0]
-        cMy += S[i, 1]
-        cmx += Dp[i, 0]
-        cmy += Dp[i, 1]
-    cMx /= n
-    cMy /= n
-    cmx /= n
-    cmy /= n
-    sMx = sMy = smx = smy = 0.0
-    for i in range(n):
-        sMx += abs(S[i, 0] - cMx)
-        sMy += abs(S[i, 1] - cMy)
-        smx += abs(Dp[i, 0] - cmx)
-        smy += abs(Dp[i, 1] - cmy)
-    eps = 2.220446049250313e-16
-    if abs(smx) < eps or abs(smy) < eps or abs(sMx) < eps or abs(sMy) < eps:
-        return False
-    smx = n / smx
-    smy = n / smy
-    sMx = n / sMx
-    sMy = n / sMy
-    L = np.zeros((9, 9))
-    lx = np.empty(9)
-    ly = np.empty(9)
-    for i in range(n):
-        x = (Dp[i, 0] - cmx) * smx
-        y = (Dp[i, 1] - cmy) * smy
-        X = (S[i, 0] - cMx) * sMx
-        Y = (S[i, 1] - cMy) * sMy
-        lx[0] = X
-        lx[1] = Y
-        lx[2] = 1.0
-        lx[3] = 0.0
-        lx[4] = 0.0
-        lx[5] = 0.0
-        lx[6] = -x * X
-        lx[7] = -x * Y
-        lx[8] = -x
-        ly[0] = 0.0
-        ly[1] = 0.0
-        ly[2] = 0.0
-        ly[3] = X
-        ly[4] = Y
-        ly[5] = 1.0
-        ly[6] = -y * X
-        ly[7] = -y * Y
-        ly[8] = -y
-        for j in range(9):
-            for k in range(j, 9):
-                L[j, k] += lx[j] * lx[k] + ly[j] * ly[k]
-    for j in range(9):
-        for k in range(j):
-            L[j, k] = L[k, j]
-    w, V = np.linalg.eigh(L)                 # ascending: column 0 is the null vector
-    H0 = np.empty((3, 3))
-    for j in range(9):
-        H0[j // 3, j % 3] = V[j, 0]
-    inv_n = np.array([[1.0 / smx, 0.0, cmx], [0.0, 1.0 / smy, cmy], [0.0, 0.0, 1.0]])
-    n2 = np.array([[sMx, 0.0, -cMx * sMx], [0.0, sMy, -cMy * sMy], [0.0, 0.0, 1.0]])
-    Hd = inv_n @ H0 @ n2
-    if abs(Hd[2, 2]) < 1e-300:
-        return False
-    Hd = Hd / Hd[2, 2]
-    # Levenberg-Marquardt on the 8 parameters (H22 = 1), at most 10 iterations (OpenCV's
-    # LMSolver: lambda 1, halved above a gain ratio of 0.75, raised by nu below 0.25, steps
-    # on the diagonal-scaled normal equations; stops when the step or the residual is below
-    # FLT_EPSILON)
-    x = np.empty(8)
-    for j in range(8):
-        x[j] = Hd[j // 3, j % 3]
-    r = np.empty(2 * n)
-    J = np.empty((2 * n, 8))
-    S0 = _h_residuals(x, S, Dp, r, J, True)
-    A = J.T @ J
-    v = J.T @ r
-    Dg = np.empty(8)
-    for j in range(8):
-        Dg[j] = A[j, j]
-    lam = 1.0
-    lc = 0.75
-    rd = np.empty(2 * n)
-    feps = 1.1920928955078125e-07
-    for it in range(10):
-        Ap = A.copy()
-        for j in range(8):
-            Ap[j, j] += lam * Dg[j]
-        d = np.linalg.solve(Ap, v)
-        xd = x - d
-        Sd = _h_residuals(xd, S, Dp, rd, J, False)
-        td = 2.0 * v - A @ d
-        dS = 0.0
-        for j in range(8):
-            dS += d[j] * td[j]
-        R = (S0 - Sd) / (dS if abs(dS) > eps else 1.0)
-        if R > 0.75:
-            lam *= 0.5
-            if lam < lc:
-                lam = 0.0
-        elif R < 0.25:
-            t = 0.0
-            for j in range(8):
-                t += d[j] * v[j]
-            nu = (Sd - S0) / (t if abs(t) > eps else 1.0) + 2.0
-            nu = min(max(nu, 2.0), 10.0)
-            if lam == 0.0:
-                Ai = np.linalg.inv(A)
-                mx = eps
-                for j in range(8):
-                    mx = max(mx, abs(Ai[j, j]))
-                lam = lc = 1.0 / mx
-                nu *= 0.5
-            lam *= nu
-        if Sd < S0:
-            S0 = Sd
-            x = xd
-            _h_residuals(x, S, Dp, r, J, True)
-            A = J.T @ J
-            v = J.T @ r
-        dmax = 0.0
-        for j in range(8):
-            dmax = max(dmax, abs(d[j]))
-        rmax = 0.0
-        for j in range(2 * n):
-            rmax = max(rmax, abs(r[j]))
-        if dmax < feps or rmax < feps:
-            break
-    for j in range(8):
-        H[j // 3, j % 3] = x[j]
-    H[2, 2] = 1.0
-    return True
-
-
-def _h_residuals(h, S, Dp, r, J, want_j):
-    """Reprojection residuals (2N,) of the 8-parameter homography h and their Jacobian."""
-    s = 0.0
-    for i in range(S.shape[0]):
-        X, Y = S[i, 0], S[i, 1]
-        ww = h[6] * X + h[7] * Y + 1.0
-        ww = 1.0 / ww if abs(ww) > 2.220446049250313e-16 else 0.0
-        xi = (h[0] * X + h[1] * Y + h[2]) * ww
-        yi = (h[3] * X + h[4] * Y + h[5]) * ww
-        ex = xi - Dp[i, 0]
-        ey = yi - Dp[i, 1]
-        r[2 * i] = ex
-        r[2 * i + 1] = ey
-        s += ex * ex + ey * ey
-        if want_j:
-            J[2 * i, 0] = X * ww
-            J[2 * i, 1] = Y * ww
-            J[2 * i, 2] = ww
-            J[2 * i, 3] = 0.0
-            J[2 * i, 4] = 0.0
-            J[2 * i, 5] = 0.0
-            J[2 * i, 6] = -X * ww * xi
-            J[2 * i, 7] = -Y * ww * xi
-            J[2 * i + 1, 0] = 0.0
-            J[2 * i + 1, 1] = 0.0
-            J[2 * i + 1, 2] = 0.0
-            J[2 * i + 1, 3] = X * ww
-            J[2 * i + 1, 4] = Y * ww
-            J[2 * i + 1, 5] = ww
-            J[2 * i + 1, 6] = -X * ww * yi
-            J[2 * i + 1, 7] = -Y * ww * yi
-    return s
 
 
 def apply(M: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -393,10 +201,8 @@ if _njit is not None:
     _residuals_into = _njit(cache=True, nogil=True)(_residuals_into)
     _sim_ls_masked = _njit(cache=True, nogil=True)(_sim_ls_masked)
     _refine_nb = _njit(cache=True, nogil=True)(_refine_py)
-    _h_residuals = _njit(cache=True, nogil=True)(_h_residuals)
-    _homography_nb = _njit(cache=True, nogil=True)(_homography_py)
 else:  # pragma: no cover
-    _refine_nb = _homography_nb = None
+    _refine_nb = None
 
 
 def _refine(M, src, dst, gates, min_pts=3):

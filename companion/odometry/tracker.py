@@ -161,6 +161,9 @@ def _templates_py(p_base, p_buf, po, ph, pw, pp, p0, win, max_level, T, TX, TY, 
                     r0 = rm + uW
                     rp = r0 + uW
                     k0 = _uintp(yy * g)
+                    if g == 16:                       # the default coarse window (15 px)
+                        _grow16(pb, rm, r0, rp, gi, gx, gy, k0)
+                        continue
                     for xx in range(ug):
                         am = float(pb[rm + xx])
                         ac = float(pb[rm + xx + _U1])
@@ -219,6 +222,12 @@ def _templates_py(p_base, p_buf, po, ph, pw, pp, p0, win, max_level, T, TX, TY, 
             for yy in range(win):
                 k0 = _uintp(yy * g)
                 t0 = _uintp(yy * win)
+                if win == 15:
+                    c11, c12, c22 = _trow15(gi, gx, gy, k0, f00, f01, f10, f11, T, TX, TY, tb + t0)
+                    a11 += c11
+                    a12 += c12
+                    a22 += c22
+                    continue
                 for xx in range(uwin):
                     k = k0 + xx
                     v = gi[k] * f00 + gi[k + _U1] * f01 + gi[k + ug] * f10 + gi[k + ug + _U1] * f11
@@ -309,6 +318,11 @@ def _iterate_py(T, TX, TY, A, code, n_base, n_buf, no, nh, nw, npd, p0, p1, stat
                         r0 = _uintp(orgj + (jy + yy) * sj + jx)
                         r1 = r0 + uWJ
                         t0 = _uintp(yy * win)
+                        if win == 15:                 # the default coarse window: a fixed-length
+                            c1, c2 = _jrow15(nb, r0, r1, f00, f01, f10, f11, T, TX, TY, tb + t0)
+                            b1 += c1                  # row vectorises fully (~1.7x faster)
+                            b2 += c2
+                            continue
                         for xx in range(uwin):
                             x1 = xx + _U1
                             v = (float(nb[r0 + xx]) * f00 + float(nb[r0 + x1]) * f01
@@ -356,8 +370,69 @@ def _iterate_py(T, TX, TY, A, code, n_base, n_buf, no, nh, nw, npd, p0, p1, stat
                     status[i] = 0
 
 
+def _grow16(pb, rm, r0, rp, gi, gx, gy, k0):
+    """One row of the template grid (grey, Scharr x/y) for a 15 px window (16 grid columns),
+    as in :func:`_templates_py` with a constant trip count."""
+    for xx in range(_uintp(16)):
+        am = float(pb[rm + xx])
+        ac = float(pb[rm + xx + _U1])
+        ap = float(pb[rm + xx + _U2])
+        bm = float(pb[r0 + xx])
+        bp = float(pb[r0 + xx + _U2])
+        cm = float(pb[rp + xx])
+        cc = float(pb[rp + xx + _U1])
+        cp = float(pb[rp + xx + _U2])
+        gi[k0 + xx] = float(pb[r0 + xx + _U1])
+        gx[k0 + xx] = 3.0 * (ap + cp - am - cm) + 10.0 * (bp - bm)
+        gy[k0 + xx] = 3.0 * (cm - am + cp - ap) + 10.0 * (cc - ac)
+
+
+def _trow15(gi, gx, gy, k0, f00, f01, f10, f11, T, TX, TY, t0):
+    """One row of the interpolated 15 px template and its structure-tensor sums (see
+    :func:`_templates_py`), constant trip count."""
+    a11 = 0.0
+    a12 = 0.0
+    a22 = 0.0
+    g = _uintp(16)
+    for xx in range(_uintp(15)):
+        k = k0 + xx
+        v = gi[k] * f00 + gi[k + _U1] * f01 + gi[k + g] * f10 + gi[k + g + _U1] * f11
+        vx = gx[k] * f00 + gx[k + _U1] * f01 + gx[k + g] * f10 + gx[k + g + _U1] * f11
+        vy = gy[k] * f00 + gy[k + _U1] * f01 + gy[k + g] * f10 + gy[k + g + _U1] * f11
+        v = np.floor((v + 256.0) * (1.0 / 512.0))
+        vx = np.floor((vx + 8192.0) * (1.0 / 16384.0))
+        vy = np.floor((vy + 8192.0) * (1.0 / 16384.0))
+        T[t0 + xx] = v
+        TX[t0 + xx] = vx
+        TY[t0 + xx] = vy
+        a11 += vx * vx
+        a12 += vx * vy
+        a22 += vy * vy
+    return a11, a12, a22
+
+
+def _jrow15(nb, r0, r1, f00, f01, f10, f11, T, TX, TY, k0):
+    """One window row of the LK step sums for a 15 px window (the loop of :func:`_iterate_py`
+    with a constant trip count, which LLVM vectorises without a scalar remainder)."""
+    b1 = 0.0
+    b2 = 0.0
+    for xx in range(_uintp(15)):
+        x1 = xx + _U1
+        v = (float(nb[r0 + xx]) * f00 + float(nb[r0 + x1]) * f01
+             + float(nb[r1 + xx]) * f10 + float(nb[r1 + x1]) * f11)
+        k = k0 + xx
+        diff = np.floor((v + 256.0) * (1.0 / 512.0)) - T[k]
+        b1 += diff * TX[k]
+        b2 += diff * TY[k]
+    return b1, b2
+
+
 if _njit is not None:
     _refl = _njit(cache=True, nogil=True, inline="always")(_refl)
+    _fm = {"reassoc", "contract"}
+    _jrow15 = _njit(cache=True, nogil=True, inline="always", fastmath=_fm)(_jrow15)
+    _trow15 = _njit(cache=True, nogil=True, inline="always", fastmath=_fm)(_trow15)
+    _grow16 = _njit(cache=True, nogil=True, inline="always", fastmath=_fm)(_grow16)
     # reassociation only lets LLVM vectorise the window sums: they add integers held exactly
     # in float64, so the order does not change them
     _templates = _njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})(_templates_py)
