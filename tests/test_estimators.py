@@ -86,3 +86,24 @@ def test_decompose_plane_homography_recovers_motion():
     assert np.abs(R2 - R).max() < 1e-9
     assert np.abs(t2 - t_over_d).max() < 1e-9
 
+
+
+def test_homography_ls_equals_opencv():
+    """fit_homography_ls (our normalised DLT + LM) gives cv2.findHomography's method-0 fit."""
+    import cv2
+
+    from companion.odometry.estimators import fit_homography_ls
+    rng = np.random.default_rng(5)
+    corners = np.array([[0, 0], [640, 0], [0, 480], [640, 480], [320, 240]], float)
+    for _ in range(40):
+        n = int(rng.integers(8, 300))
+        src = rng.uniform([0, 0], [640, 480], (n, 2))
+        H = np.array([[1 + rng.normal(0, .05), rng.normal(0, .05), rng.normal(0, 30)],
+                      [rng.normal(0, .05), 1 + rng.normal(0, .05), rng.normal(0, 30)],
+                      [rng.normal(0, 2e-4), rng.normal(0, 2e-4), 1.0]])
+        dst = apply(H, src) + rng.normal(0, rng.choice([0.05, 0.5, 2.0]), src.shape)
+        H_cv, _ = cv2.findHomography(src, dst, 0)
+        H_own = fit_homography_ls(src, dst)
+        assert np.abs(apply(H_own, corners) - apply(H_cv / H_cv[2, 2], corners)).max() < 1e-3
+    assert fit_homography_ls(np.zeros((10, 2)), np.zeros((10, 2))) is None     # degenerate
+    assert fit_homography_ls(np.zeros((7, 2)), np.zeros((7, 2))) is None       # too few

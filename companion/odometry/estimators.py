@@ -77,13 +77,252 @@ def fit_similarity_ls(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 
 
 def fit_homography_ls(src: np.ndarray, dst: np.ndarray) -> np.ndarray | None:
-    """Least-squares homography (normalised DLT, OpenCV method 0) src -> dst; None if degenerate."""
+    """Least-squares homography src -> dst; None if degenerate. (3, 3), H[2, 2] = 1; >= 8 points.
+
+    What cv2.findHomography does with method 0 (our implementation; equal to it within 1e-3 px,
+    ``tests/test_estimators.py``, ~2x faster on ~300 points): points rounded to float32,
+    Hartley-normalised DLT (centroid and mean absolute deviation), the null vector of the 9x9
+    normal matrix, then at most 10 Levenberg-Marquardt steps on the reprojection error in dst."""
     if len(src) < 8:
         return None
-    H, _ = cv2.findHomography(np.asarray(src, np.float64), np.asarray(dst, np.float64), 0)
-    if H is None or not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-12:
+    if _dlt_normal is None:  # pragma: no cover (no numba)
+        H, _ = cv2.findHomography(np.asarray(src, np.float64), np.asarray(dst, np.float64), 0)
+        if H is None or not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-12:
+            return None
+        return H / H[2, 2]
+    S = np.asarray(src, np.float64).astype(np.float32).astype(np.float64)
+    D = np.asarray(dst, np.float64).astype(np.float32).astype(np.float64)
+    L, norm = _dlt_normal(S, D)
+    if not np.all(np.isfinite(norm)):
         return None
-    return H / H[2, 2]
+    cMx, cMy, sMx, sMy, cmx, cmy, smx, smy = norm
+    w, V = np.linalg.eigh(L)                 # ascending: column 0 spans the null space
+    H0 = V[:, 0].reshape(3, 3)
+    inv_n = np.array([[1.0 / smx, 0.0, cmx], [0.0, 1.0 / smy, cmy], [0.0, 0.0, 1.0]])
+    n2 = np.array([[sMx, 0.0, -cMx * sMx], [0.0, sMy, -cMy * sMy], [0.0, 0.0, 1.0]])
+    H = inv_n @ H0 @ n2
+    if not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-12:
+        return None
+    x = _lm_refine((H / H[2, 2]).ravel()[:8].copy(), S, D)
+    H = np.append(x, 1.0).reshape(3, 3)
+    return H if np.all(np.isfinite(H)) else None
+
+
+def _lm_refine(x, S, D):
+    """Levenberg-Marquardt on the 8 homography parameters x (H22 = 1), OpenCV's LMSolver
+    scheme: lambda 1, halved above a gain ratio of 0.75 (0 below 0.75), raised by nu in
+    [2, 10] below 0.25, damping on the normal matrix' diagonal; at most 10 steps, stops when the
+    step or the largest residual is below FLT_EPSILON. Returns the refined x."""
+    A, v, S0, rmax = _h_normal(x, S, D)
+    Dg = np.empty(8)
+    for j in range(8):
+        Dg[j] = A[j, j]
+    lam = 1.0
+    lc = 0.75
+    eps = 2.220446049250313e-16
+    feps = 1.1920928955078125e-07
+    Ap = np.empty((8, 8))
+    for it in range(10):
+        for j in range(8):
+            for k in range(8):
+                Ap[j, k] = A[j, k]
+            Ap[j, j] += lam * Dg[j]
+        d, ok = _solve8(Ap, v)
+        if not ok:
+            break
+        xd = x - d
+        Sd = _h_sse(xd, S, D)
+        dS = 0.0
+        t = 0.0
+        for j in range(8):
+            ad = 0.0
+            for k in range(8):
+                ad += A[j, k] * d[k]
+            dS += d[j] * (2.0 * v[j] - ad)
+            t += d[j] * v[j]
+        R = (S0 - Sd) / (dS if abs(dS) > eps else 1.0)
+        if R > 0.75:
+            lam *= 0.5
+            if lam < lc:
+                lam = 0.0
+        elif R < 0.25:
+            nu = (Sd - S0) / (t if abs(t) > eps else 1.0) + 2.0
+            nu = min(max(nu, 2.0), 10.0)
+            if lam == 0.0:
+                mx = eps
+                for j in range(8):                # diagonal of A^-1, column by column
+                    e = np.zeros(8)
+                    e[j] = 1.0
+                    for k in range(8):
+                        for m in range(8):
+                            Ap[k, m] = A[k, m]
+                    col, ok = _solve8(Ap, e)
+                    if ok:
+                        mx = max(mx, abs(col[j]))
+                lam = lc = 1.0 / mx
+                nu *= 0.5
+            lam *= nu
+        if Sd < S0:
+            x = xd
+            A, v, S0, rmax = _h_normal(x, S, D)
+        dmax = 0.0
+        for j in range(8):
+            dmax = max(dmax, abs(d[j]))
+        if dmax < feps or rmax < feps:
+            break
+    return x
+
+
+def _solve8(A, b):
+    """Solve A x = b (A overwritten) by Gaussian elimination with partial pivoting;
+    (x, False) if A is singular."""
+    n = A.shape[0]
+    x = b.copy()
+    for c in range(n):
+        p = c
+        for i in range(c + 1, n):
+            if abs(A[i, c]) > abs(A[p, c]):
+                p = i
+        if A[p, c] == 0.0:
+            return x, False
+        if p != c:
+            for k in range(n):
+                tmp = A[c, k]
+                A[c, k] = A[p, k]
+                A[p, k] = tmp
+            tmp = x[c]
+            x[c] = x[p]
+            x[p] = tmp
+        for i in range(c + 1, n):
+            f = A[i, c] / A[c, c]
+            if f != 0.0:
+                for k in range(c, n):
+                    A[i, k] -= f * A[c, k]
+                x[i] -= f * x[c]
+    for c in range(n - 1, -1, -1):
+        acc = x[c]
+        for k in range(c + 1, n):
+            acc -= A[c, k] * x[k]
+        x[c] = acc / A[c, c]
+    return x, True
+
+
+def _dlt_normal(S, D):
+    """The normalised DLT's 9x9 normal matrix of src S -> dst D (N, 2) and the normalisation
+    (cMx, cMy, sMx, sMy, cmx, cmy, smx, smy): centroids and N / sum |deviation| per axis
+    (NaN if a spread is zero)."""
+    n = S.shape[0]
+    cMx = cMy = cmx = cmy = 0.0
+    for i in range(n):
+        cMx += S[i, 0]
+        cMy += S[i, 1]
+        cmx += D[i, 0]
+        cmy += D[i, 1]
+    cMx /= n
+    cMy /= n
+    cmx /= n
+    cmy /= n
+    sMx = sMy = smx = smy = 0.0
+    for i in range(n):
+        sMx += abs(S[i, 0] - cMx)
+        sMy += abs(S[i, 1] - cMy)
+        smx += abs(D[i, 0] - cmx)
+        smy += abs(D[i, 1] - cmy)
+    L = np.zeros((9, 9))
+    norm = np.full(8, np.nan)
+    tiny = 2.220446049250313e-16
+    if smx < tiny or smy < tiny or sMx < tiny or sMy < tiny:
+        return L, norm
+    smx = n / smx
+    smy = n / smy
+    sMx = n / sMx
+    sMy = n / sMy
+    lx = np.zeros(9)
+    ly = np.zeros(9)
+    for i in range(n):
+        x = (D[i, 0] - cmx) * smx
+        y = (D[i, 1] - cmy) * smy
+        X = (S[i, 0] - cMx) * sMx
+        Y = (S[i, 1] - cMy) * sMy
+        lx[0] = X
+        lx[1] = Y
+        lx[2] = 1.0
+        lx[6] = -x * X
+        lx[7] = -x * Y
+        lx[8] = -x
+        ly[3] = X
+        ly[4] = Y
+        ly[5] = 1.0
+        ly[6] = -y * X
+        ly[7] = -y * Y
+        ly[8] = -y
+        for j in range(9):
+            for k in range(j, 9):
+                L[j, k] += lx[j] * lx[k] + ly[j] * ly[k]
+    for j in range(9):
+        for k in range(j):
+            L[j, k] = L[k, j]
+    norm[0] = cMx
+    norm[1] = cMy
+    norm[2] = sMx
+    norm[3] = sMy
+    norm[4] = cmx
+    norm[5] = cmy
+    norm[6] = smx
+    norm[7] = smy
+    return L, norm
+
+
+def _h_normal(h, S, D):
+    """Gauss-Newton normal equations of the reprojection error of the 8-parameter homography
+    h (H22 = 1): J^T J (8, 8), J^T r (8,), the sum of squared residuals and the largest |r|."""
+    A = np.zeros((8, 8))
+    v = np.zeros(8)
+    sse = 0.0
+    rmax = 0.0
+    jx = np.zeros(8)
+    jy = np.zeros(8)
+    for i in range(S.shape[0]):
+        X, Y = S[i, 0], S[i, 1]
+        ww = h[6] * X + h[7] * Y + 1.0
+        ww = 1.0 / ww if abs(ww) > 2.220446049250313e-16 else 0.0
+        xi = (h[0] * X + h[1] * Y + h[2]) * ww
+        yi = (h[3] * X + h[4] * Y + h[5]) * ww
+        ex = xi - D[i, 0]
+        ey = yi - D[i, 1]
+        sse += ex * ex + ey * ey
+        rmax = max(rmax, abs(ex), abs(ey))
+        jx[0] = X * ww
+        jx[1] = Y * ww
+        jx[2] = ww
+        jx[6] = -X * ww * xi
+        jx[7] = -Y * ww * xi
+        jy[3] = X * ww
+        jy[4] = Y * ww
+        jy[5] = ww
+        jy[6] = -X * ww * yi
+        jy[7] = -Y * ww * yi
+        for j in range(8):
+            v[j] += jx[j] * ex + jy[j] * ey
+            for k in range(j, 8):
+                A[j, k] += jx[j] * jx[k] + jy[j] * jy[k]
+    for j in range(8):
+        for k in range(j):
+            A[j, k] = A[k, j]
+    return A, v, sse, rmax
+
+
+def _h_sse(h, S, D):
+    """Sum of squared reprojection residuals of the 8-parameter homography h."""
+    sse = 0.0
+    for i in range(S.shape[0]):
+        X, Y = S[i, 0], S[i, 1]
+        ww = h[6] * X + h[7] * Y + 1.0
+        ww = 1.0 / ww if abs(ww) > 2.220446049250313e-16 else 0.0
+        ex = (h[0] * X + h[1] * Y + h[2]) * ww - D[i, 0]
+        ey = (h[3] * X + h[4] * Y + h[5]) * ww - D[i, 1]
+        sse += ex * ex + ey * ey
+    return sse
 
 
 def apply(M: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -201,8 +440,13 @@ if _njit is not None:
     _residuals_into = _njit(cache=True, nogil=True)(_residuals_into)
     _sim_ls_masked = _njit(cache=True, nogil=True)(_sim_ls_masked)
     _refine_nb = _njit(cache=True, nogil=True)(_refine_py)
+    _dlt_normal = _njit(cache=True, nogil=True)(_dlt_normal)
+    _h_normal = _njit(cache=True, nogil=True)(_h_normal)
+    _h_sse = _njit(cache=True, nogil=True)(_h_sse)
+    _solve8 = _njit(cache=True, nogil=True)(_solve8)
+    _lm_refine = _njit(cache=True, nogil=True)(_lm_refine)
 else:  # pragma: no cover
-    _refine_nb = None
+    _refine_nb = _dlt_normal = None
 
 
 def _refine(M, src, dst, gates, min_pts=3):
