@@ -393,7 +393,8 @@ def _frames_row(m: dict) -> str:
                     f"the sim can count the frames it processed; {skipped} not rendered)")
         return (f"{pub} / {ans} / {max(0, pub - ans) + skipped}  ({max(0, pub - ans)} not processed by the "
                 f"companion -- its own count {vo.get('dropped', '-')} --, {skipped} not rendered: sim "
-                f"behind the wall clock, at most {fr.get('realtime_behind_max_s', '-')} s)")
+                f"behind the wall clock, at most {fr.get('realtime_behind_max_s', '-')} s; "
+                f"{fr.get('realtime_slipped_s', '-')} s given up)")
     return f"{pub} / {ans} / {(fr.get('unanswered') or 0) + (vo.get('dropped') or 0)}"
 
 

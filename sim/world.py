@@ -398,6 +398,11 @@ class RunOptions:
     jpeg_quality: int | None = None    # frame bus encoding (None = raw gray8)
     max_latency_ms: float = 200.0      # an estimate's usec must be within this of its capture
     max_speed: float = 0.0             # lockstep: sim time at most this x wall time (0 = no limit).
+    max_behind_s: float = 0.5          # realtime: when the sim (starved of CPU) falls further behind
+    # the wall clock than this, the rest is given up (sim time slips) instead of caught up: a
+    # catch-up runs the vehicle many times faster than the companion for a while, and its
+    # estimates then arrive seconds late in sim time (SURF VO under load 10: 4.6 s behind, p99
+    # 1.2 s, the stand-in's EKF 19 m off while the VO was 2.5 m off)
     # No limit by default: the companion uses the frames' own (sim) clock for the VO, looks the
     # attitude/altitude up by time_boot_ms, stamps AHRS2 with the ATTITUDE sent with it
     # ([mavlink] ahrs2_time = auto -> attitude under --lockstep) and measures stream rates in
@@ -511,7 +516,7 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
     executor = None
     info = dict(frames_published=0, frames_answered=0, frames_unanswered=0, render_ms=[],
                 latency_ms=[], usec_mismatch=0, usec_late=0, render_skipped=0, stop_reason="",
-                realtime_behind_max_s=0.0)
+                realtime_behind_max_s=0.0, realtime_slipped_s=0.0)
     pending: dict[int, tuple] = {}          # seq -> (t_capture, wall time published)
     prof = dict(physics_s=0.0, mavlink_out_s=0.0, wait_answer_s=0.0)
     vpe_by_usec: dict[int, object] = {}
@@ -601,6 +606,8 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
                            unanswered=info["frames_unanswered"], render_skipped=info["render_skipped"],
                            realtime_behind_max_s=(round(info["realtime_behind_max_s"], 3)
                                                   if realtime else None),
+                           realtime_slipped_s=(round(info["realtime_slipped_s"], 3)
+                                               if realtime else None),
                            render_ms_p50=_percentile(info["render_ms"], 50),
                            render_ms_p90=_percentile(info["render_ms"], 90),
                            tiles_generated=getattr(getattr(terrain, "cache", None), "generated", None))
@@ -680,6 +687,7 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
         wall_fly0 = time.monotonic() - core.t
         if realtime:
             wall0 = wall_fly0
+        rt0 = wall_fly0                     # realtime: wall time of sim time 0 (slips, see max_behind_s)
         last_frame: tuple | None = None     # (seq, t_capture, image) rendered, not yet published
         # realtime: while the sim is behind the wall clock it skips frames, but never leaves the
         # companion longer than this without one (a 1.7 s gap under load made the VO lose track
@@ -706,8 +714,12 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
                     elif core.k % 40 == 0:
                         await asyncio.sleep(0)
                 if realtime:
-                    lag = core.t - (time.monotonic() - wall0)
+                    lag = core.t - (time.monotonic() - rt0)
                     info["realtime_behind_max_s"] = max(info["realtime_behind_max_s"], -lag)
+                    if -lag > opts.max_behind_s:
+                        info["realtime_slipped_s"] += -lag - opts.max_behind_s
+                        rt0 += -lag - opts.max_behind_s
+                        lag = -opts.max_behind_s
                     # always yield: MAVLink callbacks and the heartbeat must run even when the
                     # sim is catching up with the wall clock
                     await asyncio.sleep(max(lag, 0.0))
@@ -719,7 +731,7 @@ async def run_world(settings: SimSettings, opts: RunOptions, *, renderer=None, t
             k, t_cap = core.camera.index, core.camera.last
             img = None
             if renderer is not None and opts.render:
-                if (realtime and (time.monotonic() - wall0) - t_cap > 1.0 / settings.fps
+                if (realtime and (time.monotonic() - rt0) - t_cap > 1.0 / settings.fps
                         and t_cap - last_render_t < max_gap_s - 1e-6):
                     info["render_skipped"] += 1      # the sim fell behind the wall clock
                 else:
