@@ -95,11 +95,12 @@ def _run_mode(mode, cfg, cam, frames):
     warm = _make(mode, cfg, cam)
     for f in frames[:3]:
         warm.process(*f)
-    ts, stat, feats, stages = [], [], [], {}
+    ts, cpu, stat, feats, stages = [], [], [], [], {}
     for f in frames:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         e = vo.process(*f)
         ts.append((time.perf_counter() - t0) * 1e3)
+        cpu.append((time.thread_time() - c0) * 1e3)
         stat.append(e.status.has_position)
         feats.append(e.features)
         for k, v in e.timings.items():
@@ -107,6 +108,7 @@ def _run_mode(mode, cfg, cam, frames):
     ts = np.array(ts)
     return {"mode": mode, "median_ms": float(np.median(ts)), "mean_ms": float(ts.mean()),
             "p90_ms": float(np.percentile(ts, 90)), "fps": 1000.0 / float(ts.mean()),
+            "cpu_mean_ms": float(np.mean(cpu)), "cpu_fps": 1000.0 / float(np.mean(cpu)),
             "tracked_pct": 100.0 * float(np.mean(stat)), "features_mean": float(np.mean(feats)),
             "stages_mean_ms": {k: float(np.sum(v)) / len(frames) for k, v in stages.items()}}
 
@@ -119,14 +121,15 @@ def _run_interleaved(modes, cfg, cam, frames):
         warm = _make(m, cfg, cam)
         for f in frames[:3]:
             warm.process(*f)
-    acc = {m: {"ts": [], "stat": [], "feats": [], "stages": {}} for m in modes}
+    acc = {m: {"ts": [], "cpu": [], "stat": [], "feats": [], "stages": {}} for m in modes}
     for i, f in enumerate(frames):
         k = i % len(modes)
         for m in modes[k:] + modes[:k]:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             e = vos[m].process(*f)
             a = acc[m]
             a["ts"].append((time.perf_counter() - t0) * 1e3)
+            a["cpu"].append((time.thread_time() - c0) * 1e3)
             a["stat"].append(e.status.has_position)
             a["feats"].append(e.features)
             for key, v in e.timings.items():
@@ -137,6 +140,8 @@ def _run_interleaved(modes, cfg, cam, frames):
         ts = np.array(a["ts"])
         rows.append({"mode": m, "median_ms": float(np.median(ts)), "mean_ms": float(ts.mean()),
                      "p90_ms": float(np.percentile(ts, 90)), "fps": 1000.0 / float(ts.mean()),
+                     "cpu_mean_ms": float(np.mean(a["cpu"])),
+                     "cpu_fps": 1000.0 / float(np.mean(a["cpu"])),
                      "tracked_pct": 100.0 * float(np.mean(a["stat"])),
                      "features_mean": float(np.mean(a["feats"])),
                      "stages_mean_ms": {k: float(np.sum(v)) / len(frames)
@@ -329,10 +334,13 @@ def run(args) -> dict:
     base = next((r for r in rows if r["mode"] == "baseline"), None)
     for r in rows:
         r["x_baseline_fps"] = r["fps"] / base["fps"] if base else float("nan")
+        # the same ratio on thread CPU time: on a shared machine, time the process was
+        # preempted counts in the wall-clock means but not here
+        r["x_baseline_cpu"] = r["cpu_fps"] / base["cpu_fps"] if base else float("nan")
     fixed = next((r for r in rows if r["mode"] == "fixed-low"), None)
     paper = next((r for r in rows if r["mode"] == "paper"), None)
-    print(common.table(rows, ["mode", "fps", "median_ms", "p90_ms", "x_baseline_fps", "tracked_pct",
-                              "features_mean"],
+    print(common.table(rows, ["mode", "fps", "median_ms", "p90_ms", "x_baseline_fps", "cpu_fps",
+                              "x_baseline_cpu", "tracked_pct", "features_mean"],
                        f"VO pipeline, one thread, {cam.width}x{cam.height}, {len(frames)} frames of {source}"))
     for r in rows:
         print(f"  {r['mode']:10s} stage ms/frame: " + ", ".join(
