@@ -90,8 +90,16 @@ def fit_homography_ls(src: np.ndarray, dst: np.ndarray) -> np.ndarray | None:
         if H is None or not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-12:
             return None
         return H / H[2, 2]
-    S = np.asarray(src, np.float64).astype(np.float32).astype(np.float64)
-    D = np.asarray(dst, np.float64).astype(np.float32).astype(np.float64)
+    S = np.ascontiguousarray(np.asarray(src, np.float64).astype(np.float32), np.float64)
+    D = np.ascontiguousarray(np.asarray(dst, np.float64).astype(np.float32), np.float64)
+    H = np.empty((3, 3))
+    code = _homography_kernel(S, D, H)
+    if code == 1:
+        return H if np.all(np.isfinite(H)) else None
+    if code == 0:
+        return None
+    # (code 2: the null vector's inverse iteration did not settle -- a near-degenerate set --:
+    # LAPACK's eigh decides)
     L, norm = _dlt_normal(S, D)
     if not np.all(np.isfinite(norm)):
         return None
@@ -205,6 +213,108 @@ def _solve8(A, b):
             acc -= A[c, k] * x[k]
         x[c] = acc / A[c, c]
     return x, True
+
+
+def _homography_kernel(S, D, H):
+    """The whole of :func:`fit_homography_ls` for float32-rounded S, D (N, 2): writes H;
+    returns 1 (done), 0 (degenerate) or 2 (null vector unsettled: use eigh). The null vector of
+    the 9x9 normal matrix L by inverse iteration on L + delta I (delta = 1e-13 trace L), to
+    1e-14; it equals eigh's smallest eigenvector up to sign (irrelevant: H is scaled by H22)."""
+    L, norm = _dlt_normal(S, D)
+    if not norm[0] == norm[0]:
+        return 0
+    n = 9
+    tr = 0.0
+    for i in range(n):
+        tr += L[i, i]
+    if not tr > 0.0:
+        return 0
+    M = L.copy()
+    for i in range(n):
+        M[i, i] += 1e-13 * tr
+    # LU with partial pivoting, in place
+    piv = np.arange(n)
+    for c in range(n):
+        p = c
+        for i in range(c + 1, n):
+            if abs(M[i, c]) > abs(M[p, c]):
+                p = i
+        if M[p, c] == 0.0:
+            return 2
+        if p != c:
+            for k in range(n):
+                tmp = M[c, k]
+                M[c, k] = M[p, k]
+                M[p, k] = tmp
+            tp = piv[c]
+            piv[c] = piv[p]
+            piv[p] = tp
+        for i in range(c + 1, n):
+            M[i, c] /= M[c, c]
+            f = M[i, c]
+            if f != 0.0:
+                for k in range(c + 1, n):
+                    M[i, k] -= f * M[c, k]
+    x = np.ones(n) / 3.0
+    y = np.empty(n)
+    settled = False
+    for it in range(60):
+        for i in range(n):                   # forward substitution (unit lower), permuted rhs
+            acc = x[piv[i]]
+            for k in range(i):
+                acc -= M[i, k] * y[k]
+            y[i] = acc
+        for i in range(n - 1, -1, -1):       # back substitution
+            acc = y[i]
+            for k in range(i + 1, n):
+                acc -= M[i, k] * y[k]
+            y[i] = acc / M[i, i]
+        nrm = 0.0
+        for i in range(n):
+            nrm += y[i] * y[i]
+        nrm = np.sqrt(nrm)
+        if not nrm > 0.0:
+            return 2
+        dot = 0.0
+        for i in range(n):
+            y[i] /= nrm
+            dot += y[i] * x[i]
+        sg = 1.0 if dot >= 0.0 else -1.0
+        ch = 0.0
+        for i in range(n):
+            ch = max(ch, abs(sg * y[i] - x[i]))
+            x[i] = sg * y[i]
+        if ch < 1e-14:
+            settled = True
+            break
+    if not settled:
+        return 2
+    cMx, cMy, sMx, sMy, cmx, cmy, smx, smy = (norm[0], norm[1], norm[2], norm[3], norm[4],
+                                              norm[5], norm[6], norm[7])
+    # H = inv_n @ H0 @ n2 with inv_n = [[1/smx, 0, cmx], [0, 1/smy, cmy], [0, 0, 1]],
+    # n2 = [[sMx, 0, -cMx sMx], [0, sMy, -cMy sMy], [0, 0, 1]]
+    inv_n = np.array([[1.0 / smx, 0.0, cmx], [0.0, 1.0 / smy, cmy], [0.0, 0.0, 1.0]])
+    n2 = np.array([[sMx, 0.0, -cMx * sMx], [0.0, sMy, -cMy * sMy], [0.0, 0.0, 1.0]])
+    T1 = np.zeros((3, 3))
+    for i in range(3):
+        for j in range(3):
+            for k in range(3):
+                T1[i, j] += inv_n[i, k] * x[3 * k + j]
+    Hd = np.zeros((3, 3))
+    for i in range(3):
+        for j in range(3):
+            for k in range(3):
+                Hd[i, j] += T1[i, k] * n2[k, j]
+    if not abs(Hd[2, 2]) > 1e-12:
+        return 0
+    h = np.empty(8)
+    for j in range(8):
+        h[j] = Hd[j // 3, j % 3] / Hd[2, 2]
+    h = _lm_refine(h, S, D)
+    for j in range(8):
+        H[j // 3, j % 3] = h[j]
+    H[2, 2] = 1.0
+    return 1
 
 
 def _dlt_normal(S, D):
@@ -445,6 +555,7 @@ if _njit is not None:
     _h_sse = _njit(cache=True, nogil=True)(_h_sse)
     _solve8 = _njit(cache=True, nogil=True)(_solve8)
     _lm_refine = _njit(cache=True, nogil=True)(_lm_refine)
+    _homography_kernel = _njit(cache=True, nogil=True)(_homography_kernel)
 else:  # pragma: no cover
     _refine_nb = _dlt_normal = None
 

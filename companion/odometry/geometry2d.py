@@ -35,8 +35,22 @@ def rotmat(v) -> np.ndarray:
 def decompose_plane_homography(A: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """A: (3, 3) normalised homography view 1 -> view 2 (any scale); n: (3,) plane normal in view 1.
 
-    Returns (R (3, 3), t_over_d (3,), lam) with ``lam * A = R + t_over_d n^T`` (least squares)."""
-    n = np.asarray(n, np.float64)
+    Returns (R (3, 3), t_over_d (3,), lam) with ``lam * A = R + t_over_d n^T`` (least squares).
+    R is the rotation nearest (Frobenius) to the Procrustes matrix: its orthogonal polar factor,
+    by Newton's iteration in a numba kernel (equal to the SVD's W V^T to ~1e-15; the SVD is used
+    if the matrix is far from a rotation or reflects)."""
+    A = np.ascontiguousarray(A, np.float64)
+    n = np.ascontiguousarray(n, np.float64).reshape(3)
+    if _decompose_nb is not None:
+        R = np.empty((3, 3))
+        t = np.empty(3)
+        lam = _decompose_nb(A, n, R, t)
+        if lam == lam:                      # not NaN: the polar iteration converged
+            return R, t, float(lam)
+    return _decompose_np(A, n)
+
+
+def _decompose_np(A, n):
     n = n / np.linalg.norm(n)
     e = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     u1 = e - n * (e @ n)
@@ -57,3 +71,81 @@ def decompose_plane_homography(A: np.ndarray, n: np.ndarray) -> tuple[np.ndarray
         R = W @ Vt
     t = lam * (A @ n) - R @ n
     return R, t, float(lam)
+
+
+def _decompose_kernel(A, n, R, t):
+    """:func:`_decompose_np` in loops, R by the polar iteration X <- (X + X^-T) / 2 from the
+    Procrustes matrix; writes R, t and returns lam (NaN if the matrix is singular, reflects or
+    the iteration does not converge in 30 steps: the caller then takes the SVD path)."""
+    nn = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+    n0, n1, n2 = n[0] / nn, n[1] / nn, n[2] / nn
+    if abs(n0) < 0.9:
+        e0, e1, e2 = 1.0, 0.0, 0.0
+    else:
+        e0, e1, e2 = 0.0, 1.0, 0.0
+    en = e0 * n0 + e1 * n1 + e2 * n2
+    u0, u1_, u2_ = e0 - n0 * en, e1 - n1 * en, e2 - n2 * en
+    un = np.sqrt(u0 * u0 + u1_ * u1_ + u2_ * u2_)
+    u = np.array([u0 / un, u1_ / un, u2_ / un])
+    nv = np.array([n0, n1, n2])
+    v = np.array([n1 * u[2] - n2 * u[1], n2 * u[0] - n0 * u[2], n0 * u[1] - n1 * u[0]])
+    sg = -1.0 if A[2, 2] < 0 else 1.0
+    a1 = np.zeros(3)
+    a2 = np.zeros(3)
+    an = np.zeros(3)
+    for i in range(3):
+        for k in range(3):
+            a1[i] += sg * A[i, k] * u[k]
+            a2[i] += sg * A[i, k] * v[k]
+            an[i] += sg * A[i, k] * nv[k]
+    lam = 2.0 / (np.sqrt(a1[0] ** 2 + a1[1] ** 2 + a1[2] ** 2) + np.sqrt(a2[0] ** 2 + a2[1] ** 2 + a2[2] ** 2))
+    b1 = lam * a1
+    b2 = lam * a2
+    b3 = np.array([b1[1] * b2[2] - b1[2] * b2[1], b1[2] * b2[0] - b1[0] * b2[2], b1[0] * b2[1] - b1[1] * b2[0]])
+    X = np.zeros((3, 3))                # M = B U^T, B = [b1 b2 b3], U = [u v n]
+    for i in range(3):
+        for j in range(3):
+            X[i, j] = b1[i] * u[j] + b2[i] * v[j] + b3[i] * nv[j]
+    ok = False
+    for it in range(30):
+        d = (X[0, 0] * (X[1, 1] * X[2, 2] - X[1, 2] * X[2, 1])
+             - X[0, 1] * (X[1, 0] * X[2, 2] - X[1, 2] * X[2, 0])
+             + X[0, 2] * (X[1, 0] * X[2, 1] - X[1, 1] * X[2, 0]))
+        if not d > 0.0:                  # reflecting or singular: the SVD path decides
+            return np.nan
+        # X^-T = cofactor matrix / det
+        C = np.empty((3, 3))
+        C[0, 0] = X[1, 1] * X[2, 2] - X[1, 2] * X[2, 1]
+        C[0, 1] = X[1, 2] * X[2, 0] - X[1, 0] * X[2, 2]
+        C[0, 2] = X[1, 0] * X[2, 1] - X[1, 1] * X[2, 0]
+        C[1, 0] = X[0, 2] * X[2, 1] - X[0, 1] * X[2, 2]
+        C[1, 1] = X[0, 0] * X[2, 2] - X[0, 2] * X[2, 0]
+        C[1, 2] = X[0, 1] * X[2, 0] - X[0, 0] * X[2, 1]
+        C[2, 0] = X[0, 1] * X[1, 2] - X[0, 2] * X[1, 1]
+        C[2, 1] = X[0, 2] * X[1, 0] - X[0, 0] * X[1, 2]
+        C[2, 2] = X[0, 0] * X[1, 1] - X[0, 1] * X[1, 0]
+        ch = 0.0
+        for i in range(3):
+            for j in range(3):
+                y = 0.5 * (X[i, j] + C[i, j] / d)
+                ch = max(ch, abs(y - X[i, j]))
+                X[i, j] = y
+        if ch < 1e-15:
+            ok = True
+            break
+    if not ok:
+        return np.nan
+    for i in range(3):
+        s = 0.0
+        for k in range(3):
+            R[i, k] = X[i, k]
+            s += X[i, k] * nv[k]
+        t[i] = lam * an[i] - s
+    return lam
+
+
+try:  # numba is a core dependency; the numpy path only keeps imports working without it
+    from numba import njit as _njit
+    _decompose_nb = _njit(cache=True, nogil=True)(_decompose_kernel)
+except ImportError:  # pragma: no cover
+    _decompose_nb = None
