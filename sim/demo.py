@@ -320,13 +320,27 @@ def run_demo(args) -> int:
             bar = tqdm(total=round(mission.estimated_duration()), unit="sim s", file=sys.stderr,
                        bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} sim s [{elapsed}<{remaining}] {postfix}")
         comp_dead_reported = False
+        # a terminal gets 4 updates a second; a log file (not a tty) one every 5 s
+        every = 0.25 if sys.stderr.isatty() else 5.0
+        t_bar = 0.0
         while sim.poll() is None:
             time.sleep(0.25)
-            if bar is not None and "t" in last:
+            if bar is not None and "t" in last and time.monotonic() - t_bar >= every:
+                t_bar = time.monotonic()
                 bar.n = min(float(last["t"]), bar.total)
                 bar.set_postfix_str(f"{last.get('phase', '')}: waypoint {last.get('wp', 0)}/{last.get('n_wp', 0)} "
-                                    f"frames {last.get('answered', 0)} err {last.get('est_err', 0):.2f} m",
-                                    refresh=False)
+                                    f"frames {last.get('answered', 0)}/{last.get('frames', 0)} processed, "
+                                    f"EKF err {last.get('est_err', 0):.2f} m", refresh=False)
+                bar.refresh()
+            elif bar is not None and "t" not in last and time.monotonic() - t_bar >= every:
+                # before the first frame: say what the wait is for (from the sim's log)
+                t_bar = time.monotonic()
+                try:
+                    log_txt = (out / "sim.log").read_text(errors="replace")
+                except OSError:
+                    log_txt = ""
+                bar.set_postfix_str("making the mission's terrain tiles" if "companion connected" in log_txt
+                                    else "starting the sim and the companion", refresh=False)
                 bar.refresh()
             if comp.poll() is not None and not comp_dead_reported:
                 comp_dead_reported = True
