@@ -486,7 +486,8 @@ def format_table(m: dict) -> str:
         ("EKF tilt error, deg", f"rms {g(m, 'attitude_error_deg', 'ekf_tilt_rms')}  max "
                                  f"{g(m, 'attitude_error_deg', 'ekf_tilt_max')}  (AHRS2 rms "
                                  f"{g(m, 'attitude_error_deg', 'ahrs2_tilt_rms')})"),
-        ("landing error, m", g(m, "landing_error_m")),
+        ("landing error, m", g(m, "landing_error_m") if m.get("landing_error_m") is not None or not m.get("turns")
+         else "- (the fixed-wing does not land)"),
         ("path length, m", g(m, "path_length_m")),
         ("frames published / processed / dropped", _frames_row(m)),
         ("estimates fused / rejected / resets", f"{g(m, 'vision', 'fused')} / {g(m, 'vision', 'rejected')} / "
