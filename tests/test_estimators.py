@@ -107,3 +107,17 @@ def test_homography_ls_equals_opencv():
         assert np.abs(apply(H_own, corners) - apply(H_cv / H_cv[2, 2], corners)).max() < 1e-3
     assert fit_homography_ls(np.zeros((10, 2)), np.zeros((10, 2))) is None     # degenerate
     assert fit_homography_ls(np.zeros((7, 2)), np.zeros((7, 2))) is None       # too few
+
+
+def test_decomposition_kernel_equals_svd_path():
+    """The numba polar-iteration decomposition gives the SVD path's R, t, lam (any scale/sign)."""
+    from companion.odometry.geometry2d import _decompose_np
+    rng = np.random.default_rng(2)
+    for _ in range(200):
+        R0 = rotmat(rng.normal(0, 0.2, 3))
+        n = np.array([0, 0, 1.0]) + rng.normal(0, 0.05, 3)
+        A = (R0 + np.outer(rng.normal(0, 0.2, 3), n / np.linalg.norm(n))) * rng.uniform(0.5, 2)
+        A = A * rng.choice([-1, 1]) + rng.normal(0, 1e-3, (3, 3))
+        R1, t1, l1 = decompose_plane_homography(A, n)
+        R2, t2, l2 = _decompose_np(A, n)
+        assert np.abs(R1 - R2).max() < 1e-12 and np.abs(t1 - t2).max() < 1e-12 and abs(l1 - l2) < 1e-12
