@@ -290,8 +290,9 @@ class VisualOdometry:
                        rho_prior=np.array(rho_prior, float), yaw_corr=float(yaw_corr),
                        var_chain=float(var_chain), stats=stats, track=track, coarse=coarse)
         if klt:
-            # the keyframe side of every KLT pass, built once per keyframe (pyramid levels and
-            # Scharr derivatives); per frame only the current images' pyramids are built
+            # the keyframe side of every KLT pass, built once per keyframe (pyramids here, the
+            # LK templates of its points on first use); per frame only the current images'
+            # pyramids are built
             kf.track_pyr = build_pyramid(track, oc.klt_fine_levels, oc.klt_fine_window)
             kf.coarse_pyr = build_pyramid(coarse, oc.klt_levels, oc.klt_window)
         var_tel = math.radians(oc.tilt_sigma_deg) ** 2
@@ -549,8 +550,8 @@ class VisualOdometry:
             image_g = (_highpass(image, oc.klt_coarse_highpass) if oc.klt_coarse_highpass > 0
                        else image_c)
             if 0 < nc < len(kf.pts):
-                # the current band-passed images' pyramids, built once and shared by the
-                # coarse, fallback and retry passes (full pyramid) and the fine pass
+                # the frame's wide-band-passed pyramid, built once and shared by the coarse,
+                # fallback and retry passes (the fine pass has its own, level 0 only)
                 pyr_g = build_pyramid(image_g, oc.klt_levels, oc.klt_window)
                 # coarse pass: a well-spread subset (kf.pts is ordered by rank within grid cells)
                 # with the full pyramid refines the prediction; the fine pass then tracks all
