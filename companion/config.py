@@ -212,7 +212,11 @@ class OdometryConfig:
     klt_points: str = param("shi-tomasi", "KLT mode: keyframe points from 'shi-tomasi' corners "
                             "(min-eigenvalue, well conditioned for LK) or the keyframe's 'surf' "
                             "keypoints", choices=("shi-tomasi", "surf"))
-    klt_window: int = param(15, "KLT window side", "px", min=5)
+    klt_impl: str = param("opencv", "KLT: the Lucas-Kanade implementation: 'own' (our "
+                          "inverse-compositional LK, keyframe templates built once per keyframe) "
+                          "or 'opencv' (cv2.calcOpticalFlowPyrLK)", choices=("own", "opencv"))
+    klt_window: int = param(15, "KLT window side (images must be larger)", "px", min=5,
+                            max=63)
     klt_levels: int = param(3, "KLT pyramid levels above the base", "", min=0, max=6)
     klt_fb_px: float = param(0.5, "KLT forward-backward error limit", "px", min=0.0, min_open=True)
     klt_coarse_points: int = param(32, "KLT: this many keyframe points are first tracked with the "
@@ -221,7 +225,8 @@ class OdometryConfig:
     klt_fine_levels: int = param(0, "KLT: pyramid levels of the fine pass (all points, from the "
                                  "refined prediction): few levels keep coarse-level windows off "
                                  "the moving black border of the rectified view", "", min=0, max=6)
-    klt_fine_window: int = param(9, "KLT: window side of the fine pass", "px", min=5)
+    klt_fine_window: int = param(9, "KLT: window side of the fine pass", "px", min=5,
+                                 max=63)
     klt_highpass: int = param(9, "KLT: track on 128 + 2 (image - box mean of this side), "
                               "insensitive to exposure steps/drift; 0 = grey gain/offset "
                               "compensation instead", "px", min=0)

@@ -508,7 +508,7 @@ def lk_track(prev, nxt, pts: np.ndarray, guess: np.ndarray, window: int = 21, le
 
 def track_klt(kf_image, image, pts: np.ndarray, predicted: np.ndarray,
               window: int = 21, levels: int = 3, fb_px: float = 0.5,
-              kf_pyramid=None, kf_templates: Templates | None = None
+              kf_pyramid=None, kf_templates: Templates | None = None, impl: str = "own"
               ) -> tuple[np.ndarray, np.ndarray]:
     """Track ``pts`` (N, 2) of ``kf_image`` into ``image`` starting from ``predicted`` (N, 2).
 
@@ -523,6 +523,10 @@ def track_klt(kf_image, image, pts: np.ndarray, predicted: np.ndarray,
     if n == 0:
         return np.zeros((0, 2), np.float32), np.zeros(0, bool)
     src = kf_pyramid if kf_pyramid is not None else kf_image
+    if impl == "opencv":
+        return _track_cv2(src, image, pts, predicted, window, levels, fb_px)
+    if impl != "own":
+        raise ValueError(f"impl must be 'own' or 'opencv', not {impl!r}")
     P = _as_pyramid(src, levels, window)
     J = _as_pyramid(image, levels, window)
     p0 = np.ascontiguousarray(np.asarray(pts, np.float32).reshape(-1, 2))
@@ -532,4 +536,30 @@ def track_klt(kf_image, image, pts: np.ndarray, predicted: np.ndarray,
     h, w = J.shape
     inside = (q[:, 0] >= 0) & (q[:, 1] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] <= h - 1)
     ok = st1 & st2 & (fb < fb_px) & inside & np.isfinite(fb)
+    return q, ok
+
+
+def _base(image) -> np.ndarray:
+    return image.level(0) if isinstance(image, Pyramid) else np.asarray(image)
+
+
+def _track_cv2(kf_image, image, pts, predicted, window, levels, fb_px):
+    """:func:`track_klt` with cv2.calcOpticalFlowPyrLK (forward and backward pass from the
+    given guesses, at most 10 iterations per level or a step < 0.02 px); a :class:`Pyramid`
+    stands for its level 0 (cv2 builds its own pyramids: its Python binding takes none)."""
+    I0, I1 = _base(kf_image), _base(image)
+    p0 = np.ascontiguousarray(np.asarray(pts, np.float32).reshape(-1, 1, 2))
+    p1 = np.array(np.asarray(predicted, np.float32).reshape(-1, 1, 2))
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 10, 0.02)
+    win = (int(window), int(window))
+    p1, st1, _ = cv2.calcOpticalFlowPyrLK(I0, I1, p0, p1, winSize=win, maxLevel=int(levels),
+                                          criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    p0b, st2, _ = cv2.calcOpticalFlowPyrLK(I1, I0, p1, p0.copy(), winSize=win,
+                                           maxLevel=int(levels), criteria=crit,
+                                           flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    fb = np.sqrt(((p0b - p0) ** 2).sum(-1)).ravel()
+    q = p1.reshape(-1, 2)
+    h, w = I1.shape[:2]
+    inside = (q[:, 0] >= 0) & (q[:, 1] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] <= h - 1)
+    ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < fb_px) & inside & np.isfinite(fb)
     return q, ok

@@ -293,8 +293,10 @@ class VisualOdometry:
             # the keyframe side of every KLT pass, built once per keyframe (pyramids here, the
             # LK templates of its points on first use); per frame only the current images'
             # pyramids are built
-            kf.track_pyr = build_pyramid(track, oc.klt_fine_levels, oc.klt_fine_window)
-            kf.coarse_pyr = build_pyramid(coarse, oc.klt_levels, oc.klt_window)
+            # ("opencv" tracker: level 0 only, cv2 builds its own pyramids)
+            own = oc.klt_impl == "own"
+            kf.track_pyr = build_pyramid(track, oc.klt_fine_levels if own else 0, oc.klt_fine_window)
+            kf.coarse_pyr = build_pyramid(coarse, oc.klt_levels if own else 0, oc.klt_window)
         var_tel = math.radians(oc.tilt_sigma_deg) ** 2
         kf.yaw_prior, kf.yaw_var0 = kf.yaw_corr, (var_tel if yaw_var is None else yaw_var)
         kf.yaw_var = kf.yaw_var0
@@ -552,7 +554,9 @@ class VisualOdometry:
             if 0 < nc < len(kf.pts):
                 # the frame's wide-band-passed pyramid, built once and shared by the coarse,
                 # fallback and retry passes (the fine pass has its own, level 0 only)
-                pyr_g = build_pyramid(image_g, oc.klt_levels, oc.klt_window)
+                own = oc.klt_impl == "own"   # "opencv": level 0 only, cv2 builds its pyramids
+                tpl = kf.klt_templates if own else (lambda *a: None)
+                pyr_g = build_pyramid(image_g, oc.klt_levels if own else 0, oc.klt_window)
                 # coarse pass: a well-spread subset (kf.pts is ordered by rank within grid cells)
                 # with the full pyramid refines the prediction; the fine pass then tracks all
                 # points with few levels, whose small windows stay off the black border of the
@@ -563,13 +567,13 @@ class VisualOdometry:
                 sub = kf.pts[:nc]
                 tr_c, ok_c = track_klt(kf.coarse_pyr, pyr_g, sub, apply(Mp, sub), oc.klt_window,
                                        oc.klt_levels, oc.klt_coarse_fb_px,
-                                       kf_templates=kf.klt_templates("coarse", nc, oc.klt_window,
+                                       impl=oc.klt_impl, kf_templates=tpl("coarse", nc, oc.klt_window,
                                                                      oc.klt_levels))
                 if np.count_nonzero(ok_c) < 16:
                     sub = kf.pts
                     tr_c, ok_c = track_klt(kf.coarse_pyr, pyr_g, sub, apply(Mp, sub), oc.klt_window,
                                            oc.klt_levels, oc.klt_coarse_fb_px,
-                                           kf_templates=kf.klt_templates("coarse", len(kf.pts),
+                                           impl=oc.klt_impl, kf_templates=tpl("coarse", len(kf.pts),
                                                                          oc.klt_window, oc.klt_levels))
                 if np.count_nonzero(ok_c) >= 8:
                     fc = estimate(oc.estimator, sub[ok_c].astype(np.float64),
@@ -580,10 +584,10 @@ class VisualOdometry:
                             Hc = fit_homography_ls(sub[ok_c][fc.inliers], tr_c[ok_c][fc.inliers])
                             if Hc is not None:
                                 Mp = Hc
-                pyr_n = build_pyramid(image_n, oc.klt_fine_levels, oc.klt_fine_window)
+                pyr_n = build_pyramid(image_n, oc.klt_fine_levels if own else 0, oc.klt_fine_window)
                 tracked, ok = track_klt(kf.track_pyr, pyr_n, kf.pts, apply(Mp, kf.pts),
                                         oc.klt_fine_window, oc.klt_fine_levels, oc.klt_fb_px,
-                                        kf_templates=kf.klt_templates("fine", len(kf.pts),
+                                        impl=oc.klt_impl, kf_templates=tpl("fine", len(kf.pts),
                                                                       oc.klt_fine_window,
                                                                       oc.klt_fine_levels))
                 if np.count_nonzero(ok) < oc.klt_retry_frac * len(kf.pts):
@@ -593,13 +597,14 @@ class VisualOdometry:
                     Mr = M_pred if V is None else V @ M_pred
                     tr_r, ok_r = track_klt(kf.coarse_pyr, pyr_g, kf.pts, apply(Mr, kf.pts),
                                            oc.klt_window, oc.klt_levels, oc.klt_coarse_fb_px,
-                                           kf_templates=kf.klt_templates("coarse", len(kf.pts),
+                                           impl=oc.klt_impl, kf_templates=tpl("coarse", len(kf.pts),
                                                                          oc.klt_window, oc.klt_levels))
                     if np.count_nonzero(ok_r) > np.count_nonzero(ok):
                         tracked, ok = tr_r, ok_r
             else:
                 tracked, ok = track_klt(kf.image, image_c, kf.pts, apply(Mp, kf.pts), oc.klt_window,
-                                        oc.klt_levels, oc.klt_fb_px, kf_pyramid=kf.pyramid)
+                                        oc.klt_levels, oc.klt_fb_px, kf_pyramid=kf.pyramid,
+                                        impl=oc.klt_impl)
             src = kf.pts[ok].astype(np.float64)
             dst = tracked[ok].astype(np.float64)
             if V is not None:
