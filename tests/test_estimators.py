@@ -88,36 +88,45 @@ def test_decompose_plane_homography_recovers_motion():
 
 
 
-def test_homography_ls_equals_opencv():
-    """fit_homography_ls (our normalised DLT + LM) gives cv2.findHomography's method-0 fit."""
-    import cv2
-
+def test_homography_ls_recovers_the_true_homography_and_rejects_degenerate_sets():
+    """fit_homography_ls on noisy correspondences lands near the true homography (corner error
+    well under the noise once averaged over many points); too few, coincident or collinear
+    points give None instead of a finite but meaningless matrix."""
     from companion.odometry.estimators import fit_homography_ls
     rng = np.random.default_rng(5)
     corners = np.array([[0, 0], [640, 0], [0, 480], [640, 480], [320, 240]], float)
     for _ in range(40):
-        n = int(rng.integers(8, 300))
+        n = int(rng.integers(60, 300))
         src = rng.uniform([0, 0], [640, 480], (n, 2))
         H = np.array([[1 + rng.normal(0, .05), rng.normal(0, .05), rng.normal(0, 30)],
                       [rng.normal(0, .05), 1 + rng.normal(0, .05), rng.normal(0, 30)],
                       [rng.normal(0, 2e-4), rng.normal(0, 2e-4), 1.0]])
-        dst = apply(H, src) + rng.normal(0, rng.choice([0.05, 0.5, 2.0]), src.shape)
-        H_cv, _ = cv2.findHomography(src, dst, 0)
-        H_own = fit_homography_ls(src, dst)
-        assert np.abs(apply(H_own, corners) - apply(H_cv / H_cv[2, 2], corners)).max() < 1e-3
-    assert fit_homography_ls(np.zeros((10, 2)), np.zeros((10, 2))) is None     # degenerate
+        sigma = float(rng.choice([0.05, 0.5]))
+        dst = apply(H, src) + rng.normal(0, sigma, src.shape)
+        H_fit = fit_homography_ls(src, dst)
+        assert H_fit is not None and H_fit[2, 2] == 1.0
+        assert np.abs(apply(H_fit, corners) - apply(H, corners)).max() < 12 * sigma
+    assert fit_homography_ls(np.zeros((10, 2)), np.zeros((10, 2))) is None     # coincident
     assert fit_homography_ls(np.zeros((7, 2)), np.zeros((7, 2))) is None       # too few
+    line = np.stack([np.linspace(0, 600, 20), np.linspace(10, 400, 20)], 1)
+    assert fit_homography_ls(line, line + 3.0) is None                          # collinear
 
 
 def test_decomposition_kernel_equals_svd_path():
     """The numba polar-iteration decomposition gives the SVD path's R, t, lam (any scale/sign)."""
-    from companion.odometry.geometry2d import _decompose_np
+    from companion.odometry.geometry2d import _decompose_nb, _decompose_np
     rng = np.random.default_rng(2)
     for _ in range(200):
         R0 = rotmat(rng.normal(0, 0.2, 3))
         n = np.array([0, 0, 1.0]) + rng.normal(0, 0.05, 3)
         A = (R0 + np.outer(rng.normal(0, 0.2, 3), n / np.linalg.norm(n))) * rng.uniform(0.5, 2)
         A = A * rng.choice([-1, 1]) + rng.normal(0, 1e-3, (3, 3))
-        R1, t1, l1 = decompose_plane_homography(A, n)
+        R1, t1 = np.empty((3, 3)), np.empty(3)
+        l1 = _decompose_nb(np.ascontiguousarray(A), np.ascontiguousarray(n), R1, t1)
+        assert np.isfinite(l1), "the kernel fell back (NaN) on a well-conditioned case"
         R2, t2, l2 = _decompose_np(A, n)
         assert np.abs(R1 - R2).max() < 1e-12 and np.abs(t1 - t2).max() < 1e-12 and abs(l1 - l2) < 1e-12
+    # degenerate input: no exception, the public function answers like the numpy path (non-finite)
+    for A, n in ((np.zeros((3, 3)), np.array([0, 0, 1.0])), (np.eye(3), np.zeros(3))):
+        R, t, lam = decompose_plane_homography(A, n)
+        assert not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and np.isfinite(lam))

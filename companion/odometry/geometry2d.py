@@ -38,7 +38,8 @@ def decompose_plane_homography(A: np.ndarray, n: np.ndarray) -> tuple[np.ndarray
     Returns (R (3, 3), t_over_d (3,), lam) with ``lam * A = R + t_over_d n^T`` (least squares).
     R is the rotation nearest (Frobenius) to the Procrustes matrix: its orthogonal polar factor,
     by Newton's iteration in a numba kernel (equal to the SVD's W V^T to ~1e-15; the SVD is used
-    if the matrix is far from a rotation or reflects)."""
+    if the matrix is far from a rotation or reflects). A zero or non-finite n, or an A that is
+    degenerate on the plane, gives NaN R, t and lam (no exception)."""
     A = np.ascontiguousarray(A, np.float64)
     n = np.ascontiguousarray(n, np.float64).reshape(3)
     if _decompose_nb is not None:
@@ -51,7 +52,10 @@ def decompose_plane_homography(A: np.ndarray, n: np.ndarray) -> tuple[np.ndarray
 
 
 def _decompose_np(A, n):
-    n = n / np.linalg.norm(n)
+    nn = float(np.linalg.norm(n))
+    if not (np.isfinite(nn) and nn > 0.0 and np.all(np.isfinite(A))):
+        return np.full((3, 3), np.nan), np.full(3, np.nan), float("nan")
+    n = n / nn
     e = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     u1 = e - n * (e @ n)
     u1 /= np.linalg.norm(u1)
@@ -59,7 +63,10 @@ def _decompose_np(A, n):
     a1, a2 = A @ u1, A @ u2
     if A[2, 2] < 0:                     # keep the sign that maps points in front of the camera
         a1, a2, A = -a1, -a2, -A
-    lam = 2.0 / (np.linalg.norm(a1) + np.linalg.norm(a2))
+    den = float(np.linalg.norm(a1) + np.linalg.norm(a2))
+    if not den > 0.0:                   # A degenerate on the plane: no decomposition
+        return np.full((3, 3), np.nan), np.full(3, np.nan), float("nan")
+    lam = 2.0 / den
     b1, b2 = lam * a1, lam * a2
     B = np.stack([b1, b2, cross3(b1, b2)], 1)
     U = np.stack([u1, u2, n], 1)
@@ -76,8 +83,11 @@ def _decompose_np(A, n):
 def _decompose_kernel(A, n, R, t):
     """:func:`_decompose_np` in loops, R by the polar iteration X <- (X + X^-T) / 2 from the
     Procrustes matrix; writes R, t and returns lam (NaN if the matrix is singular, reflects or
-    the iteration does not converge in 30 steps: the caller then takes the SVD path)."""
+    the iteration does not converge in 30 steps, or n is zero / A degenerate: the caller then
+    takes the SVD path, which returns NaN R, t and lam for such input)."""
     nn = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+    if not (nn > 0.0 and nn < np.inf):   # zero or non-finite normal: the numpy path (NaN)
+        return np.nan
     n0, n1, n2 = n[0] / nn, n[1] / nn, n[2] / nn
     if abs(n0) < 0.9:
         e0, e1, e2 = 1.0, 0.0, 0.0
@@ -98,7 +108,10 @@ def _decompose_kernel(A, n, R, t):
             a1[i] += sg * A[i, k] * u[k]
             a2[i] += sg * A[i, k] * v[k]
             an[i] += sg * A[i, k] * nv[k]
-    lam = 2.0 / (np.sqrt(a1[0] ** 2 + a1[1] ** 2 + a1[2] ** 2) + np.sqrt(a2[0] ** 2 + a2[1] ** 2 + a2[2] ** 2))
+    den = np.sqrt(a1[0] ** 2 + a1[1] ** 2 + a1[2] ** 2) + np.sqrt(a2[0] ** 2 + a2[1] ** 2 + a2[2] ** 2)
+    if not (den > 0.0 and den < np.inf):  # A of rank <= 1 on the plane, or non-finite
+        return np.nan
+    lam = 2.0 / den
     b1 = lam * a1
     b2 = lam * a2
     b3 = np.array([b1[1] * b2[2] - b1[2] * b2[1], b1[2] * b2[0] - b1[0] * b2[2], b1[0] * b2[1] - b1[1] * b2[0]])
@@ -146,6 +159,7 @@ def _decompose_kernel(A, n, R, t):
 
 try:  # numba is a core dependency; the numpy path only keeps imports working without it
     from numba import njit as _njit
-    _decompose_nb = _njit(cache=True, nogil=True)(_decompose_kernel)
+    # error_model "numpy": a division by zero gives inf/NaN (then the SVD path), never raises
+    _decompose_nb = _njit(cache=True, nogil=True, error_model="numpy")(_decompose_kernel)
 except ImportError:  # pragma: no cover
     _decompose_nb = None
