@@ -587,6 +587,15 @@ def test_landed_hold_sends_the_held_pose_while_disarmed_or_on_the_ground():
         peer.send_heartbeat()
         await asyncio.sleep(1.0)
         assert svc.landed
+        # the stream stops after one ON_GROUND (a GCS changed the rates): after the heartbeat
+        # timeout the state is unknown, and the VO's estimates go out again (not a stale hold)
+        peer.landed_state = None
+        await asyncio.sleep(svc.mc.timeout_s + 1.2)
+        assert svc.ap_landed == M.MAV_LANDED_STATE_ON_GROUND and not svc.landed
+        peer.landed_state = M.MAV_LANDED_STATE_ON_GROUND
+        peer.send_heartbeat()
+        await asyncio.sleep(1.0)
+        assert svc.landed
 
     try:
         svc = run_service(make_cfg(peer, mavlink={"landed_sigma_m": 0.07}), est, during)
@@ -604,6 +613,9 @@ def test_landed_hold_sends_the_held_pose_while_disarmed_or_on_the_ground():
         assert len(after) > 10 and all(m in held for m in after)
         assert all(m.x == pytest.approx(vpe[i_last_vo].x) and m.y == pytest.approx(2.0) for m in after)
         assert svc.stats["vpe_landed"] == len(held)
+        asked = [m for m in peer.msgs("COMMAND_LONG") if m.command == M.MAV_CMD_SET_MESSAGE_INTERVAL
+                 and int(m.param1) == M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE]
+        assert asked and asked[0].param2 == pytest.approx(1e6)      # landed_state at 1 Hz
         usecs = [m.usec for m in vpe]
         assert usecs == sorted(usecs)
     finally:

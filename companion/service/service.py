@@ -160,6 +160,8 @@ class Service:
         # the vehicle's state as the autopilot reports it (None = not reported)
         self.ap_armed: bool | None = None       # HEARTBEAT MAV_MODE_FLAG_SAFETY_ARMED
         self.ap_landed: int | None = None       # EXTENDED_SYS_STATE landed_state
+        self._t_armed = -1e9                    # arrival (monotonic) of the last armed state
+        self._t_landed = -1e9                   # ... and of the last landed_state
         self._ap_typed = False                  # a HEARTBEAT naming ArduPilot/PX4 was seen
         self._landed_pose: dict | None = None   # the pose held while landed ([mavlink] landed_hold)
         self._last_ahrs2_tb: float | None = None
@@ -397,6 +399,7 @@ class Service:
                     if self.ap_armed is not None or armed:
                         self._event(f"autopilot {'armed' if armed else 'disarmed'}")
                     self.ap_armed = armed
+                self._t_armed = t_arr
             if not self.link_up:
                 self.link_up = True
                 if self.last_hb > 0:
@@ -456,6 +459,7 @@ class Service:
                 self._event("autopilot reports a global position: origin accepted")
         elif typ == "EXTENDED_SYS_STATE":
             self.ap_landed = int(msg.landed_state)
+            self._t_landed = t_arr
         elif typ == "STATUSTEXT":
             log.info("autopilot: %s", msg.text)
         elif typ == "COMMAND_ACK" and msg.command == M.MAV_CMD_SET_MESSAGE_INTERVAL and msg.result != 0:
@@ -506,6 +510,7 @@ class Service:
             if self.link_up and now - self.last_hb > self.mc.timeout_s:
                 self.link_up = False
                 self.stats["link_lost"] += 1
+                self.ap_armed = self.ap_landed = None   # unknown until the link is back
                 self._event(f"autopilot heartbeat lost for {now - self.last_hb:.1f} s",
                             level=logging.WARNING)
             self._flush_status()
@@ -543,6 +548,8 @@ class Service:
             want[M.MAVLINK_MSG_ID_SCALED_IMU] = mc.imu_hz
         if mc.origin and M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT not in want:
             want[M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT] = 2.0
+        if mc.landed_hold:                  # landed_state for the landed hold (SR_EXT_STAT)
+            want[M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE] = 1.0
         return {k: v for k, v in want.items() if v > 0}
 
     def request_streams(self, only: list[int] | None = None) -> int:
@@ -814,7 +821,14 @@ class Service:
         landed_hold`` is on): :meth:`_on_estimate` then sends the held pose."""
         if not self.mc.landed_hold:
             return False
-        return self.ap_armed is False or self.ap_landed == M.MAV_LANDED_STATE_ON_GROUND
+        # a state older than the heartbeat timeout is unknown (a stream that stopped must not
+        # keep an in-flight vehicle "on the ground" at landed_sigma_m)
+        now = time.monotonic()
+        fresh = self.mc.timeout_s
+        disarmed = self.ap_armed is False and now - self._t_armed <= fresh
+        on_ground = (self.ap_landed == M.MAV_LANDED_STATE_ON_GROUND
+                     and now - self._t_landed <= fresh)
+        return disarmed or on_ground
 
     def _landed_output(self, est: Estimate) -> dict:
         """The pose held while landed: the last VO position sent (the origin before the first),
