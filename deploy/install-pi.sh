@@ -85,10 +85,13 @@ install -d -o companion -g companion -m 0755 "$LOGS" "$LOGS/flight"
 if ! "$VENV/bin/companion" check-config "$ETC/companion.toml" >/dev/null; then
   echo "   $ETC/companion.toml has errors (above); fix them before starting the service" >&2
 fi
-# import the package as the service user (checks the install; numba compiles on first use and
-# keeps the machine code in NUMBA_CACHE_DIR, so only the first flight after an upgrade pays it)
-runuser -u companion -- env NUMBA_CACHE_DIR="$STATE/numba-cache" "$VENV/bin/python" -c \
-  "import companion.surf" >/dev/null 2>&1 || true
+# compile the VO's numba kernels as the service user into NUMBA_CACHE_DIR (minutes on a Pi; the
+# service's own start-up warm-up then only loads them, and no flight pays the compile)
+echo "   compiling the VO kernels (a few minutes on a Pi, once per install/upgrade)"
+if ! runuser -u companion -- env NUMBA_CACHE_DIR="$STATE/numba-cache" "$VENV/bin/python" -m \
+     companion.warmup --all --config "$ETC/companion.toml"; then
+  echo "   warm-up failed (above): the service will compile at its first start instead" >&2
+fi
 
 echo "== 5/6 systemd unit"
 install -m 0644 "$SRC/deploy/companion.service" /etc/systemd/system/companion.service

@@ -250,6 +250,7 @@ class Service:
             except Exception as e:
                 raise ServiceError(str(e)) from None
             self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="vo")
+            await self._warm_up()
         log.info("started: mavlink %s (%s, local %s), frames %s, estimator %s, time base %s%s",
                  self.mc.url, self.mc.autopilot, self.link.local_address,
                  self.source.describe() if self.source else "none",
@@ -293,6 +294,40 @@ class Service:
                 for t in stuck:
                     log.warning("task %s did not stop within 1.5 s; leaving it", t.get_name())
             await self.close()
+
+    async def _warm_up(self) -> None:
+        """Compile / load the VO's numba kernels before the first frame (companion.warmup): on a
+        cold cache the first tracked frame would otherwise stall for 10-70 s, just after
+        take-off. In the VO's executor; the systemd watchdog is fed meanwhile. Only for our
+        VisualOdometry (the baseline and injected estimators need none)."""
+        try:
+            from companion.odometry import VisualOdometry
+        except ImportError:  # pragma: no cover
+            return
+        if not isinstance(self.estimator, VisualOdometry):
+            return
+        from companion.warmup import warm_up
+        loop = asyncio.get_running_loop()
+        t0 = time.monotonic()
+        fut = loop.run_in_executor(self._executor, warm_up, self.cfg)
+        wd = self.notifier.watchdog_s
+        told = False
+        while True:
+            done, _ = await asyncio.wait({fut}, timeout=min(1.0, wd / 2) if wd else 1.0)
+            if done:
+                break
+            if wd:
+                self.notifier.watchdog()
+            if not told and time.monotonic() - t0 > 3.0:
+                told = True
+                log.info("compiling the VO kernels (first start after an install; up to a minute "
+                         "or more; run `python -m companion.warmup --all` at install to avoid it)")
+        try:
+            fut.result()
+        except Exception as e:  # noqa: BLE001 - a warm-up failure is not fatal; the VO reports
+            log.warning("VO warm-up failed (%r); the first frames may be slow", e)
+        else:
+            log.info("VO kernels ready in %.1f s", time.monotonic() - t0)
 
     async def close(self) -> None:
         self._stopping = True

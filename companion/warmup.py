@@ -1,0 +1,81 @@
+"""Compile (or load from the numba cache) the VO's kernels before the first real frame.
+
+The numba kernels (``cache=True``) compile on their first call after an install or upgrade:
+~10 s for the default VO on an idle x86 core, a minute or more on a loaded machine or a Pi. Done
+lazily, that happens at the first tracked frame — in flight, just after take-off. So the
+service warms up at start (:func:`warm_up` on its own config, before it reports READY), the Pi
+installer runs ``python -m companion.warmup --all`` as the service user, and the test suite warms
+up once per session (tests/conftest.py). With a warm cache a warm-up takes ~0.3–1 s.
+
+The frames are a short synthetic straight line over the procedural texture
+(:mod:`companion.odometry.synthetic`): enough for a keyframe, tracked frames, the robust fit,
+the homography and its decomposition. Their results are thrown away.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+
+__all__ = ["warm_up", "main"]
+
+
+def warm_up(config=None, n_frames: int = 8, trackers: tuple[str, ...] | None = None) -> dict:
+    """Run ``n_frames`` synthetic frames through a throw-away ``VisualOdometry`` per tracker.
+
+    config: a :class:`companion.config.Config` (None = defaults); its camera size and odometry
+    settings are used. trackers: ``[odometry] tracker`` values to warm (None = the configured
+    one). Returns {tracker: {"s": seconds, "tracked": frames tracked against a keyframe (the
+    kernels that matter ran only if > 0)}}. The baseline estimator (``output.estimator = baseline``)
+    needs no warm-up (OpenCV only). Never raises for a bad frame (the VO does not); a broken
+    install raises what the import raises."""
+    from companion.config import Config
+    from companion.geometry import Camera
+    from companion.odometry import VisualOdometry
+    from companion.odometry.synthetic import PlanarWorld, make_flight, procedural_texture
+
+    cfg = config if config is not None else Config()
+    cam = Camera.from_config(cfg.camera)
+    world = PlanarWorld(procedural_texture(1024, seed=1), m_per_px=0.05)
+    flight = make_flight("line", int(n_frames), cam, world, fps=10.0, altitude=20.0, speed=4.0)
+    out = {}
+    for tr in trackers or (cfg.odometry.tracker,):
+        c = dataclasses.replace(cfg, odometry=dataclasses.replace(cfg.odometry, tracker=tr))
+        vo = VisualOdometry(c, clock=None)
+        t0 = time.perf_counter()
+        tracked = 0
+        for s in flight:
+            e = vo.process(s.frame, s.t, s.attitude, s.altitude)
+            tracked += int(e.status.has_position and not e.keyframe)
+        out[tr] = {"s": round(time.perf_counter() - t0, 3), "tracked": tracked}
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m companion.warmup", description=__doc__.split("\n\n")[0])
+    p.add_argument("--config", metavar="FILE", help="TOML config (default: the defaults)")
+    p.add_argument("--all", action="store_true", help="warm every tracker mode (klt and surf), "
+                   "not only the configured one")
+    a = p.parse_args(argv)
+    from companion.config import Config, ConfigError, load_config
+    try:
+        cfg = load_config(a.config) if a.config else Config()
+    except (ConfigError, OSError) as e:
+        print(f"warmup: {e}", file=sys.stderr)
+        return 2
+    trackers = ("klt", "surf") if a.all else None
+    print(f"warmup: compiling / loading the VO kernels ({', '.join(trackers or (cfg.odometry.tracker,))}) ...",
+          file=sys.stderr)
+    res = warm_up(cfg, trackers=trackers)
+    print("warmup: " + ", ".join(f"{k} {v['s']:.1f} s ({v['tracked']} frames tracked)"
+                                 for k, v in res.items()), file=sys.stderr)
+    if not all(v["tracked"] for v in res.values()):
+        print("warmup: the VO tracked no synthetic frame: the kernels may not all be compiled",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
