@@ -490,7 +490,9 @@ def format_table(m: dict) -> str:
          else "- (the fixed-wing does not land)"),
         ("path length, m", g(m, "path_length_m")),
         ("frames published / processed / dropped", _frames_row(m)),
-        ("estimates fused / rejected / resets", f"{g(m, 'vision', 'fused')} / {g(m, 'vision', 'rejected')} / "
+        ("estimates fused / rejected / resets", "- (open loop: flown on the truth, the estimates only logged: "
+                                                 f"{g(m, 'vision', 'received')} received)" if m.get("nav") == "truth" else
+                                                 f"{g(m, 'vision', 'fused')} / {g(m, 'vision', 'rejected')} / "
                                                  f"{g(m, 'vision', 'resets')}"),
         ("fps (processed frames per wall s)", _fps_row(m)),
         ("latency frame -> VPE, ms", f"p50 {lat.get('p50')}  p99 {lat.get('p99')}  (published -> "
