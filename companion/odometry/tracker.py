@@ -1,18 +1,47 @@
 """Pyramidal Lucas-Kanade tracking of the keyframe's points straight from the keyframe image
-(never chained frame to frame), with the predicted positions as initial flow and a
+(never chained frame to frame), with the predicted positions as initial guesses and a
 forward-backward check. Pure (arrays in, arrays out).
 
-The LK itself is our own numba kernel (:func:`_lk`), written to do what OpenCV's
-``calcOpticalFlowPyrLK`` does (iterative LK per pyramid level from the coarsest, 14-bit
-fixed-point bilinear weights, image values x 32 and Scharr derivatives of the template image,
-reflect-101 borders for the images and zero derivatives outside them, the same minimum-eigenvalue
-test, stopping rules and half-step on oscillation), so its results are those of OpenCV to
-within float rounding (``tests/test_odometry.py`` compares them). Why not OpenCV's: its Python
-binding takes no prebuilt pyramid, so each call rebuilt both pyramids and the template's
-derivatives over the whole image (~0.2 ms at level 0, ~0.8 ms with 3 levels on 640x480, four
-calls per frame). Here a :class:`Pyramid` is built once per image (the keyframe's once per
-keyframe, the frame's once per frame, shared by the coarse, fine and retry passes) and the
-derivatives are computed only inside the windows.
+Two implementations, ``[odometry] klt_impl``:
+
+- ``"own"``: our inverse-compositional Lucas-Kanade (Baker & Matthews, "Lucas-Kanade 20 Years
+  On: A Unifying Framework", IJCV 56(3), 2004, sec. 3.2) with a translation-only warp
+  W(x; p) = x + p per point, run coarse to fine over a Gaussian pyramid (cv2.pyrDown; level
+  l + 1's pixel j lies at 2 j on level l, pixel centres at integer coordinates). Per point and
+  level the *template* side is computed once (:func:`klt_templates`; the keyframe's once per
+  keyframe): the window's grey values T, its gradients by central differences of the
+  bilinearly sampled template, and the inverse of the 2x2 Gauss-Newton Hessian. Each
+  iteration then only samples the current image (bilinear, float32) at x + p and solves
+  dp = H^-1 sum grad T (I(x + p) - T(x)); the inverse-compositional update of a translation is
+  p <- p - dp. Our choices (not OpenCV's):
+
+  * the residual is taken free of its window mean (the gradients are centred on their window
+    mean, which is the Gauss-Newton solution for translation plus a brightness offset), so a
+    grey-level offset between the images does not bias the track;
+  * convergence: |dp| < eps (default 0.02 px) or max_iter iterations (default 10) per level;
+  * validity: the smaller eigenvalue of the (centred) Hessian per window pixel must reach
+    ``min_eig`` ((grey level / px)^2), else the point is not tracked at that level (at a
+    coarse level it keeps its guess for the next finer one; at level 0 it is lost);
+  * borders: a window partly off a level is *clamped* -- its samples off the level repeat the
+    edge pixel (so the template's gradients there are ~0 and add no information); a point
+    whose centre is off a level is not tracked there (level 0: lost), and so is a result
+    outside level 0. Tracks whose window holds repeated pixels are less accurate (a few
+    tenths of a px within ~2 px of the edge); the VO keeps its keyframe points a half window
+    plus 2 px inside the valid view;
+  * levels: a pyramid level exists only while both its sides exceed window + 2 px.
+
+  Approximations: translation only within a window (rotation/scale between keyframe and frame
+  are undone beforehand by the caller's predicted view homography; residual affine distortion
+  over a 9-15 px window biases little); the Hessian is that of the template at the keyframe
+  point, not re-evaluated (the point of the inverse-compositional form); bilinear
+  interpolation; float32 window sums.
+- ``"opencv"``: cv2.calcOpticalFlowPyrLK, forward and backward, from the same guesses (its
+  Python binding takes no prebuilt pyramids, so each call builds both images' pyramids).
+
+References: B. D. Lucas, T. Kanade, "An Iterative Image Registration Technique with an
+Application to Stereo Vision", IJCAI 1981; S. Baker, I. Matthews (above); J.-Y. Bouguet,
+"Pyramidal Implementation of the Lucas Kanade Feature Tracker" (Intel, 2000) for the
+coarse-to-fine scheme.
 """
 from __future__ import annotations
 
@@ -30,16 +59,13 @@ __all__ = ["track_klt", "Pyramid", "build_pyramid", "lk_track", "Templates", "kl
 class Pyramid:
     """Gaussian pyramid of one (H, W) uint8 image.
 
-    ``base``: the image, flattened (a view when it is C-contiguous); ``buf``: levels 1.. in one
-    flat uint8 buffer, each with a reflect-101 border of ``pads[l]`` px (so that LK windows at
-    the small levels need no border tests): level l >= 1 is
-    ``buf[offs[l]:...]`` as (hs[l] + 2 pads[l], ws[l] + 2 pads[l]); level l+1 = cv2.pyrDown of
-    level l (size ((W+1)//2, (H+1)//2)), as OpenCV's buildOpticalFlowPyramid makes them;
-    ``pads[0]`` = 0."""
-    __slots__ = ("base", "buf", "offs", "hs", "ws", "pads")
+    ``base``: level 0, flattened (a view of the image when it is C-contiguous); ``buf``: levels
+    1.. in one flat uint8 buffer, level l >= 1 at ``buf[offs[l]:offs[l] + hs[l] * ws[l]]`` as
+    (hs[l], ws[l]); level l + 1 = cv2.pyrDown of level l, size ((W + 1) // 2, (H + 1) // 2)."""
+    __slots__ = ("base", "buf", "offs", "hs", "ws")
 
-    def __init__(self, base, buf, offs, hs, ws, pads):
-        self.base, self.buf, self.offs, self.hs, self.ws, self.pads = base, buf, offs, hs, ws, pads
+    def __init__(self, base, buf, offs, hs, ws):
+        self.base, self.buf, self.offs, self.hs, self.ws = base, buf, offs, hs, ws
 
     @property
     def levels(self) -> int:
@@ -51,390 +77,283 @@ class Pyramid:
         return int(self.hs[0]), int(self.ws[0])
 
     def level(self, k: int) -> np.ndarray:
-        """(hs[k], ws[k]) view of level k (without its border)."""
+        """(hs[k], ws[k]) view of level k."""
         h, w = int(self.hs[k]), int(self.ws[k])
         if k == 0:
             return self.base.reshape(h, w)
-        p, o = int(self.pads[k]), int(self.offs[k])
-        full = self.buf[o:o + (h + 2 * p) * (w + 2 * p)].reshape(h + 2 * p, w + 2 * p)
-        return full[p:p + h, p:p + w]
+        o = int(self.offs[k])
+        return self.buf[o:o + h * w].reshape(h, w)
+
+
+def _check_size(h: int, w: int, window: int) -> None:
+    if int(window) < 2:
+        raise ValueError(f"LK window must be at least 2 px, not {window}")
+    if h <= window + 2 or w <= window + 2:
+        raise ValueError(f"image {w}x{h} px is too small for a {window} px LK window: both sides "
+                         f"must exceed window + 2 = {window + 2} px (use a smaller window)")
 
 
 def _max_level(h: int, w: int, levels: int, window: int) -> int:
-    """OpenCV's rule: a level exists only while both its sides exceed the window."""
+    """Levels above the base that exist: a level's sides must both exceed window + 2 px."""
     n = 0
     while n < levels:
         h, w = (h + 1) // 2, (w + 1) // 2
-        if w <= window or h <= window:
+        if w <= window + 2 or h <= window + 2:
             break
         n += 1
     return n
 
 
 def build_pyramid(image: np.ndarray, levels: int, window: int = 5) -> Pyramid:
-    """Pyramid of ``levels`` levels above the base (fewer if a level's side would not exceed
-    ``window``, OpenCV's rule); levels >= 1 get a border of window + 1 px. image: (H, W) uint8
-    (not copied if C-contiguous: do not modify it while the pyramid is in use)."""
+    """Pyramid of ``levels`` levels above the base (fewer where a level's side would not exceed
+    window + 2 px). image: (H, W) uint8, both sides > window + 2 (else ValueError); not copied
+    if C-contiguous: do not modify it while the pyramid is in use."""
+    image = np.asarray(image)
+    if image.ndim != 2:
+        raise ValueError(f"LK needs a (H, W) grey image, got shape {image.shape}")
     image = np.ascontiguousarray(image, np.uint8)
     h, w = image.shape
+    _check_size(h, w, int(window))
     n = _max_level(h, w, int(levels), int(window))
-    p = int(window) + 1
     hs, ws = [h], [w]
     for _ in range(n):
         hs.append((hs[-1] + 1) // 2)
         ws.append((ws[-1] + 1) // 2)
-    pads = np.array([0] + [p] * n, np.int64)
     offs = np.zeros(n + 1, np.int64)
     for k in range(2, n + 1):
-        offs[k] = offs[k - 1] + (hs[k - 1] + 2 * p) * (ws[k - 1] + 2 * p)
-    size = int(offs[n] + (hs[n] + 2 * p) * (ws[n] + 2 * p)) if n else 0
-    buf = np.empty(size, np.uint8)
-    pyr = Pyramid(image.reshape(-1), buf, offs, np.array(hs, np.int64), np.array(ws, np.int64), pads)
+        offs[k] = offs[k - 1] + hs[k - 1] * ws[k - 1]
+    buf = np.empty(int(offs[n] + hs[n] * ws[n]) if n else 0, np.uint8)
     prev = image
     for k in range(1, n + 1):
-        small = cv2.pyrDown(prev, dstsize=(ws[k], hs[k]))
         o = int(offs[k])
-        full = buf[o:o + (hs[k] + 2 * p) * (ws[k] + 2 * p)].reshape(hs[k] + 2 * p, ws[k] + 2 * p)
-        full[...] = cv2.copyMakeBorder(small, p, p, p, p, cv2.BORDER_REFLECT_101)
-        prev = small
-    return pyr
+        dst = buf[o:o + hs[k] * ws[k]].reshape(hs[k], ws[k])
+        cv2.pyrDown(prev, dst=dst, dstsize=(ws[k], hs[k]))
+        prev = dst
+    return Pyramid(image.reshape(-1), buf, offs, np.array(hs, np.int64), np.array(ws, np.int64))
 
 
-_uintp = np.uintp
-_U1 = np.uintp(1)
-_U2 = np.uintp(2)
+# ------------------------------------------------------------------------------------------
+# numba kernels
+# ------------------------------------------------------------------------------------------
+
+def _clamp(i, n):
+    """Index i clamped to 0..n-1 (the edge pixel repeated)."""
+    return 0 if i < 0 else (n - 1 if i >= n else i)
 
 
-def _refl(i, n):
-    """Reflect-101 index (|offset| < n assumed)."""
-    if i < 0:
-        return -i
-    if i >= n:
-        return 2 * n - 2 - i
-    return i
-
-
-def _templates_py(p_base, p_buf, po, ph, pw, pp, p0, win, max_level, T, TX, TY, A, code):
-    """LK templates of the points p0 (N, 2) float32 in a pyramid (p_base level 0, p_buf levels
-    >= 1 at offsets po, sizes ph, pw; see :class:`Pyramid`), levels 0..max_level: T, TX, TY
-    (N, L+1, win*win) float64 (passed flat) -- the window's grey values x 32 and Scharr derivatives,
-    bilinearly interpolated at the point with OpenCV's 14-bit weights and descaling (integer
-    values) --, A (N, L+1, 3) float32 the structure tensor (A11, A12, A22, OpenCV's scale),
-    code (N, L+1) uint8: 0 = window off the image, 2 = usable. The Scharr derivatives are
-    computed inside the window only; out of the image grey values are reflect-101 and
-    derivatives 0 (as OpenCV's padded pyramids). Integer-valued sums are held in float64
-    (exact; numba would widen int32 products to int64, which does not vectorise) and indexed
-    by unsigned offsets (no negative-index wrap-around, which blocks vectorisation too)."""
-    n = p0.shape[0]
-    g = win + 1
-    ug = _uintp(g)
-    uwin = _uintp(win)
-    gi = np.empty(g * g, np.float64)        # template grey values on the integer grid
-    gx = np.empty(g * g, np.float64)        # its Scharr derivatives (0 outside the image)
-    gy = np.empty(g * g, np.float64)
-    half = np.float32((win - 1) * 0.5)
-    one = np.float32(1.0)
-    wscale = np.float32(16384.0)
-    fscale = np.float32(1.0 / (1 << 20))
-    for level in range(max_level, -1, -1):
-        pb = p_base if level == 0 else p_buf
-        o, H, W, pad = po[level], ph[level], pw[level], pp[level]
-        stride = W + 2 * pad                  # padded levels: reflect-101 border of pad px
-        org = o + pad * stride + pad          # index of pixel (0, 0)
-        uW = _uintp(stride)
-        sc = np.float32(1.0 / (1 << level))
-        for i in range(n):
-            tb = _uintp((i * (max_level + 1) + level) * win * win)   # this window in T, TX, TY
-            prx = p0[i, 0] * sc - half
-            pry = p0[i, 1] * sc - half
-            ix = int(np.floor(prx))
-            iy = int(np.floor(pry))
-            if ix < -win or ix >= W or iy < -win or iy >= H:
-                code[i, level] = 0
-                continue
-            code[i, level] = 2
-            # ---- template grid: grey and Scharr derivatives at (ix + xx, iy + yy), 0 <= xx, yy <= win
-            interior = ix >= 1 and iy >= 1 and ix + g < W and iy + g < H
-            if interior or pad > win:
-                for yy in range(g):
-                    rm = _uintp(org + (iy + yy - 1) * stride + ix - 1)   # row above, from column ix - 1
-                    r0 = rm + uW
-                    rp = r0 + uW
-                    k0 = _uintp(yy * g)
-                    if g == 16:                       # the default coarse window (15 px)
-                        _grow16(pb, rm, r0, rp, gi, gx, gy, k0)
-                        continue
-                    for xx in range(ug):
-                        am = float(pb[rm + xx])
-                        ac = float(pb[rm + xx + _U1])
-                        ap = float(pb[rm + xx + _U2])
-                        bm = float(pb[r0 + xx])
-                        bp = float(pb[r0 + xx + _U2])
-                        cm = float(pb[rp + xx])
-                        cc = float(pb[rp + xx + _U1])
-                        cp = float(pb[rp + xx + _U2])
-                        gi[k0 + xx] = float(pb[r0 + xx + _U1])
-                        gx[k0 + xx] = 3.0 * (ap + cp - am - cm) + 10.0 * (bp - bm)
-                        gy[k0 + xx] = 3.0 * (cm - am + cp - ap) + 10.0 * (cc - ac)
-                if not interior:              # padded level: derivatives are 0 off the image
-                    for yy in range(g):
-                        y = iy + yy
-                        for xx in range(g):
-                            x = ix + xx
-                            if x < 0 or y < 0 or x >= W or y >= H:
-                                gx[yy * g + xx] = 0.0
-                                gy[yy * g + xx] = 0.0
-            else:
-                for yy in range(g):
-                    y = iy + yy
-                    for xx in range(g):
-                        x = ix + xx
-                        k = yy * g + xx
-                        gi[k] = float(pb[org + _refl(y, H) * stride + _refl(x, W)])
-                        if x < 0 or y < 0 or x >= W or y >= H:
-                            gx[k] = 0.0
-                            gy[k] = 0.0
-                        else:
-                            ym = y - 1 if y > 0 else (1 if H > 1 else 0)
-                            yp = y + 1 if y < H - 1 else (H - 2 if H > 1 else 0)
-                            xm = x - 1 if x > 0 else (1 if W > 1 else 0)
-                            xp = x + 1 if x < W - 1 else (W - 2 if W > 1 else 0)
-                            a_ = org + ym * stride
-                            b_ = org + y * stride
-                            c_ = org + yp * stride
-                            gx[k] = (3.0 * (float(pb[a_ + xp]) + float(pb[c_ + xp])
-                                            - float(pb[a_ + xm]) - float(pb[c_ + xm]))
-                                     + 10.0 * (float(pb[b_ + xp]) - float(pb[b_ + xm])))
-                            gy[k] = (3.0 * (float(pb[c_ + xm]) - float(pb[a_ + xm])
-                                            + float(pb[c_ + xp]) - float(pb[a_ + xp]))
-                                     + 10.0 * (float(pb[c_ + x]) - float(pb[a_ + x])))
-            # ---- interpolated template (OpenCV's 14-bit weights and descaling)
-            a = np.float32(prx - np.float32(ix))
-            b = np.float32(pry - np.float32(iy))
-            w00 = np.int32(np.rint((one - a) * (one - b) * wscale))
-            w01 = np.int32(np.rint(a * (one - b) * wscale))
-            w10 = np.int32(np.rint((one - a) * b * wscale))
-            w11 = np.int32(16384) - w00 - w01 - w10
-            f00, f01, f10, f11 = float(w00), float(w01), float(w10), float(w11)
-            a11 = 0.0
-            a12 = 0.0
-            a22 = 0.0
-            for yy in range(win):
-                k0 = _uintp(yy * g)
-                t0 = _uintp(yy * win)
-                if win == 15:
-                    c11, c12, c22 = _trow15(gi, gx, gy, k0, f00, f01, f10, f11, T, TX, TY, tb + t0)
-                    a11 += c11
-                    a12 += c12
-                    a22 += c22
-                    continue
-                for xx in range(uwin):
-                    k = k0 + xx
-                    v = gi[k] * f00 + gi[k + _U1] * f01 + gi[k + ug] * f10 + gi[k + ug + _U1] * f11
-                    vx = gx[k] * f00 + gx[k + _U1] * f01 + gx[k + ug] * f10 + gx[k + ug + _U1] * f11
-                    vy = gy[k] * f00 + gy[k + _U1] * f01 + gy[k + ug] * f10 + gy[k + ug + _U1] * f11
-                    v = np.floor((v + 256.0) * (1.0 / 512.0))
-                    vx = np.floor((vx + 8192.0) * (1.0 / 16384.0))
-                    vy = np.floor((vy + 8192.0) * (1.0 / 16384.0))
-                    T[tb + t0 + xx] = v
-                    TX[tb + t0 + xx] = vx
-                    TY[tb + t0 + xx] = vy
-                    a11 += vx * vx
-                    a12 += vx * vy
-                    a22 += vy * vy
-            A[i, level, 0] = np.float32(a11) * fscale
-            A[i, level, 1] = np.float32(a12) * fscale
-            A[i, level, 2] = np.float32(a22) * fscale
-
-
-def _iterate_py(T, TX, TY, A, code, n_base, n_buf, no, nh, nw, npd, p0, p1, status, win, max_level,
-                max_iter, eps2, min_eig):
-    """The LK iterations of :func:`_templates_py`'s templates into the next pyramid (n_*),
-    levels max_level..0 (coarse to fine), what cv2.calcOpticalFlowPyrLK does with
-    OPTFLOW_USE_INITIAL_FLOW: p1 (N, 2) float32 initial guesses, overwritten by the result;
-    status (N,) uint8, set to 0 where tracking failed (window off the image, minimum
-    eigenvalue below min_eig at level 0); eps2: squared step limit (px^2)."""
-    n = p0.shape[0]
-    nlev = A.shape[1] - 1              # levels the templates hold (>= max_level)
-    uwin = _uintp(win)
-    half = np.float32((win - 1) * 0.5)
-    one = np.float32(1.0)
-    wscale = np.float32(16384.0)
-    fscale = np.float32(1.0 / (1 << 20))
-    area2 = np.float32(2.0 * win * win)
-    for level in range(max_level, -1, -1):
-        nb = n_base if level == 0 else n_buf
-        oj, HJ, WJ, padj = no[level], nh[level], nw[level], npd[level]
-        sj = WJ + 2 * padj
-        orgj = oj + padj * sj + padj
-        uWJ = _uintp(sj)
-        sc = np.float32(1.0 / (1 << level))
-        for i in range(n):
-            if level == max_level:
-                nx = p1[i, 0] * sc
-                ny = p1[i, 1] * sc
-            else:
-                nx = p1[i, 0] * np.float32(2.0)
-                ny = p1[i, 1] * np.float32(2.0)
-            p1[i, 0] = nx
-            p1[i, 1] = ny
-            if code[i, level] == 0:
-                if level == 0:
-                    status[i] = 0
-                continue
-            tb = _uintp((i * (nlev + 1) + level) * win * win)   # this window in T, TX, TY
-            A11 = A[i, level, 0]
-            A12 = A[i, level, 1]
-            A22 = A[i, level, 2]
-            D = A11 * A22 - A12 * A12
-            me = (A22 + A11 - np.sqrt((A11 - A22) * (A11 - A22) + np.float32(4.0) * A12 * A12)) / area2
-            if me < min_eig or D < np.float32(1.1920929e-07):
-                if level == 0:
-                    status[i] = 0
-                continue
-            D = one / D
-            nx = nx - half
-            ny = ny - half
-            pdx_ = np.float32(0.0)
-            pdy_ = np.float32(0.0)
-            for j in range(max_iter):
-                jx = int(np.floor(nx))
-                jy = int(np.floor(ny))
-                if jx < -win or jx >= WJ or jy < -win or jy >= HJ:
-                    if level == 0:
-                        status[i] = 0
-                    break
-                a = np.float32(nx - np.float32(jx))
-                b = np.float32(ny - np.float32(jy))
-                w00 = np.int32(np.rint((one - a) * (one - b) * wscale))
-                w01 = np.int32(np.rint(a * (one - b) * wscale))
-                w10 = np.int32(np.rint((one - a) * b * wscale))
-                w11 = np.int32(16384) - w00 - w01 - w10
-                f00, f01, f10, f11 = float(w00), float(w01), float(w10), float(w11)
-                b1 = 0.0
-                b2 = 0.0
-                if padj >= win or (jx >= 0 and jy >= 0 and jx + win < WJ and jy + win < HJ):
-                    for yy in range(win):
-                        r0 = _uintp(orgj + (jy + yy) * sj + jx)
-                        r1 = r0 + uWJ
-                        t0 = _uintp(yy * win)
-                        if win == 15:                 # the default coarse window: a fixed-length
-                            c1, c2 = _jrow15(nb, r0, r1, f00, f01, f10, f11, T, TX, TY, tb + t0)
-                            b1 += c1                  # row vectorises fully (~1.7x faster)
-                            b2 += c2
-                            continue
-                        for xx in range(uwin):
-                            x1 = xx + _U1
-                            v = (float(nb[r0 + xx]) * f00 + float(nb[r0 + x1]) * f01
-                                 + float(nb[r1 + xx]) * f10 + float(nb[r1 + x1]) * f11)
-                            k = tb + t0 + xx
-                            diff = np.floor((v + 256.0) * (1.0 / 512.0)) - T[k]
-                            b1 += diff * TX[k]
-                            b2 += diff * TY[k]
-                else:
-                    for yy in range(win):
-                        y = jy + yy
-                        ya = orgj + _refl(y, HJ) * sj
-                        yb = orgj + _refl(y + 1, HJ) * sj
-                        for xx in range(win):
-                            x = jx + xx
-                            xa = _refl(x, WJ)
-                            xb = _refl(x + 1, WJ)
-                            v = (float(nb[ya + xa]) * f00 + float(nb[ya + xb]) * f01
-                                 + float(nb[yb + xa]) * f10 + float(nb[yb + xb]) * f11)
-                            k = tb + _uintp(yy * win + xx)
-                            diff = np.floor((v + 256.0) * (1.0 / 512.0)) - T[k]
-                            b1 += diff * TX[k]
-                            b2 += diff * TY[k]
-                B1 = np.float32(b1) * fscale
-                B2 = np.float32(b2) * fscale
-                dx = (A12 * B2 - A22 * B1) * D
-                dy = (A12 * B1 - A11 * B2) * D
-                nx = nx + dx
-                ny = ny + dy
-                p1[i, 0] = nx + half
-                p1[i, 1] = ny + half
-                if float(dx) * float(dx) + float(dy) * float(dy) <= eps2:
-                    break
-                if j > 0 and abs(dx + pdx_) < 0.01 and abs(dy + pdy_) < 0.01:
-                    p1[i, 0] -= dx * np.float32(0.5)
-                    p1[i, 1] -= dy * np.float32(0.5)
-                    break
-                pdx_ = dx
-                pdy_ = dy
-            if level == 0 and status[i] != 0:
-                # OpenCV's final check: the window at the result must still touch the image
-                jx = int(np.floor(p1[i, 0] - half))
-                jy = int(np.floor(p1[i, 1] - half))
-                if jx < -win or jx >= WJ or jy < -win or jy >= HJ:
-                    status[i] = 0
-
-
-def _grow16(pb, rm, r0, rp, gi, gx, gy, k0):
-    """One row of the template grid (grey, Scharr x/y) for a 15 px window (16 grid columns),
-    as in :func:`_templates_py` with a constant trip count."""
-    for xx in range(_uintp(16)):
-        am = float(pb[rm + xx])
-        ac = float(pb[rm + xx + _U1])
-        ap = float(pb[rm + xx + _U2])
-        bm = float(pb[r0 + xx])
-        bp = float(pb[r0 + xx + _U2])
-        cm = float(pb[rp + xx])
-        cc = float(pb[rp + xx + _U1])
-        cp = float(pb[rp + xx + _U2])
-        gi[k0 + xx] = float(pb[r0 + xx + _U1])
-        gx[k0 + xx] = 3.0 * (ap + cp - am - cm) + 10.0 * (bp - bm)
-        gy[k0 + xx] = 3.0 * (cm - am + cp - ap) + 10.0 * (cc - ac)
-
-
-def _trow15(gi, gx, gy, k0, f00, f01, f10, f11, T, TX, TY, t0):
-    """One row of the interpolated 15 px template and its structure-tensor sums (see
-    :func:`_templates_py`), constant trip count."""
-    a11 = 0.0
-    a12 = 0.0
-    a22 = 0.0
-    g = _uintp(16)
-    for xx in range(_uintp(15)):
-        k = k0 + xx
-        v = gi[k] * f00 + gi[k + _U1] * f01 + gi[k + g] * f10 + gi[k + g + _U1] * f11
-        vx = gx[k] * f00 + gx[k + _U1] * f01 + gx[k + g] * f10 + gx[k + g + _U1] * f11
-        vy = gy[k] * f00 + gy[k + _U1] * f01 + gy[k + g] * f10 + gy[k + g + _U1] * f11
-        v = np.floor((v + 256.0) * (1.0 / 512.0))
-        vx = np.floor((vx + 8192.0) * (1.0 / 16384.0))
-        vy = np.floor((vy + 8192.0) * (1.0 / 16384.0))
-        T[t0 + xx] = v
-        TX[t0 + xx] = vx
-        TY[t0 + xx] = vy
-        a11 += vx * vx
-        a12 += vx * vy
-        a22 += vy * vy
-    return a11, a12, a22
-
-
-def _jrow15(nb, r0, r1, f00, f01, f10, f11, T, TX, TY, k0):
-    """One window row of the LK step sums for a 15 px window (the loop of :func:`_iterate_py`
-    with a constant trip count, which LLVM vectorises without a scalar remainder)."""
-    b1 = 0.0
-    b2 = 0.0
-    for xx in range(_uintp(15)):
-        x1 = xx + _U1
-        v = (float(nb[r0 + xx]) * f00 + float(nb[r0 + x1]) * f01
-             + float(nb[r1 + xx]) * f10 + float(nb[r1 + x1]) * f11)
-        k = k0 + xx
-        diff = np.floor((v + 256.0) * (1.0 / 512.0)) - T[k]
-        b1 += diff * TX[k]
-        b2 += diff * TY[k]
+def _irow(img, r0, W, w00, w01, w10, w11, T, GX, GY, i, lev, t0, n):
+    """One window row of the LK step sums: sum over xx < n of grad T * (I - T), I bilinear
+    from the image row r0 (and r0 + W) with the weights w.."""
+    b1 = np.float32(0.0)
+    b2 = np.float32(0.0)
+    r1 = r0 + W
+    for xx in range(n):
+        v = (w00 * np.float32(img[r0 + xx]) + w01 * np.float32(img[r0 + xx + 1])
+             + w10 * np.float32(img[r1 + xx]) + w11 * np.float32(img[r1 + xx + 1]))
+        e = v - T[i, lev, t0 + xx]
+        b1 += GX[i, lev, t0 + xx] * e
+        b2 += GY[i, lev, t0 + xx] * e
     return b1, b2
 
 
+def _srow(img, r0, W, w00, w01, w10, w11, S, s0, n):
+    """One row of n bilinear samples from image row r0 (and r0 + W) into S[s0:s0 + n]."""
+    r1 = r0 + W
+    for xx in range(n):
+        S[s0 + xx] = (w00 * np.float32(img[r0 + xx]) + w01 * np.float32(img[r0 + xx + 1])
+                      + w10 * np.float32(img[r1 + xx]) + w11 * np.float32(img[r1 + xx + 1]))
+
+
+def _templates_py(base, buf, offs, hs, ws, p0, win, nlev, T, GX, GY, HI, ok):
+    """Template side of the inverse-compositional LK for points p0 (N, 2) float32 (level-0 px),
+    levels 0..nlev-1 of the pyramid (base, buf, offs, hs, ws; see :class:`Pyramid`).
+
+    Writes, per point i and level l: T[i, l] (win*win,) the bilinearly sampled window (top-left
+    sample at p/2^l - (win - 1)/2), GX, GY its central-difference gradients centred on their
+    window mean, HI[i, l] = (h11, h12, h22) the inverse Hessian of the centred gradients and
+    (index 3) its smaller eigenvalue per window pixel; ok[i, l] = 1 where the window and its
+    one-pixel margin lie inside the level."""
+    n = p0.shape[0]
+    g = win + 2
+    S = np.empty(g * g, np.float32)
+    tT = np.empty(win * win, np.float32)
+    tX = np.empty(win * win, np.float32)
+    tY = np.empty(win * win, np.float32)
+    r = 0.5 * (win - 1)
+    npx = float(win * win)
+    for lev in range(nlev):
+        img = base if lev == 0 else buf
+        o = offs[lev]
+        H = hs[lev]
+        W = ws[lev]
+        sc = 1.0 / (1 << lev)
+        for i in range(n):
+            cx = p0[i, 0] * sc
+            cy = p0[i, 1] * sc
+            if not (cx >= 0.0 and cy >= 0.0 and cx <= W - 1 and cy <= H - 1):
+                ok[i, lev] = 0                 # the point itself is off this level
+                continue
+            sx = cx - r - 1.0                  # the sample grid starts one pixel out
+            sy = cy - r - 1.0
+            bx = int(np.floor(sx))
+            by = int(np.floor(sy))
+            ax = np.float32(sx - bx)
+            ay = np.float32(sy - by)
+            w00 = (np.float32(1.0) - ax) * (np.float32(1.0) - ay)
+            w01 = ax * (np.float32(1.0) - ay)
+            w10 = (np.float32(1.0) - ax) * ay
+            w11 = ax * ay
+            if bx >= 0 and by >= 0 and bx + g < W and by + g < H:
+                for yy in range(g):
+                    r0 = o + (by + yy) * W + bx
+                    if g == 17:
+                        _srow(img, r0, W, w00, w01, w10, w11, S, yy * g, 17)
+                    elif g == 11:
+                        _srow(img, r0, W, w00, w01, w10, w11, S, yy * g, 11)
+                    else:
+                        _srow(img, r0, W, w00, w01, w10, w11, S, yy * g, g)
+            else:                              # window partly off the level: edge pixels repeated
+                for yy in range(g):
+                    r0 = o + _clamp(by + yy, H) * W
+                    r1 = o + _clamp(by + yy + 1, H) * W
+                    s0 = yy * g
+                    for xx in range(g):
+                        c0 = _clamp(bx + xx, W)
+                        c1 = _clamp(bx + xx + 1, W)
+                        S[s0 + xx] = (w00 * np.float32(img[r0 + c0]) + w01 * np.float32(img[r0 + c1])
+                                      + w10 * np.float32(img[r1 + c0]) + w11 * np.float32(img[r1 + c1]))
+            mx = np.float32(0.0)
+            my = np.float32(0.0)
+            for yy in range(win):
+                k0 = (yy + 1) * g + 1
+                t0 = yy * win
+                for xx in range(win):
+                    k = k0 + xx
+                    tT[t0 + xx] = S[k]
+                    dx = np.float32(0.5) * (S[k + 1] - S[k - 1])
+                    dy = np.float32(0.5) * (S[k + g] - S[k - g])
+                    tX[t0 + xx] = dx
+                    tY[t0 + xx] = dy
+                    mx += dx
+                    my += dy
+            mx /= np.float32(npx)
+            my /= np.float32(npx)
+            a11 = np.float32(0.0)
+            a12 = np.float32(0.0)
+            a22 = np.float32(0.0)
+            for t in range(win * win):
+                dx = tX[t] - mx
+                dy = tY[t] - my
+                tX[t] = dx
+                tY[t] = dy
+                a11 += dx * dx
+                a12 += dx * dy
+                a22 += dy * dy
+            T[i, lev, :] = tT
+            GX[i, lev, :] = tX
+            GY[i, lev, :] = tY
+            a11 = float(a11)
+            a12 = float(a12)
+            a22 = float(a22)
+            det = a11 * a22 - a12 * a12
+            lmin = 0.5 * (a11 + a22 - np.sqrt((a11 - a22) ** 2 + 4.0 * a12 * a12))
+            HI[i, lev, 3] = lmin / npx
+            if det <= 0.0 or lmin <= 0.0:
+                ok[i, lev] = 0
+                continue
+            HI[i, lev, 0] = a22 / det
+            HI[i, lev, 1] = -a12 / det
+            HI[i, lev, 2] = a11 / det
+            ok[i, lev] = 1
+
+
+def _iterate_py(T, GX, GY, HI, tok, base, buf, offs, hs, ws, q, status, win, top,
+                max_iter, eps2, min_eig):
+    """Inverse-compositional LK iterations of the templates (see :func:`_templates_py`) into the
+    pyramid (base, buf, offs, hs, ws), levels top..0. q (N, 2) float32: initial guesses in
+    level-0 px, overwritten by the results; status (N,) uint8: set to 0 where the point is not
+    tracked (template invalid or ill-conditioned at level 0, window off level 0)."""
+    n = q.shape[0]
+    r = 0.5 * (win - 1)
+    for i in range(n):
+        x = float(q[i, 0]) / (1 << top)
+        y = float(q[i, 1]) / (1 << top)
+        for lev in range(top, -1, -1):
+            if lev < top:
+                x *= 2.0
+                y *= 2.0
+            if tok[i, lev] == 0 or HI[i, lev, 3] < min_eig:
+                if lev == 0:
+                    status[i] = 0
+                continue
+            img = base if lev == 0 else buf
+            o = offs[lev]
+            H = hs[lev]
+            W = ws[lev]
+            h11 = HI[i, lev, 0]
+            h12 = HI[i, lev, 1]
+            h22 = HI[i, lev, 2]
+            for it in range(max_iter):
+                if not (x >= 0.0 and y >= 0.0 and x <= W - 1 and y <= H - 1):
+                    if lev == 0:               # the point left the image
+                        status[i] = 0
+                    break
+                sx = x - r
+                sy = y - r
+                bx = int(np.floor(sx))
+                by = int(np.floor(sy))
+                ax = np.float32(sx - bx)
+                ay = np.float32(sy - by)
+                w00 = (np.float32(1.0) - ax) * (np.float32(1.0) - ay)
+                w01 = ax * (np.float32(1.0) - ay)
+                w10 = (np.float32(1.0) - ax) * ay
+                w11 = ax * ay
+                b1 = np.float32(0.0)
+                b2 = np.float32(0.0)
+                if bx >= 0 and by >= 0 and bx + win < W and by + win < H:
+                    for yy in range(win):
+                        r0 = o + (by + yy) * W + bx
+                        t0 = yy * win
+                        # constant trip counts for the usual windows let LLVM vectorise fully
+                        if win == 15:
+                            c1, c2 = _irow(img, r0, W, w00, w01, w10, w11, T, GX, GY, i, lev, t0, 15)
+                        elif win == 9:
+                            c1, c2 = _irow(img, r0, W, w00, w01, w10, w11, T, GX, GY, i, lev, t0, 9)
+                        else:
+                            c1, c2 = _irow(img, r0, W, w00, w01, w10, w11, T, GX, GY, i, lev, t0, win)
+                        b1 += c1
+                        b2 += c2
+                else:                          # window partly off the level: edge pixels repeated
+                    for yy in range(win):
+                        r0 = o + _clamp(by + yy, H) * W
+                        r1 = o + _clamp(by + yy + 1, H) * W
+                        t0 = yy * win
+                        for xx in range(win):
+                            c0 = _clamp(bx + xx, W)
+                            c1 = _clamp(bx + xx + 1, W)
+                            v = (w00 * np.float32(img[r0 + c0]) + w01 * np.float32(img[r0 + c1])
+                                 + w10 * np.float32(img[r1 + c0]) + w11 * np.float32(img[r1 + c1]))
+                            e = v - T[i, lev, t0 + xx]
+                            b1 += GX[i, lev, t0 + xx] * e
+                            b2 += GY[i, lev, t0 + xx] * e
+                dx = h11 * b1 + h12 * b2
+                dy = h12 * b1 + h22 * b2
+                x -= dx                        # inverse composition of a translation
+                y -= dy
+                if dx * dx + dy * dy < eps2:
+                    break
+            if lev == 0 and status[i] != 0:
+                if not (x >= 0.0 and y >= 0.0 and x <= W - 1 and y <= H - 1):
+                    status[i] = 0
+        q[i, 0] = x
+        q[i, 1] = y
+
+
 if _njit is not None:
-    _refl = _njit(cache=True, nogil=True, inline="always")(_refl)
-    _fm = {"reassoc", "contract"}
-    _jrow15 = _njit(cache=True, nogil=True, inline="always", fastmath=_fm)(_jrow15)
-    _trow15 = _njit(cache=True, nogil=True, inline="always", fastmath=_fm)(_trow15)
-    _grow16 = _njit(cache=True, nogil=True, inline="always", fastmath=_fm)(_grow16)
-    # reassociation only lets LLVM vectorise the window sums: they add integers held exactly
-    # in float64, so the order does not change them
+    _clamp = _njit(cache=True, nogil=True, inline="always")(_clamp)
+    _irow = _njit(cache=True, nogil=True, inline="always", fastmath={"reassoc", "contract"})(_irow)
+    _srow = _njit(cache=True, nogil=True, inline="always", fastmath={"reassoc", "contract"})(_srow)
+    # reassociation lets LLVM vectorise the window sums (float32, order-dependent rounding only)
     _templates = _njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})(_templates_py)
     _iterate = _njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})(_iterate_py)
 else:  # pragma: no cover
@@ -443,31 +362,42 @@ else:  # pragma: no cover
 
 class Templates:
     """LK templates of fixed points in one image (:func:`klt_templates`): reused by every pass
-    that tracks the same points from the same image (the keyframe's, frame after frame)."""
-    __slots__ = ("pts", "window", "levels", "T", "TX", "TY", "A", "code", "shape")
+    that tracks the same points from the same image (the keyframe's, frame after frame).
+    T, GX, GY (N, levels + 1, window^2) float32, HI (N, levels + 1, 4) float64, ok (N, levels + 1)."""
+    __slots__ = ("pts", "window", "levels", "T", "GX", "GY", "HI", "ok", "shape")
 
-    def __init__(self, pts, window, levels, T, TX, TY, A, code, shape):
+    def __init__(self, pts, window, levels, T, GX, GY, HI, ok, shape):
         self.pts, self.window, self.levels = pts, window, levels
-        self.T, self.TX, self.TY, self.A, self.code, self.shape = T, TX, TY, A, code, shape
+        self.T, self.GX, self.GY, self.HI, self.ok, self.shape = T, GX, GY, HI, ok, shape
+
+
+def _points(pts, name: str) -> np.ndarray:
+    a = np.asarray(pts, np.float32)
+    if a.size == 0:
+        return np.zeros((0, 2), np.float32)
+    if a.ndim not in (2, 3) or a.shape[-1] != 2 or (a.ndim == 3 and a.shape[1] != 1):
+        raise ValueError(f"{name} must be (N, 2) points, got shape {a.shape}")
+    return np.array(a.reshape(-1, 2), np.float32, order="C")
 
 
 def klt_templates(image, pts: np.ndarray, window: int, levels: int) -> Templates:
     """Templates of ``pts`` (N, 2) in ``image`` ((H, W) uint8 or :class:`Pyramid`) for LK with
-    this window and up to ``levels`` levels (fewer by OpenCV's rule)."""
+    this window and up to ``levels`` levels (fewer if the pyramid has fewer or a level's side
+    would not exceed window + 2 px)."""
     P = _as_pyramid(image, levels, window)
     h, w = P.shape
+    _check_size(h, w, int(window))
     lv = min(int(levels), P.levels, _max_level(h, w, int(levels), int(window)))
-    p0 = np.ascontiguousarray(np.asarray(pts, np.float32).reshape(-1, 2))
+    p0 = _points(pts, "pts")
     n, k = len(p0), int(window) * int(window)
-    T = np.empty((n, lv + 1, k), np.float64)
-    TX = np.empty((n, lv + 1, k), np.float64)
-    TY = np.empty((n, lv + 1, k), np.float64)
-    A = np.zeros((n, lv + 1, 3), np.float32)
-    code = np.zeros((n, lv + 1), np.uint8)
+    T = np.zeros((n, lv + 1, k), np.float32)
+    GX = np.zeros((n, lv + 1, k), np.float32)
+    GY = np.zeros((n, lv + 1, k), np.float32)
+    HI = np.zeros((n, lv + 1, 4), np.float64)
+    ok = np.zeros((n, lv + 1), np.uint8)
     if n:
-        _templates(P.base, P.buf, P.offs, P.hs, P.ws, P.pads, p0, int(window), lv, T.reshape(-1),
-                   TX.reshape(-1), TY.reshape(-1), A, code)
-    return Templates(p0, int(window), lv, T, TX, TY, A, code, (h, w))
+        _templates(P.base, P.buf, P.offs, P.hs, P.ws, p0, int(window), lv + 1, T, GX, GY, HI, ok)
+    return Templates(p0, int(window), lv, T, GX, GY, HI, ok, (h, w))
 
 
 def _as_pyramid(image, levels: int, window: int) -> Pyramid:
@@ -477,33 +407,42 @@ def _as_pyramid(image, levels: int, window: int) -> Pyramid:
 
 
 def lk_track(prev, nxt, pts: np.ndarray, guess: np.ndarray, window: int = 21, levels: int = 3,
-             max_iter: int = 10, eps: float = 0.02, min_eig: float = 1e-4,
+             max_iter: int = 10, eps: float = 0.02, min_eig: float = 0.1,
              templates: Templates | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """One LK pass (what cv2.calcOpticalFlowPyrLK does with OPTFLOW_USE_INITIAL_FLOW).
+    """One inverse-compositional LK pass: ``pts`` (N, 2) of ``prev`` tracked into ``nxt`` from
+    ``guess`` (N, 2, initial positions in nxt; same shape as pts, else ValueError).
 
-    prev, nxt: (H, W) uint8 images or :class:`Pyramid` of them; pts (N, 2) in prev; guess (N, 2)
-    initial positions in nxt. Returns (positions (N, 2) float32, status (N,) bool). Uses at
-    most ``levels`` levels, fewer if a pyramid has fewer or a level's side would not exceed the
-    window (OpenCV's rule). ``templates``: :func:`klt_templates` of these pts in prev (prev is
-    then not read; pass None for it)."""
+    prev, nxt: (H, W) uint8 images or :class:`Pyramid` of them, same size, both sides
+    > window + 2 px. Uses at most ``levels`` levels above the base (fewer if a pyramid has
+    fewer). max_iter, eps (px): per-level stopping rule; min_eig: smallest Hessian eigenvalue
+    per window pixel, (grey level / px)^2, below which a point is not tracked. ``templates``:
+    :func:`klt_templates` of these pts in prev (prev is then not read; pass None for it).
+    Returns (positions (N, 2) float32, status (N,) bool); empty for no points."""
+    p0 = _points(pts if templates is None else templates.pts, "pts")
+    g = np.asarray(guess, np.float32)
+    if g.size != p0.size or (g.size and (g.ndim not in (2, 3) or g.shape[-1] != 2)):
+        raise ValueError(f"guess has shape {g.shape} but pts has shape {np.shape(pts)}: one "
+                         f"initial position (x, y) per point is needed")
+    if templates is not None and pts is not None and np.asarray(pts).size != p0.size:
+        raise ValueError(f"templates are for {len(p0)} points, pts has shape {np.shape(pts)}")
     J = _as_pyramid(nxt, levels, window)
     h, w = J.shape
+    _check_size(h, w, int(window))
     if templates is None:
-        templates = klt_templates(prev, pts, window, levels)
-    elif templates.window != int(window) or len(templates.pts) != len(pts):
-        raise ValueError(f"templates are for window {templates.window} and {len(templates.pts)} "
-                         f"points, not {window} and {len(pts)}")
+        templates = klt_templates(prev, p0, window, levels)
+    elif templates.window != int(window):
+        raise ValueError(f"templates are for window {templates.window}, not {window}")
     if templates.shape != (h, w):
         raise ValueError(f"images differ in size: {templates.shape} vs {(h, w)}")
-    lv = min(int(levels), templates.levels, J.levels)
-    p0 = templates.pts
-    p1 = np.array(np.asarray(guess, np.float32).reshape(-1, 2), np.float32, order="C")
+    if len(p0) == 0:
+        return np.zeros((0, 2), np.float32), np.zeros(0, bool)
+    top = min(int(levels), templates.levels, J.levels)
+    q = np.array(g.reshape(-1, 2), np.float32, order="C")
     st = np.ones(len(p0), np.uint8)
-    if len(p0):
-        tp = templates
-        _iterate(tp.T.reshape(-1), tp.TX.reshape(-1), tp.TY.reshape(-1), tp.A, tp.code, J.base, J.buf, J.offs, J.hs, J.ws, J.pads, p0, p1, st,
-                 int(window), lv, int(max_iter), float(eps) ** 2, np.float32(min_eig))
-    return p1, st.astype(bool)
+    tp = templates
+    _iterate(tp.T, tp.GX, tp.GY, tp.HI, tp.ok, J.base, J.buf, J.offs, J.hs, J.ws, q, st,
+             int(window), top, int(max_iter), float(eps) ** 2, float(min_eig))
+    return q, st.astype(bool)
 
 
 def track_klt(kf_image, image, pts: np.ndarray, predicted: np.ndarray,
@@ -516,9 +455,10 @@ def track_klt(kf_image, image, pts: np.ndarray, predicted: np.ndarray,
     :func:`build_pyramid` when several passes share an image); ``kf_pyramid`` (older name)
     replaces kf_image if given; ``kf_templates``: :func:`klt_templates` of pts in kf_image with
     this window and levels (built once per keyframe; then only the backward pass makes
-    templates). Returns (tracked (N, 2) float32, ok (N,) bool): ok where both LK passes (at
-    most 10 iterations per level, until a step < 0.02 px) converged, the point is inside the
-    image and the forward-backward error is below ``fb_px``."""
+    templates); ``impl``: "own" (:func:`lk_track`) or "opencv" (cv2.calcOpticalFlowPyrLK; a
+    Pyramid then stands for its level 0). Returns (tracked (N, 2) float32, ok (N,) bool): ok
+    where both LK passes (at most 10 iterations per level, until a step < 0.02 px) tracked
+    the point, it is inside the image and the forward-backward error is below ``fb_px``."""
     n = len(pts)
     if n == 0:
         return np.zeros((0, 2), np.float32), np.zeros(0, bool)
@@ -529,7 +469,7 @@ def track_klt(kf_image, image, pts: np.ndarray, predicted: np.ndarray,
         raise ValueError(f"impl must be 'own' or 'opencv', not {impl!r}")
     P = _as_pyramid(src, levels, window)
     J = _as_pyramid(image, levels, window)
-    p0 = np.ascontiguousarray(np.asarray(pts, np.float32).reshape(-1, 2))
+    p0 = _points(pts, "pts")
     q, st1 = lk_track(P, J, p0, predicted, window, levels, templates=kf_templates)
     p0b, st2 = lk_track(J, P, q, p0, window, levels)
     fb = np.sqrt(((p0b - p0) ** 2).sum(-1))
@@ -550,6 +490,9 @@ def _track_cv2(kf_image, image, pts, predicted, window, levels, fb_px):
     I0, I1 = _base(kf_image), _base(image)
     p0 = np.ascontiguousarray(np.asarray(pts, np.float32).reshape(-1, 1, 2))
     p1 = np.array(np.asarray(predicted, np.float32).reshape(-1, 1, 2))
+    if p1.shape != p0.shape:
+        raise ValueError(f"predicted has shape {np.shape(predicted)} but pts has shape "
+                         f"{np.shape(pts)}")
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 10, 0.02)
     win = (int(window), int(window))
     p1, st1, _ = cv2.calcOpticalFlowPyrLK(I0, I1, p0, p1, winSize=win, maxLevel=int(levels),
