@@ -293,6 +293,14 @@ def run_demo(args) -> int:
     interrupted = False
     quiet = args.json
     t0 = time.monotonic()
+    # SIGTERM / SIGHUP (a service manager, a closed terminal, `kill PID`) stop the demo like
+    # Ctrl-C: the children (own sessions) are stopped in the finally below, never orphaned
+    def _as_interrupt(signum, frame):
+        raise KeyboardInterrupt
+    old_handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGTERM, signal.SIGHUP):
+            old_handlers[sig] = signal.signal(sig, _as_interrupt)
     try:
         # own sessions: a terminal Ctrl-C reaches only us; we stop the children in order
         sim = subprocess.Popen(sim_cmd, stdout=subprocess.PIPE, stderr=sim_log, env=env, text=True,
@@ -364,6 +372,8 @@ def run_demo(args) -> int:
             _stop_process(p, signal.SIGTERM, 5.0)
         sim_log.close()
         comp_log.close()
+        for sig, h in old_handlers.items():
+            signal.signal(sig, h)
     wall = time.monotonic() - t0
     mpath = out / "metrics.json"
     if not mpath.exists():

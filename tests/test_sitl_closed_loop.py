@@ -176,6 +176,8 @@ def test_companion_going_away_mid_flight_stops_the_sim_cleanly(tmp_path):
 
 
 def test_demo_ctrl_c_stops_both_processes_and_still_writes_results(tmp_path):
+    """SIGTERM (a service manager, `kill PID`) is handled like Ctrl-C (SIGINT, tested in
+    test_sitl_realtime.py): both children stopped, results written, exit 130."""
     import re
     out = tmp_path / "demo"
     p = subprocess.Popen([PY, "-m", "sim.demo", "--mission", "short", "--out", str(out)], cwd=ROOT,
@@ -194,7 +196,7 @@ def test_demo_ctrl_c_stops_both_processes_and_still_writes_results(tmp_path):
             if re.search(r"frames (\d{2,})", buf):         # flying, >= 10 frames answered
                 break
         assert pids, buf[-2000:]
-        os.kill(p.pid, signal.SIGINT)                      # Ctrl-C
+        os.kill(p.pid, signal.SIGTERM)                     # like Ctrl-C
         rest, _ = p.communicate(timeout=60)
     finally:
         stop(p)
