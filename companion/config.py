@@ -365,6 +365,19 @@ class MavlinkConfig:
                                    "the same information per second at any camera rate, although "
                                    "the VO's errors are correlated from frame to frame; 0 = off "
                                    "(the VO's covariance as it is)", "Hz", min=0.0)
+    vision_covariance: str = param("absolute", "the position covariance sent in VISION_POSITION_"
+                                   "ESTIMATE / ODOMETRY: 'absolute' (the VO's own, as in the "
+                                   "Estimate: hold offset + keyframe chain + this keyframe's fit "
+                                   "+ altitude x attitude sigma), 'no-hold' (without the variance "
+                                   "a hold below [odometry] min_altitude_m added, once tracking "
+                                   "resumed: a constant shift of the VO frame, not noise; while "
+                                   "the pose is held it is sent), 'local' (also without the "
+                                   "keyframe chain: fit + tilt), 'fit' (the keyframe fit only, "
+                                   "floored at [output] min_sigma_m); the Estimate keeps the "
+                                   "absolute one (metrics, telemetry). Needs the VO's "
+                                   "variance_parts (other estimators: absolute). Measured in "
+                                   "docs/results.md (SITL, pass 7)",
+                                   choices=("absolute", "no-hold", "local", "fit"))
 
     def check(self) -> list[str]:
         errs = []

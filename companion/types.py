@@ -58,3 +58,11 @@ class Estimate:
     velocity: np.ndarray | None = None
     message: str = ""
     timings: dict = field(default_factory=dict)
+    # horizontal position variance per axis (m^2) split by source, summing to covariance[0]
+    # (VisualOdometry; empty from other estimators): "hold" (added while the pose was held below
+    # min_altitude_m, once tracking resumed: an unknown constant shift of the VO frame; "held"
+    # while the pose is being held: the vehicle may move meanwhile), "chain" (accumulated along the
+    # keyframe chain, without the hold), "rel" (fit + yaw + height step within the keyframe),
+    # "tilt" (altitude x attitude sigma). Lets the service send a local covariance
+    # ([mavlink] vision_covariance) while ``covariance`` stays the absolute one.
+    variance_parts: dict = field(default_factory=dict)

@@ -15,7 +15,7 @@ import pytest
 
 from companion.config import Config
 from companion.service import Service
-from companion.service.service import sanitize_covariance
+from companion.service.service import sanitize_covariance, select_covariance
 from companion.types import Estimate, Status
 from tests.test_service_peer import M, Peer
 
@@ -633,3 +633,76 @@ def test_cov_rate_ref_scales_the_sent_variance_with_the_frame_rate():
         assert svc.cov_rate_factor() > 2.4
     finally:
         peer.close()
+
+
+def test_select_covariance_drops_the_parts_the_mode_leaves_out():
+    cov = cov_diag(math.sqrt(5.0), math.sqrt(5.0), 0.4)
+    parts = dict(hold=4.0, chain=0.3, rel=0.01, tilt=0.69)
+    want = {"absolute": 5.0, "no-hold": 1.0, "local": 0.7, "fit": 0.01}
+    for mode, v in want.items():
+        c = select_covariance(cov, parts, mode)
+        assert c[0] == pytest.approx(v) and c[6] == pytest.approx(v), mode
+        assert c[11] == pytest.approx(0.16) and c[15] == pytest.approx(cov[15])
+    assert np.array_equal(select_covariance(cov, {}, "local"), cov)       # not our VO: as is
+    with pytest.raises(ValueError, match="vision_covariance"):
+        select_covariance(cov, parts, "relative")
+
+
+def test_vo_variance_parts_sum_to_its_covariance_and_carry_the_hold():
+    """The real VO: held below min_altitude_m the pose gets hold_sigma_m^2 as "hold"; the parts
+    add up to covariance[0] while held and after take-off (synthetic textured frames)."""
+    from companion.odometry import VisualOdometry
+    from companion.types import Attitude
+    cfg = Config()
+    vo = VisualOdometry(cfg)
+    w, h = cfg.camera.width, cfg.camera.height
+    rng = np.random.default_rng(0)
+    tex = cv2_blur(rng.integers(0, 255, (h + 64, w + 64)).astype(np.uint8))
+    att = Attitude(0.0, 0.0, 0.0)
+    est = vo.process(tex[:h, :w], 1.0, att, 1.0)                      # 1 m: held
+    p = est.variance_parts
+    assert p["held"] == pytest.approx(cfg.odometry.hold_sigma_m ** 2) and p["hold"] == 0.0
+    assert sum(p.values()) == pytest.approx(est.covariance[0], rel=1e-9)
+    for k in range(1, 6):                                              # above: tracked
+        est = vo.process(tex[k:k + h, 2 * k:2 * k + w], 1.0 + 0.1 * k, att, 20.0)
+    p = est.variance_parts
+    assert est.status.has_position and p["hold"] == pytest.approx(cfg.odometry.hold_sigma_m ** 2)
+    assert "held" not in p
+    # while held the hold's variance is sent in every mode (the vehicle may drift meanwhile)
+    held = vo.process(tex[:h, :w], 2.0, att, 1.0)
+    assert select_covariance(held.covariance, held.variance_parts, "no-hold")[0] == pytest.approx(
+        held.covariance[0] - cfg.odometry.hold_sigma_m ** 2)
+    assert held.variance_parts["hold"] == pytest.approx(cfg.odometry.hold_sigma_m ** 2)
+    assert sum(p.values()) == pytest.approx(est.covariance[0], rel=1e-9)
+    assert p["tilt"] > 0 and p["rel"] > 0
+
+
+def cv2_blur(img):
+    import cv2
+    return cv2.GaussianBlur(img, (0, 0), 2.0)
+
+
+def test_vision_covariance_local_sends_the_local_part_absolute_stays_in_the_estimate():
+    """[mavlink] vision_covariance = 'local': the VISION_POSITION_ESTIMATE's x/y variance is the
+    Estimate's minus its hold and chain parts (z and angles as the VO's); default: absolute."""
+    import dataclasses
+
+    class WithParts(StandIn):
+        def process(self, *a):
+            e = super().process(*a)
+            if not e.status.has_position:
+                return e
+            return dataclasses.replace(e, covariance=cov_diag(2.0, 2.0, 0.4),
+                                       variance_parts=dict(hold=3.5, chain=0.3, rel=0.01, tilt=0.19))
+    for mode, v in (("local", 0.2), ("absolute", 4.0)):
+        peer = Peer()
+        try:
+            mav = {"vision_covariance": mode} if mode != "absolute" else {}
+            run_service(make_cfg(peer, mavlink=mav), WithParts(), sleeper(1.5))
+            vpe = peer.msgs("VISION_POSITION_ESTIMATE")
+            assert len(vpe) > 10, mode
+            assert all(m.covariance[0] == pytest.approx(v, rel=1e-5)
+                       and m.covariance[6] == pytest.approx(v, rel=1e-5)
+                       and m.covariance[11] == pytest.approx(0.16, rel=1e-5) for m in vpe), mode
+        finally:
+            peer.close()

@@ -197,6 +197,8 @@ class VisualOdometry:
         self._held = False               # the pose is held (below min_altitude_m)
         self._lscale = 0.0               # image log-scale change per frame (smoothed)
         self._fresh = False              # the keyframe is a first/re-init one (no rates yet)
+        self._hold_var = 0.0             # horizontal variance added by holds, in _cov (m^2)
+        self._parts: dict = {}           # Estimate.variance_parts of _cov
 
     def reset(self) -> None:
         """Forget everything; the next frame starts a new origin (counted as a reset)."""
@@ -218,7 +220,7 @@ class VisualOdometry:
         return Estimate(t=float(t) if t is not None and np.isfinite(t) else float("nan"),
                         position=pos, yaw=float(self._yaw), covariance=self._cov.copy(),
                         status=status, reset_counter=self.reset_counter, message=msg,
-                        timings=sw.total() if sw else {}, **kw)
+                        timings=sw.total() if sw else {}, variance_parts=dict(self._parts), **kw)
 
     def _check_frame(self, frame):
         if frame is None:
@@ -358,6 +360,8 @@ class VisualOdometry:
         var_xy = var_chain + var_rel + var_tilt
         var_z = 0.03 ** 2 + (0.01 * h) ** 2
         cov = diagonal(var_xy, var_xy, var_z, var_tilt_ang, var_tilt_ang, s_yaw ** 2)
+        hold = min(self._hold_var, var_chain)
+        self._parts = dict(hold=hold, chain=var_chain - hold, rel=var_rel, tilt=var_tilt)
         return cov, var_rel
 
     # ------------------------------------------------------------------ main entry
@@ -385,6 +389,9 @@ class VisualOdometry:
                 base, _ = self._covariance(altitude, 1.0, float("nan"), 0, 0.0, 0.0, 0.0)
             base[0] += oc.hold_sigma_m ** 2
             base[6] += oc.hold_sigma_m ** 2
+            self._hold_var += oc.hold_sigma_m ** 2
+            self._parts = dict(self._parts or dict(hold=0.0, chain=0.0, rel=0.0, tilt=0.0))
+            self._parts["held"] = oc.hold_sigma_m ** 2     # "hold" once tracking resumes
             self._cov = base
             self._held = True
         # a LOST before the hold stays pending (self._need_reset): the held pose is then the last

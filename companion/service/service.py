@@ -39,7 +39,8 @@ from .link import MavlinkLink, load_signing_key, mavlink2
 from .sdnotify import Notifier
 from .timesync import ClockFilter, RebootDetector
 
-__all__ = ["Service", "ServiceError", "sanitize_covariance", "slant_to_height", "COV_DIAG"]
+__all__ = ["Service", "ServiceError", "sanitize_covariance", "select_covariance", "slant_to_height",
+           "COV_DIAG"]
 
 log = logging.getLogger("companion.service")
 M = mavlink2
@@ -96,6 +97,28 @@ def sanitize_covariance(cov, altitude: float, sigma_att_deg: float, min_sigma_m:
             c[i] = max(default, 1e-8)
     c[~np.isfinite(c)] = 0.0
     return [float(x) for x in c], bool(replaced)
+
+
+def select_covariance(cov, parts: dict, mode: str) -> np.ndarray:
+    """The (21,) covariance to send for ``[mavlink] vision_covariance`` = ``mode``: the
+    Estimate's ``cov`` (absolute) with the horizontal variance (elements 0 and 6) lowered by the
+    parts of ``parts`` (:attr:`companion.types.Estimate.variance_parts`, m^2) the mode leaves
+    out: 'absolute' none, 'no-hold' "hold" (a past hold: a constant shift of the VO frame),
+    'local' also "chain", 'fit' also "tilt"; "held" (a hold in progress) and "rel" are always
+    sent. The other elements unchanged. Without parts (another estimator) ``cov`` as it is."""
+    c = np.full(21, np.nan) if cov is None else np.array(cov, dtype=float).reshape(-1)
+    drop = {"absolute": (), "no-hold": ("hold",), "local": ("hold", "chain"),
+            "fit": ("hold", "chain", "tilt")}.get(mode)
+    if drop is None:
+        raise ValueError(f"[mavlink] vision_covariance = {mode!r}: want absolute, no-hold, local or fit")
+    if not drop or not parts or c.shape != (21,):
+        return c
+    d = sum(float(parts.get(k, 0.0)) for k in drop)
+    if math.isfinite(d) and d > 0:
+        for i in (0, 6):
+            if math.isfinite(c[i]):
+                c[i] = max(c[i] - d, 0.0)    # 0 -> floored at min_sigma_m by sanitize_covariance
+    return c
 
 
 def slant_to_height(slant_m: float, roll: float, pitch: float, min_factor: float = 0.2) -> float:
@@ -876,7 +899,9 @@ class Service:
             vel = None
             if est.velocity is not None and _finite3(est.velocity):
                 vel = np.asarray(est.velocity, dtype=float).reshape(3)
-            cov, replaced = sanitize_covariance(est.covariance, altitude, self.cfg.attitude.sigma_deg,
+            cov_send = select_covariance(est.covariance, getattr(est, "variance_parts", None),
+                                         self.mc.vision_covariance)
+            cov, replaced = sanitize_covariance(cov_send, altitude, self.cfg.attitude.sigma_deg,
                                                 self.oc.min_sigma_m, self.oc.fallback_sigma_m)
             k = self.cov_rate_factor()
             if k > 1.0:
