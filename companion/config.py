@@ -107,6 +107,10 @@ class AttitudeConfig:
     capacity: int = param(512, "attitude samples kept", "samples", min=2)
     tolerance_s: float = param(0.1, "how far outside the buffered span a frame may be before it "
                                "gets a 'no attitude' error instead of a value", "s", min=0.0)
+    wait_s: float = param(0.05, "a frame newer than the newest attitude sample (beyond "
+                          "tolerance_s) waits up to this long for it: the ATTITUDE datagram sent "
+                          "before the frame may still be unread when the frame arrives", "s",
+                          min=0.0, max=1.0)
     source: str = param("ATTITUDE", "attitude used to rectify: the autopilot's ATTITUDE, AHRS2, "
                         "or the companion's own filter on SCALED_IMU", choices=("ATTITUDE", "AHRS2", "IMU"))
     sigma_deg: float = param(1.5, "1-sigma attitude error assumed in the position covariance "

@@ -718,3 +718,30 @@ def test_vision_covariance_local_sends_the_local_part_absolute_stays_in_the_esti
                        and m.covariance[11] == pytest.approx(0.16, rel=1e-5) for m in vpe), mode
         finally:
             peer.close()
+
+
+def test_attitude_at_waits_briefly_for_a_sample_still_on_its_way():
+    """A frame newer than the newest attitude sample (beyond the tolerance) waits up to
+    [attitude] wait_s for it -- an ATTITUDE pushed 10 ms later is used -- and a frame older than
+    the buffer, or a sample that never comes, fails as before (no wait for the old case)."""
+    from companion.attitude import AttitudeBuffer, AttitudeUnavailable
+    from companion.service.service import attitude_at
+
+    async def main():
+        loop = asyncio.get_running_loop()
+        buf = AttitudeBuffer(tolerance_s=0.02)
+        buf.push(1.0, 0.0, 0.0, 0.1)
+        buf.push(1.02, 0.0, 0.0, 0.1)
+        loop.call_later(0.01, buf.push, 1.10, 0.05, 0.0, 0.1)
+        att = await attitude_at(buf, 1.09, wait_s=0.2)
+        assert att.roll == pytest.approx(0.05 * 0.875, abs=1e-3)   # between the samples
+        t0 = loop.time()
+        with pytest.raises(AttitudeUnavailable):
+            await attitude_at(buf, 2.0, wait_s=0.05)               # never comes
+        assert 0.04 <= loop.time() - t0 < 0.5
+        t0 = loop.time()
+        with pytest.raises(AttitudeUnavailable):
+            await attitude_at(buf, 0.5, wait_s=0.5)                # older than the buffer
+        assert loop.time() - t0 < 0.05
+
+    asyncio.run(main())

@@ -67,6 +67,23 @@ def make_estimator(cfg):
         raise ServiceError(f"the VO core ([output] estimator = {name!r}) is not available: {e}") from None
     return VisualOdometry(cfg)
 
+async def attitude_at(buf, t: float, wait_s: float, poll_s: float = 0.002):
+    """``buf.at(t)``; if t is beyond the newest sample (by more than the buffer's tolerance),
+    yield to the event loop for up to ``wait_s`` (s) so that an ATTITUDE datagram already on the
+    socket is read, then ask again. Raises AttitudeUnavailable as ``buf.at`` does."""
+    loop = asyncio.get_running_loop()
+    t_end = loop.time() + max(0.0, wait_s)
+    while True:
+        try:
+            return buf.at(t)
+        except AttitudeUnavailable:
+            span = getattr(buf, "span", None)
+            newer = span is None or t > span[1] + getattr(buf, "tolerance_s", 0.0)
+            if not newer or loop.time() >= t_end:
+                raise
+        await asyncio.sleep(poll_s)
+
+
 class ServiceError(RuntimeError):
     """A fatal problem at start (bad link URL, port in use, signing key, frame source)."""
 
@@ -783,7 +800,7 @@ class Service:
             att, why = None, ""
             if t_ap is not None:
                 try:
-                    att = self.att.at(t_ap)
+                    att = await attitude_at(self.att, t_ap, self.cfg.attitude.wait_s)
                 except AttitudeUnavailable as e:
                     why = str(e)
             else:
