@@ -390,8 +390,8 @@ def test_own_lk_edge_points_are_tracked_and_points_off_the_image_are_lost():
 
 
 def test_own_lk_offset_and_exposure_change():
-    """A grey-level offset leaves our LK unbiased (its residual is free of the window mean); a
-    gain + offset change is tracked on the band-passed images the VO uses."""
+    """With mean_free, a grey-level offset leaves our LK unbiased (the residual is free of the
+    window mean); a gain + offset change is tracked on the band-passed images the VO uses."""
     from companion.odometry.tracker import lk_track
     from companion.odometry.vo import _highpass
     M = _affine(0.3, 1.0, (1.3, -0.8))
@@ -399,17 +399,17 @@ def test_own_lk_offset_and_exposure_change():
     p0 = np.array([[x, y] for x in range(30, 300, 24) for y in range(30, 220, 24)], np.float32)
     truth = p0 @ M[:, :2].T.astype(np.float32) + M[:, 2].astype(np.float32)
     b_off = np.clip(b.astype(int) + 25, 0, 255).astype(np.uint8)
-    q, st = lk_track(a, b_off, p0, p0.copy(), 15, 3)
+    q, st = lk_track(a, b_off, p0, p0.copy(), 15, 3, mean_free=True)
     assert st.mean() > 0.9
     assert np.median(np.hypot(*(q[st] - truth[st]).T)) < 0.05
     # gain 1.2 and offset 10 (the offset alone would not matter): band-passed as the VO's fine
     # pass tracks, < 0.1 px (measured 0.053; OpenCV's LK 0.048); on the grey images the gain
-    # biases the track by ~0.1 px (OpenCV's, without the mean-free residual: ~2 px)
+    # biases the mean-free track by ~0.1 px (OpenCV's, without a mean-free residual: ~2 px)
     b_exp = np.clip(1.2 * b.astype(float) + 10, 0, 255).astype(np.uint8)
     q, st = lk_track(_highpass(a, 9), _highpass(b_exp, 9), p0, p0.copy(), 15, 3)
     assert st.all()
     assert np.median(np.hypot(*(q - truth).T)) < 0.1
-    q, st = lk_track(a, b_exp, p0, p0.copy(), 15, 3)
+    q, st = lk_track(a, b_exp, p0, p0.copy(), 15, 3, mean_free=True)
     assert st.all()
     assert np.median(np.hypot(*(q - truth).T)) < 0.25
 

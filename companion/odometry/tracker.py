@@ -9,15 +9,16 @@ Two implementations, ``[odometry] klt_impl``:
   W(x; p) = x + p per point, run coarse to fine over a Gaussian pyramid (cv2.pyrDown; level
   l + 1's pixel j lies at 2 j on level l, pixel centres at integer coordinates). Per point and
   level the *template* side is computed once (:func:`klt_templates`; the keyframe's once per
-  keyframe): the window's grey values T, its gradients by central differences of the
-  bilinearly sampled template, and the inverse of the 2x2 Gauss-Newton Hessian. Each
-  iteration then only samples the current image (bilinear, float32) at x + p and solves
+  keyframe): the window's grey values T sampled bilinearly on a grid one pixel larger, its
+  gradients by Scharr-weighted differences on that grid, and the inverse of the 2x2
+  Gauss-Newton Hessian. Each iteration then only samples the current image (bilinear, float32) at x + p and solves
   dp = H^-1 sum grad T (I(x + p) - T(x)); the inverse-compositional update of a translation is
   p <- p - dp. Our choices (not OpenCV's):
 
-  * the residual is taken free of its window mean (the gradients are centred on their window
-    mean, which is the Gauss-Newton solution for translation plus a brightness offset), so a
-    grey-level offset between the images does not bias the track;
+  * optionally (``mean_free``, off by default) the residual is taken free of its window mean
+    (the gradients centred on their window mean: the Gauss-Newton solution for translation
+    plus a brightness offset), so a grey-level offset between the images does not bias the
+    track; the VO tracks band-passed images instead;
   * convergence: |dp| < eps (default 0.02 px) or max_iter iterations (default 10) per level;
   * validity: the smaller eigenvalue of the (centred) Hessian per window pixel must reach
     ``min_eig`` ((grey level / px)^2), else the point is not tracked at that level (at a
@@ -164,13 +165,13 @@ def _srow(img, r0, W, w00, w01, w10, w11, S, s0, n):
                       + w10 * np.float32(img[r1 + xx]) + w11 * np.float32(img[r1 + xx + 1]))
 
 
-def _templates_py(base, buf, offs, hs, ws, p0, win, nlev, T, GX, GY, HI, ok):
+def _templates_py(base, buf, offs, hs, ws, p0, win, nlev, centre, T, GX, GY, HI, ok):
     """Template side of the inverse-compositional LK for points p0 (N, 2) float32 (level-0 px),
     levels 0..nlev-1 of the pyramid (base, buf, offs, hs, ws; see :class:`Pyramid`).
 
     Writes, per point i and level l: T[i, l] (win*win,) the bilinearly sampled window (top-left
-    sample at p/2^l - (win - 1)/2), GX, GY its central-difference gradients centred on their
-    window mean, HI[i, l] = (h11, h12, h22) the inverse Hessian of the centred gradients and
+    sample at p/2^l - (win - 1)/2), GX, GY its Scharr-weighted gradients (if ``centre``:
+    minus their window mean), HI[i, l] = (h11, h12, h22) the inverse Hessian of the centred gradients and
     (index 3) its smaller eigenvalue per window pixel; ok[i, l] = 1 where the window and its
     one-pixel margin lie inside the level."""
     n = p0.shape[0]
@@ -230,14 +231,25 @@ def _templates_py(base, buf, offs, hs, ws, p0, win, nlev, T, GX, GY, HI, ok):
                 for xx in range(win):
                     k = k0 + xx
                     tT[t0 + xx] = S[k]
-                    dx = np.float32(0.5) * (S[k + 1] - S[k - 1])
-                    dy = np.float32(0.5) * (S[k + g] - S[k - g])
+                    # Scharr-weighted differences, (3, 10, 3)/32 across the derivative:
+                    # smoother than plain central differences on noisy images (on tilt30:
+                    # 0.34 vs 0.50 m drift)
+                    dx = np.float32(1.0 / 32.0) * (
+                        np.float32(3.0) * (S[k - g + 1] - S[k - g - 1] + S[k + g + 1] - S[k + g - 1])
+                        + np.float32(10.0) * (S[k + 1] - S[k - 1]))
+                    dy = np.float32(1.0 / 32.0) * (
+                        np.float32(3.0) * (S[k + g - 1] - S[k - g - 1] + S[k + g + 1] - S[k - g + 1])
+                        + np.float32(10.0) * (S[k + g] - S[k - g]))
                     tX[t0 + xx] = dx
                     tY[t0 + xx] = dy
                     mx += dx
                     my += dy
-            mx /= np.float32(npx)
-            my /= np.float32(npx)
+            if centre:
+                mx /= np.float32(npx)
+                my /= np.float32(npx)
+            else:
+                mx = np.float32(0.0)
+                my = np.float32(0.0)
             a11 = np.float32(0.0)
             a12 = np.float32(0.0)
             a22 = np.float32(0.0)
@@ -364,10 +376,10 @@ class Templates:
     """LK templates of fixed points in one image (:func:`klt_templates`): reused by every pass
     that tracks the same points from the same image (the keyframe's, frame after frame).
     T, GX, GY (N, levels + 1, window^2) float32, HI (N, levels + 1, 4) float64, ok (N, levels + 1)."""
-    __slots__ = ("pts", "window", "levels", "T", "GX", "GY", "HI", "ok", "shape")
+    __slots__ = ("pts", "window", "levels", "T", "GX", "GY", "HI", "ok", "shape", "mean_free")
 
-    def __init__(self, pts, window, levels, T, GX, GY, HI, ok, shape):
-        self.pts, self.window, self.levels = pts, window, levels
+    def __init__(self, pts, window, levels, T, GX, GY, HI, ok, shape, mean_free=False):
+        self.pts, self.window, self.levels, self.mean_free = pts, window, levels, mean_free
         self.T, self.GX, self.GY, self.HI, self.ok, self.shape = T, GX, GY, HI, ok, shape
 
 
@@ -380,10 +392,11 @@ def _points(pts, name: str) -> np.ndarray:
     return np.array(a.reshape(-1, 2), np.float32, order="C")
 
 
-def klt_templates(image, pts: np.ndarray, window: int, levels: int) -> Templates:
+def klt_templates(image, pts: np.ndarray, window: int, levels: int,
+                  mean_free: bool = False) -> Templates:
     """Templates of ``pts`` (N, 2) in ``image`` ((H, W) uint8 or :class:`Pyramid`) for LK with
     this window and up to ``levels`` levels (fewer if the pyramid has fewer or a level's side
-    would not exceed window + 2 px)."""
+    would not exceed window + 2 px). mean_free: see :func:`lk_track`."""
     P = _as_pyramid(image, levels, window)
     h, w = P.shape
     _check_size(h, w, int(window))
@@ -396,8 +409,9 @@ def klt_templates(image, pts: np.ndarray, window: int, levels: int) -> Templates
     HI = np.zeros((n, lv + 1, 4), np.float64)
     ok = np.zeros((n, lv + 1), np.uint8)
     if n:
-        _templates(P.base, P.buf, P.offs, P.hs, P.ws, p0, int(window), lv + 1, T, GX, GY, HI, ok)
-    return Templates(p0, int(window), lv, T, GX, GY, HI, ok, (h, w))
+        _templates(P.base, P.buf, P.offs, P.hs, P.ws, p0, int(window), lv + 1, bool(mean_free),
+                   T, GX, GY, HI, ok)
+    return Templates(p0, int(window), lv, T, GX, GY, HI, ok, (h, w), bool(mean_free))
 
 
 def _as_pyramid(image, levels: int, window: int) -> Pyramid:
@@ -408,7 +422,8 @@ def _as_pyramid(image, levels: int, window: int) -> Pyramid:
 
 def lk_track(prev, nxt, pts: np.ndarray, guess: np.ndarray, window: int = 21, levels: int = 3,
              max_iter: int = 10, eps: float = 0.02, min_eig: float = 0.1,
-             templates: Templates | None = None) -> tuple[np.ndarray, np.ndarray]:
+             templates: Templates | None = None, mean_free: bool = False
+             ) -> tuple[np.ndarray, np.ndarray]:
     """One inverse-compositional LK pass: ``pts`` (N, 2) of ``prev`` tracked into ``nxt`` from
     ``guess`` (N, 2, initial positions in nxt; same shape as pts, else ValueError).
 
@@ -417,6 +432,10 @@ def lk_track(prev, nxt, pts: np.ndarray, guess: np.ndarray, window: int = 21, le
     fewer). max_iter, eps (px): per-level stopping rule; min_eig: smallest Hessian eigenvalue
     per window pixel, (grey level / px)^2, below which a point is not tracked. ``templates``:
     :func:`klt_templates` of these pts in prev (prev is then not read; pass None for it).
+    mean_free: fit a grey-level offset per window too (gradients centred on their window
+    mean): insensitive to an exposure offset, but it discards the mean gradient, and on the
+    rendered tilt30 flight (band-passed images, where offsets are gone anyway) drifted more
+    (0.45 vs 0.34 m), so it is off by default.
     Returns (positions (N, 2) float32, status (N,) bool); empty for no points."""
     p0 = _points(pts if templates is None else templates.pts, "pts")
     g = np.asarray(guess, np.float32)
@@ -429,7 +448,7 @@ def lk_track(prev, nxt, pts: np.ndarray, guess: np.ndarray, window: int = 21, le
     h, w = J.shape
     _check_size(h, w, int(window))
     if templates is None:
-        templates = klt_templates(prev, p0, window, levels)
+        templates = klt_templates(prev, p0, window, levels, mean_free)
     elif templates.window != int(window):
         raise ValueError(f"templates are for window {templates.window}, not {window}")
     if templates.shape != (h, w):
