@@ -245,6 +245,20 @@ class OdometryConfig:
                                   "of the keyframe's points, all points are tracked again with "
                                   "the full pyramid from the motion prediction", "", min=0.0,
                                   max=1.0)
+    depth_ratio: str = param("euclidean", "depth ratio keyframe/frame at the nadir point (the "
+                             "metric scale of the step): 'euclidean' = from the plane homography "
+                             "normalised by its middle singular value (right over a sloped "
+                             "ground too); 'area' = square root of the image map's local area "
+                             "scale (right for level ground only; the pass-3 way)",
+                             choices=("euclidean", "area"))
+    parallax_radius_px: float = param(40.0, "relief parallax of the nadir: the position uses "
+                                      "where the ground under the camera really is in the "
+                                      "keyframe (the plane homography's estimate + the mean "
+                                      "parallax of the inliers within about this radius of the "
+                                      "nadir, Gaussian sigma); 0 = the plane's estimate only",
+                                      "px", min=0.0)
+    parallax_min_points: int = param(8, "relief parallax: fewer inliers near the nadir than "
+                                     "this = no correction", "", min=1)
     homography_regate: int = param(1, "with the plane homography (tilt from the image): refits "
                                    "re-gating all matches on it (0 = keep the similarity's inliers)",
                                    "", min=0, max=5)

@@ -265,3 +265,65 @@ def test_below_min_altitude_the_pose_is_held_and_tracking_restarts_without_a_jum
     # the held pose is less certain than a tracked one
     e_low = res[low[-1]][0]
     assert e_low.covariance[0] > 0.9 * oc.hold_sigma_m ** 2
+
+
+# ---------------------------------------------------------------- relief: depth ratio, parallax
+def _project(f, c, X, C):
+    """(N, 2) pixels of world points X (N, 3) seen by a level nadir camera at C (camera axes =
+    world axes, z down toward the ground)."""
+    d = X - C
+    return c + f * d[:, :2] / d[:, 2:3]
+
+
+def test_depth_ratio_is_exact_over_a_sloped_plane_where_the_area_scale_is_not():
+    from companion.odometry.vo import depth_ratio
+    f, c = 500.0, np.array([319.5, 239.5])
+    K = np.array([[f, 0, c[0]], [0, f, c[1]], [0, 0, 1.0]])
+    Ki = np.linalg.inv(K)
+    for slope, t in ((0.1, np.array([15.0, 0.0, 0.0])), (-0.07, np.array([8.0, -9.0, -4.0])),
+                     (0.0, np.array([0.0, 0.0, -6.0]))):
+        n = np.array([slope, 0.02, 1.0])
+        n /= np.linalg.norm(n)
+        d = 60.0                                   # plane n.X = d in the keyframe camera
+        A = np.eye(3) - np.outer(t, n) / d         # X_frame = X_kf - t (camera moved by t)
+        H = K @ A @ Ki * 3.7                       # pixels, any scale
+        x_kf = np.array([330.0, 200.0])
+        ray = Ki @ np.array([x_kf[0], x_kf[1], 1.0])
+        X = ray * d / (n @ ray)                     # the ground point in the keyframe camera
+        true_ratio = X[2] / (X[2] - t[2])
+        got = depth_ratio(Ki @ H @ K, Ki @ np.array([x_kf[0], x_kf[1], 1.0]), float("nan"))
+        assert got == pytest.approx(true_ratio, rel=1e-9)
+        Hn = H / H[2, 2]
+        w = Hn[2, 0] * x_kf[0] + Hn[2, 1] * x_kf[1] + Hn[2, 2]
+        area = math.sqrt(abs(np.linalg.det(Hn)) / abs(w) ** 3)
+        if slope != 0.0:                          # the area scale takes the slope for a depth change
+            assert abs(area / true_ratio - 1.0) > 0.003
+    assert math.isnan(depth_ratio(np.zeros((3, 3)), np.array([0.0, 0.0, 1.0]), float("nan")))
+
+
+def test_nadir_parallax_finds_the_ground_point_under_the_camera_over_hills():
+    from companion.odometry.estimators import apply, fit_homography_ls
+    from companion.odometry.vo import nadir_parallax
+    rng = np.random.default_rng(3)
+    f, c = 500.0, np.array([319.5, 239.5])
+    hill = lambda x, y: 1.5 * np.sin(x / 9.0 + 0.4) * np.cos(y / 13.0) + 0.8 * np.sin(y / 7.0)
+    C_kf = np.array([0.0, 0.0, -60.0])
+    C = np.array([15.0, 4.0, -60.0])               # 15 m on: the keyframe spacing at 60 m
+    xy = rng.uniform([-20.0, -18.0], [30.0, 24.0], (300, 2))
+    X = np.c_[xy, -hill(xy[:, 0], xy[:, 1])]        # z down: the ground is at -height
+    src = _project(f, c, X, C_kf)
+    dst = _project(f, c, X, C) + rng.normal(0, 0.1, (300, 2))   # tracking noise
+    H = fit_homography_ls(src, dst)
+    Hn = H / H[2, 2]
+    G = np.array([[C[0], C[1], -hill(C[0], C[1])]])  # the ground point under the camera
+    x_true = _project(f, c, G, C_kf)[0]
+    c_nad = _project(f, c, G, C)[0]
+    x_plane = apply(np.linalg.inv(Hn), c_nad[None])[0]
+    x_corr = x_plane + nadir_parallax(Hn, src, dst, c_nad, 40.0, 8)
+    e_plane = np.linalg.norm(x_plane - x_true)
+    e_corr = np.linalg.norm(x_corr - x_true)
+    assert e_plane > 1.5                            # the plane misplaces it by 2.5 px (0.3 m)
+    assert e_corr < 0.4 * e_plane                  # (seeds 1-5: 0.25-0.38)
+    # too few points near the nadir: no correction
+    far = np.linalg.norm(dst - c_nad, axis=1) > 200
+    assert np.all(nadir_parallax(Hn, src[far], dst[far], c_nad, 40.0, 8) == 0.0)

@@ -103,6 +103,52 @@ def _highpass(image: np.ndarray, box: int) -> np.ndarray:
     return cv2.addWeighted(image, 2.0, b, -2.0, 128.0)
 
 
+def depth_ratio(A: np.ndarray, xk: np.ndarray, fallback: float) -> float:
+    """Depth ratio keyframe / frame (along the optical axes) of the ground point seen at ``xk``.
+
+    A: (3, 3) plane homography keyframe -> frame in normalised coordinates, any scale; xk: (3,)
+    the point in the keyframe, normalised homogeneous. A Euclidean plane homography
+    ``R + t n^T / d`` has its middle singular value equal to 1, and maps ``Z_kf x_kf`` to
+    ``Z_frame x_frame``, so the ratio is ``1 / (A xk)_z`` once A is divided by that singular value
+    (sign: points in front of both cameras). This holds for any plane normal: the area scale
+    ``sqrt(det J)`` of the image map equals the depth ratio only for a level plane; over a slope
+    (the plane fitted to hills) a horizontal move of B at depth d changes it by slope x B / 2d
+    (1 % per 0.08 rad at the keyframe spacing) although no depth changed. ``fallback`` is
+    returned for a degenerate A."""
+    sv = np.linalg.svd(A, compute_uv=False)
+    if not (np.all(np.isfinite(sv)) and sv[1] > 0):
+        return fallback
+    z = float(A[2] @ xk) / float(sv[1])
+    if z * float(xk[2]) < 0:
+        z = -z
+    if not (z > 0 and math.isfinite(z)):
+        return fallback
+    return 1.0 / z
+
+
+def nadir_parallax(Hn: np.ndarray, src: np.ndarray, dst: np.ndarray, c_nad: np.ndarray,
+                   radius_px: float, min_points: int) -> np.ndarray:
+    """(2,) px: where the ground point under the current camera really is in the keyframe view,
+    relative to where the plane homography puts it.
+
+    Hn: (3, 3) plane homography keyframe -> frame (nominal px); src, dst: (N, 2) its inliers in
+    the keyframe and the current view; c_nad: (2,) the current view's nadir pixel. Over relief
+    (hills, buildings) a point off the fitted plane is seen displaced along the baseline by its
+    parallax, f B dh / d^2 px (B: baseline, dh: height off the plane, d: depth): at 60 m with a
+    keyframe 15 m back, 1 px and 0.1 m of position per 0.5 m of relief. The nadir's own parallax
+    is taken as the Gaussian-weighted (sigma ``radius_px`` about c_nad in the current view) mean
+    of the inliers' parallax ``src - Hn^-1(dst)`` (approximation: the relief is smooth over
+    that radius). Zero with fewer than ``min_points`` inliers of weight > 0.1 (too few to
+    average the tracking noise)."""
+    if len(src) < max(min_points, 1):
+        return np.zeros(2)
+    q = src - apply(np.linalg.inv(Hn), dst)
+    w = np.exp(-0.5 * ((dst - c_nad) ** 2).sum(1) / (radius_px * radius_px))
+    if np.count_nonzero(w > 0.1) < min_points:
+        return np.zeros(2)
+    return (w[:, None] * q).sum(0) / w.sum()
+
+
 def nadir_rectifier(camera: Camera, rectify_config=None) -> Rectifier:
     """The :class:`companion.geometry.Rectifier` the odometry warps with: exact rotation
     homography, north-up (de-rotated by the telemetry yaw), a virtual camera with one focal
@@ -704,8 +750,13 @@ class VisualOdometry:
         c_nad = self.c + self.f * nd[:2] / nd[2]
         Hn = H / H[2, 2]
         x_k = apply(np.linalg.inv(Hn), c_nad[None])[0]
+        if oc.parallax_radius_px > 0:
+            x_k = x_k + nadir_parallax(Hn, si, di, c_nad, oc.parallax_radius_px,
+                                       oc.parallax_min_points)
         wk = float(Hn[2, 0] * x_k[0] + Hn[2, 1] * x_k[1] + Hn[2, 2])
         s_loc = math.sqrt(abs(float(np.linalg.det(Hn))) / abs(wk) ** 3)
+        if oc.depth_ratio == "euclidean":
+            s_loc = depth_ratio(Kvi @ Hn @ Kv, Kvi @ np.array([x_k[0], x_k[1], 1.0]), s_loc)
         # the range reading, gated against and fused with the image-predicted altitude
         pred = self._alt * self._s_loc / s_loc if math.isfinite(self._alt) else altitude
         # image motion at the principal point (the similarities' translation also holds the
