@@ -767,8 +767,15 @@ class VisualOdometry:
         h, glitch = self._altitude(altitude, pred, step_px * pred / self.f)
         ray = R_BC_DEFAULT @ D_kf @ np.array([(x_k[0] - self.c[0]) / self.f,
                                              (x_k[1] - self.c[1]) / self.f, 1.0])
-        depth_k = h * s_loc                                     # vertical drop C_kf -> G
-        pos = kf.pos + depth_k / ray[2] * ray[:2]
+        if oc.depth_ratio == "euclidean":
+            # s_loc is the ratio of the depths along the two views' optical axes: G's depth in
+            # the current view is h nd_z (nd: the vertical there), in the keyframe's s_loc times
+            # that, and its ray (z = 1 in the keyframe's camera) scales to G's offset
+            depth_k = h * s_loc * float(nd[2]) * float(ray[2])    # vertical drop C_kf -> G
+            pos = kf.pos + h * s_loc * float(nd[2]) * ray[:2]
+        else:
+            depth_k = h * s_loc                                 # vertical drop C_kf -> G
+            pos = kf.pos + depth_k / ray[2] * ray[:2]
         # the keyframe's rays use the tilt it was made with (= the tilt its own position assumed,
         # so errors telescope from keyframe to keyframe)
         d_rho = np.array([rho_k_best[0] - rho_k[0], rho_k_best[1] - rho_k[1], 0.0])
