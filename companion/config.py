@@ -280,9 +280,11 @@ class OdometryConfig:
     alt_noise_m: float = param(0.05, "rangefinder 1-sigma noise, constant part", "m", min=0.0)
     alt_noise_frac: float = param(0.01, "rangefinder 1-sigma noise, proportional part", "",
                                   min=0.0)
-    alt_relief: float = param(0.1, "altitude filter process noise: 1-sigma change of the height "
+    alt_relief: float = param(0.3, "altitude filter process noise: 1-sigma change of the height "
                               "above ground per metre of horizontal motion that the plane model "
-                              "does not predict (relief)", "", min=0.0)
+                              "does not predict (relief; 0.1 before pass 6: with the Euclidean "
+                              "depth ratio the prediction does not follow the ground's slope)",
+                              "", min=0.0)
     alt_scale_noise: float = param(0.002, "altitude filter process noise per frame: 1-sigma "
                                    "relative error of the image depth ratio", "", min=0.0)
     min_altitude_m: float = param(2.0, "below this height above ground (rangefinder) the image is "
