@@ -254,6 +254,20 @@ class OdometryConfig:
                                   "of the keyframe's points, all points are tracked again with "
                                   "the full pyramid from the motion prediction", "", min=0.0,
                                   max=1.0)
+    depth_ratio: str = param("euclidean", "depth ratio keyframe/frame at the nadir point (the "
+                             "metric scale of the step): 'euclidean' = from the plane homography "
+                             "normalised by its middle singular value (right over a sloped "
+                             "ground too); 'area' = square root of the image map's local area "
+                             "scale (right for level ground only; the pass-3 way)",
+                             choices=("euclidean", "area"))
+    parallax_radius_px: float = param(40.0, "relief parallax of the nadir: the position uses "
+                                      "where the ground under the camera really is in the "
+                                      "keyframe (the plane homography's estimate + the mean "
+                                      "parallax of the inliers within about this radius of the "
+                                      "nadir, Gaussian sigma); 0 = the plane's estimate only",
+                                      "px", min=0.0)
+    parallax_min_points: int = param(8, "relief parallax: fewer inliers near the nadir than "
+                                     "this = no correction", "", min=1)
     homography_regate: int = param(1, "with the plane homography (tilt from the image): refits "
                                    "re-gating all matches on it (0 = keep the similarity's inliers)",
                                    "", min=0, max=5)
@@ -275,9 +289,11 @@ class OdometryConfig:
     alt_noise_m: float = param(0.05, "rangefinder 1-sigma noise, constant part", "m", min=0.0)
     alt_noise_frac: float = param(0.01, "rangefinder 1-sigma noise, proportional part", "",
                                   min=0.0)
-    alt_relief: float = param(0.1, "altitude filter process noise: 1-sigma change of the height "
+    alt_relief: float = param(0.3, "altitude filter process noise: 1-sigma change of the height "
                               "above ground per metre of horizontal motion that the plane model "
-                              "does not predict (relief)", "", min=0.0)
+                              "does not predict (relief; 0.1 before pass 6: with the Euclidean "
+                              "depth ratio the prediction does not follow the ground's slope)",
+                              "", min=0.0)
     alt_scale_noise: float = param(0.002, "altitude filter process noise per frame: 1-sigma "
                                    "relative error of the image depth ratio", "", min=0.0)
     min_altitude_m: float = param(2.0, "below this height above ground (rangefinder) the image is "
