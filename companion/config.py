@@ -247,6 +247,11 @@ class OdometryConfig:
     klt_coarse_fb_px: float = param(0.5, "KLT: forward-backward error limit of the full-pyramid "
                                     "passes (coarse pass, retry), which only refine the "
                                     "prediction for the fine pass", "px", min=0.0, min_open=True)
+    klt_coarse_half: bool = param(True, "KLT (opencv): the coarse pass tracks its point subset on "
+                                  "the once-halved band-passed images with one pyramid level "
+                                  "less (only level 0 is skipped: the fine pass refines every "
+                                  "point at full resolution next); the retry pass stays at full "
+                                  "resolution")
     klt_coarse_highpass: int = param(31, "KLT: the full-pyramid passes track on 128 + 2 (image - "
                                      "box mean of this side); 0 = grey gain/offset compensated",
                                      "px", min=0)

@@ -513,3 +513,32 @@ def test_nadir_parallax_finds_the_ground_point_under_the_camera_over_hills():
     # too few points near the nadir: no correction
     far = np.linalg.norm(dst - c_nad, axis=1) > 200
     assert np.all(nadir_parallax(Hn, src[far], dst[far], c_nad, 40.0, 8) == 0.0)
+
+
+def test_coarse_pass_subset_stays_inside_the_view_and_half_resolution_is_as_accurate(world, monkeypatch):
+    """The KLT coarse pass tracks its 32-point subset among the keyframe points predicted inside
+    the current view, so late in a keyframe (the overlap shrinking) it does not lose the subset
+    and fall back to tracking every point at full resolution; on the halved images
+    (klt_coarse_half, default) it ends as close to the truth as at full resolution."""
+    import companion.odometry.vo as vo_mod
+    cam = Camera(640, 480, 500.0, 500.0, 320.0, 240.0)
+    seq = make_flight("line", 120, cam, world, seed=3, speed=6.0, altitude=25.0, att_noise_deg=0.25,
+                      alt_noise=0.05, pixel_noise=2.0, yaw_rate_dps=5.0)
+    calls = []
+    orig = vo_mod.track_klt
+
+    def spy(kf_image, image, pts, *a, **kw):
+        calls.append(len(pts))
+        return orig(kf_image, image, pts, *a, **kw)
+
+    monkeypatch.setattr(vo_mod, "track_klt", spy)
+    errs = {}
+    for half in (True, False):
+        calls.clear()
+        res = run(VisualOdometry(cfg(klt_coarse_half=half), cam), seq)
+        assert all(e.status.has_position for e, _ in res)
+        # per tracked frame: the 32-point coarse pass and the 300-point fine pass, nothing more
+        assert calls.count(32) >= 100 and len(calls) == 2 * calls.count(32), calls[:12]
+        e, truth = res[-1]
+        errs[half] = float(np.linalg.norm(e.position[:2] - truth[:2]))
+    assert errs[True] < 0.005 * path_length(seq) and errs[True] < errs[False] + 0.05, errs

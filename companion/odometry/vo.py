@@ -78,6 +78,7 @@ class _KeyFrame:
     coarse: np.ndarray | None = None  # the image the full-pyramid passes track from
     track_pyr: object = None          # tracker.Pyramid of track (fine pass), built once
     coarse_pyr: object = None         # tracker.Pyramid of coarse (full-pyramid passes)
+    coarse_half: np.ndarray | None = None   # cv2.pyrDown(coarse), made on first use (klt_coarse_half)
     templates: dict = field(default_factory=dict)   # (pass, n points) -> tracker.Templates
 
     def klt_templates(self, which: str, n: int, window: int, levels: int):
@@ -618,10 +619,30 @@ class VisualOdometry:
                 # (grey images, gain/offset compensated: the band-passed ones have no signal at
                 # the coarse levels); if it fails, all points, then the fine pass
                 sub = kf.pts[:nc]
-                tr_c, ok_c = track_klt(kf.coarse_pyr, pyr_g, sub, apply(Mp, sub), oc.klt_window,
-                                       oc.klt_levels, oc.klt_coarse_fb_px,
-                                       impl=oc.klt_impl, kf_templates=tpl("coarse", nc, oc.klt_window,
-                                                                     oc.klt_levels))
+                if not own:
+                    # the subset among the points predicted well inside the view (kf.pts is
+                    # ranked within grid cells, so the first ones stay spread over the overlap)
+                    q = apply(Mp, kf.pts)
+                    mg = oc.klt_window
+                    h_, w_ = image_g.shape
+                    inside = np.flatnonzero((q[:, 0] >= mg) & (q[:, 1] >= mg)
+                                            & (q[:, 0] < w_ - mg) & (q[:, 1] < h_ - mg))
+                    if len(inside) >= nc:
+                        sub = kf.pts[inside[:nc]]
+                if oc.klt_coarse_half and not own and oc.klt_levels >= 1:
+                    # on the halved images (pixel centres: x_half = (x + 0.5) / 2 - 0.5)
+                    if kf.coarse_half is None:
+                        kf.coarse_half = cv2.pyrDown(kf.coarse)
+                    tr_c, ok_c = track_klt(kf.coarse_half, cv2.pyrDown(image_g), (sub - 0.5) * 0.5,
+                                           (apply(Mp, sub) - 0.5) * 0.5, oc.klt_window,
+                                           oc.klt_levels - 1, 0.5 * oc.klt_coarse_fb_px,
+                                           impl="opencv")
+                    tr_c = tr_c * 2.0 + 0.5
+                else:
+                    tr_c, ok_c = track_klt(kf.coarse_pyr, pyr_g, sub, apply(Mp, sub), oc.klt_window,
+                                           oc.klt_levels, oc.klt_coarse_fb_px,
+                                           impl=oc.klt_impl, kf_templates=tpl("coarse", nc, oc.klt_window,
+                                                                         oc.klt_levels))
                 if np.count_nonzero(ok_c) < 16:
                     sub = kf.pts
                     tr_c, ok_c = track_klt(kf.coarse_pyr, pyr_g, sub, apply(Mp, sub), oc.klt_window,
