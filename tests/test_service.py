@@ -552,6 +552,11 @@ def test_slow_vo_does_not_stall_mavlink():
 
     async def during(svc):
         await asyncio.sleep(1.0)
+        for _ in range(50):      # the service takes messages from the autopilot once it has
+            if svc.target_found:  # seen its HEARTBEAT (1 Hz here): wait for that, bounded
+                break
+            await asyncio.sleep(0.1)
+        assert svc.target_found
         for i in range(10):                                    # autopilot TIMESYNC requests
             peer.send(M.MAVLink_timesync_message(0, 1000 + i))
             await asyncio.sleep(0.2)

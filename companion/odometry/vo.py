@@ -630,14 +630,15 @@ class VisualOdometry:
                     if len(inside) >= nc:
                         sub = kf.pts[inside[:nc]]
                 if oc.klt_coarse_half and not own and oc.klt_levels >= 1:
-                    # on the halved images (pixel centres: x_half = (x + 0.5) / 2 - 0.5)
+                    # on the halved images: cv2.pyrDown's pixel j is the 5-tap Gaussian
+                    # centred on source pixel 2 j, so x_half = x / 2
                     if kf.coarse_half is None:
                         kf.coarse_half = cv2.pyrDown(kf.coarse)
-                    tr_c, ok_c = track_klt(kf.coarse_half, cv2.pyrDown(image_g), (sub - 0.5) * 0.5,
-                                           (apply(Mp, sub) - 0.5) * 0.5, oc.klt_window,
+                    tr_c, ok_c = track_klt(kf.coarse_half, cv2.pyrDown(image_g), sub * 0.5,
+                                           apply(Mp, sub) * 0.5, oc.klt_window,
                                            oc.klt_levels - 1, 0.5 * oc.klt_coarse_fb_px,
                                            impl="opencv")
-                    tr_c = tr_c * 2.0 + 0.5
+                    tr_c = tr_c * 2.0
                 else:
                     tr_c, ok_c = track_klt(kf.coarse_pyr, pyr_g, sub, apply(Mp, sub), oc.klt_window,
                                            oc.klt_levels, oc.klt_coarse_fb_px,
