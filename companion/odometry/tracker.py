@@ -142,6 +142,28 @@ def _clamp(i, n):
     return 0 if i < 0 else (n - 1 if i >= n else i)
 
 
+def _bilinear(sx, sy):
+    """Bilinear lookup at (sx, sy) px: the top-left integer pixel (bx, by) and the float32
+    weights (w00, w01, w10, w11) of it, its right, lower and lower-right neighbours."""
+    bx = int(np.floor(sx))
+    by = int(np.floor(sy))
+    ax = np.float32(sx - bx)
+    ay = np.float32(sy - by)
+    one = np.float32(1.0)
+    return bx, by, (one - ax) * (one - ay), ax * (one - ay), (one - ax) * ay, ax * ay
+
+
+def _clamped_sample(img, o, W, H, x, y, w00, w01, w10, w11):
+    """Bilinear sample with top-left pixel (x, y) of the level at offset o (W x H) in img, its
+    pixels off the level replaced by the nearest edge pixel."""
+    r0 = o + _clamp(y, H) * W
+    r1 = o + _clamp(y + 1, H) * W
+    c0 = _clamp(x, W)
+    c1 = _clamp(x + 1, W)
+    return (w00 * np.float32(img[r0 + c0]) + w01 * np.float32(img[r0 + c1])
+            + w10 * np.float32(img[r1 + c0]) + w11 * np.float32(img[r1 + c1]))
+
+
 def _irow(img, r0, W, w00, w01, w10, w11, T, GX, GY, i, lev, t0, n):
     """One window row of the LK step sums: sum over xx < n of grad T * (I - T), I bilinear
     from the image row r0 (and r0 + W) with the weights w.."""
@@ -194,16 +216,8 @@ def _templates_py(base, buf, offs, hs, ws, p0, win, nlev, centre, T, GX, GY, HI,
             if not (cx >= 0.0 and cy >= 0.0 and cx <= W - 1 and cy <= H - 1):
                 ok[i, lev] = 0                 # the point itself is off this level
                 continue
-            sx = cx - r - 1.0                  # the sample grid starts one pixel out
-            sy = cy - r - 1.0
-            bx = int(np.floor(sx))
-            by = int(np.floor(sy))
-            ax = np.float32(sx - bx)
-            ay = np.float32(sy - by)
-            w00 = (np.float32(1.0) - ax) * (np.float32(1.0) - ay)
-            w01 = ax * (np.float32(1.0) - ay)
-            w10 = (np.float32(1.0) - ax) * ay
-            w11 = ax * ay
+            # the sample grid starts one pixel out
+            bx, by, w00, w01, w10, w11 = _bilinear(cx - r - 1.0, cy - r - 1.0)
             if bx >= 0 and by >= 0 and bx + g < W and by + g < H:
                 for yy in range(g):
                     r0 = o + (by + yy) * W + bx
@@ -215,14 +229,9 @@ def _templates_py(base, buf, offs, hs, ws, p0, win, nlev, centre, T, GX, GY, HI,
                         _srow(img, r0, W, w00, w01, w10, w11, S, yy * g, g)
             else:                              # window partly off the level: edge pixels repeated
                 for yy in range(g):
-                    r0 = o + _clamp(by + yy, H) * W
-                    r1 = o + _clamp(by + yy + 1, H) * W
-                    s0 = yy * g
                     for xx in range(g):
-                        c0 = _clamp(bx + xx, W)
-                        c1 = _clamp(bx + xx + 1, W)
-                        S[s0 + xx] = (w00 * np.float32(img[r0 + c0]) + w01 * np.float32(img[r0 + c1])
-                                      + w10 * np.float32(img[r1 + c0]) + w11 * np.float32(img[r1 + c1]))
+                        S[yy * g + xx] = _clamped_sample(img, o, W, H, bx + xx, by + yy,
+                                                         w00, w01, w10, w11)
             mx = np.float32(0.0)
             my = np.float32(0.0)
             for yy in range(win):
@@ -310,16 +319,7 @@ def _iterate_py(T, GX, GY, HI, tok, base, buf, offs, hs, ws, q, status, win, top
                     if lev == 0:               # the point left the image
                         status[i] = 0
                     break
-                sx = x - r
-                sy = y - r
-                bx = int(np.floor(sx))
-                by = int(np.floor(sy))
-                ax = np.float32(sx - bx)
-                ay = np.float32(sy - by)
-                w00 = (np.float32(1.0) - ax) * (np.float32(1.0) - ay)
-                w01 = ax * (np.float32(1.0) - ay)
-                w10 = (np.float32(1.0) - ax) * ay
-                w11 = ax * ay
+                bx, by, w00, w01, w10, w11 = _bilinear(x - r, y - r)
                 b1 = np.float32(0.0)
                 b2 = np.float32(0.0)
                 if bx >= 0 and by >= 0 and bx + win < W and by + win < H:
@@ -337,14 +337,9 @@ def _iterate_py(T, GX, GY, HI, tok, base, buf, offs, hs, ws, q, status, win, top
                         b2 += c2
                 else:                          # window partly off the level: edge pixels repeated
                     for yy in range(win):
-                        r0 = o + _clamp(by + yy, H) * W
-                        r1 = o + _clamp(by + yy + 1, H) * W
                         t0 = yy * win
                         for xx in range(win):
-                            c0 = _clamp(bx + xx, W)
-                            c1 = _clamp(bx + xx + 1, W)
-                            v = (w00 * np.float32(img[r0 + c0]) + w01 * np.float32(img[r0 + c1])
-                                 + w10 * np.float32(img[r1 + c0]) + w11 * np.float32(img[r1 + c1]))
+                            v = _clamped_sample(img, o, W, H, bx + xx, by + yy, w00, w01, w10, w11)
                             e = v - T[i, lev, t0 + xx]
                             b1 += GX[i, lev, t0 + xx] * e
                             b2 += GY[i, lev, t0 + xx] * e
@@ -363,6 +358,9 @@ def _iterate_py(T, GX, GY, HI, tok, base, buf, offs, hs, ws, q, status, win, top
 
 if _njit is not None:
     _clamp = _njit(cache=True, nogil=True, inline="always")(_clamp)
+    _bilinear = _njit(cache=True, nogil=True, inline="always")(_bilinear)
+    _clamped_sample = _njit(cache=True, nogil=True, inline="always",
+                            fastmath={"reassoc", "contract"})(_clamped_sample)
     _irow = _njit(cache=True, nogil=True, inline="always", fastmath={"reassoc", "contract"})(_irow)
     _srow = _njit(cache=True, nogil=True, inline="always", fastmath={"reassoc", "contract"})(_srow)
     # reassociation lets LLVM vectorise the window sums (float32, order-dependent rounding only)

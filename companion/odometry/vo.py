@@ -356,6 +356,11 @@ class VisualOdometry:
         self._n_kf += 1
         return kf, feats
 
+    def _zoom(self, r: float) -> np.ndarray:
+        """(3, 3) image zoom by r about the principal point (of the virtual nadir view)."""
+        return np.array([[r, 0.0, (1.0 - r) * self.c[0]], [0.0, r, (1.0 - r) * self.c[1]],
+                         [0.0, 0.0, 1.0]])
+
     def _range_var(self, r: float) -> float:
         oc = self.oc
         return (oc.alt_noise_m + oc.alt_noise_frac * r) ** 2
@@ -550,10 +555,7 @@ class VisualOdometry:
         use_range = oc.scale_prediction == "range" or (oc.scale_prediction == "image"
                                                        and self._since_kf == 0 and self._fresh)
         if oc.scale_prediction == "image" and not use_range and self._lscale != 0.0:
-            r = math.exp(self._lscale)
-            Z = np.array([[r, 0.0, (1.0 - r) * self.c[0]], [0.0, r, (1.0 - r) * self.c[1]],
-                          [0.0, 0.0, 1.0]])
-            M_pred = Z @ M_pred
+            M_pred = self._zoom(math.exp(self._lscale)) @ M_pred
         elif use_range and math.isfinite(self._alt) and self._alt > 0:
             # ("image" mode: the first frame on a fresh keyframe, whose image scale rate is
             # not known yet: the take-off climb at 2 m zooms 11 % a frame at 10 fps)
@@ -568,9 +570,7 @@ class VisualOdometry:
             var_dh = self._range_var(altitude) + self._range_var(self._alt)
             r = self._alt / (self._alt + dh * dh * dh / (dh * dh + var_dh))
             if 1.0 / oc.range_scale_max < r < oc.range_scale_max and abs(r - 1.0) > 1e-3:
-                Z = np.array([[r, 0.0, (1.0 - r) * self.c[0]], [0.0, r, (1.0 - r) * self.c[1]],
-                              [0.0, 0.0, 1.0]])
-                M_pred = Z @ M_pred
+                M_pred = self._zoom(r) @ M_pred
         klt = oc.tracker == "klt"
         if klt:
             s = math.hypot(M_pred[0, 0], M_pred[1, 0])
@@ -619,6 +619,7 @@ class VisualOdometry:
                 # (grey images, gain/offset compensated: the band-passed ones have no signal at
                 # the coarse levels); if it fails, all points, then the fine pass
                 sub = kf.pts[:nc]
+                guess = None
                 if not own:
                     # the subset among the points predicted well inside the view (kf.pts is
                     # ranked within grid cells, so the first ones stay spread over the overlap)
@@ -628,19 +629,21 @@ class VisualOdometry:
                     inside = np.flatnonzero((q[:, 0] >= mg) & (q[:, 1] >= mg)
                                             & (q[:, 0] < w_ - mg) & (q[:, 1] < h_ - mg))
                     if len(inside) >= nc:
-                        sub = kf.pts[inside[:nc]]
+                        sub, guess = kf.pts[inside[:nc]], q[inside[:nc]]
+                if guess is None:
+                    guess = apply(Mp, sub)
                 if oc.klt_coarse_half and not own and oc.klt_levels >= 1:
                     # on the halved images: cv2.pyrDown's pixel j is the 5-tap Gaussian
                     # centred on source pixel 2 j, so x_half = x / 2
                     if kf.coarse_half is None:
                         kf.coarse_half = cv2.pyrDown(kf.coarse)
                     tr_c, ok_c = track_klt(kf.coarse_half, cv2.pyrDown(image_g), sub * 0.5,
-                                           apply(Mp, sub) * 0.5, oc.klt_window,
+                                           guess * 0.5, oc.klt_window,
                                            oc.klt_levels - 1, 0.5 * oc.klt_coarse_fb_px,
                                            impl="opencv")
                     tr_c = tr_c * 2.0
                 else:
-                    tr_c, ok_c = track_klt(kf.coarse_pyr, pyr_g, sub, apply(Mp, sub), oc.klt_window,
+                    tr_c, ok_c = track_klt(kf.coarse_pyr, pyr_g, sub, guess, oc.klt_window,
                                            oc.klt_levels, oc.klt_coarse_fb_px,
                                            impl=oc.klt_impl, kf_templates=tpl("coarse", nc, oc.klt_window,
                                                                          oc.klt_levels))

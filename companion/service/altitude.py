@@ -111,30 +111,31 @@ class AltitudeSource:
         r = _Reading(t, value)
         if self._gap or self.last is None or t - self.last.t > self.timeout_s:
             # nothing recent to compare with: wait for a second, consistent reading
-            p = self._pending
-            if p is not None and t > p.t and t - p.t <= self.timeout_s and \
-                    abs(value - p.value) <= self.max_rate_mps * max(t - p.t, 1e-3):
-                self._pending = None
-                self._gap = False
-                self.last = r
-                self._hist.append(r)
-                return True
+            if self._confirms(r):
+                return self._accept(r)
             self._pending = r
             return self._reject(f"{self.source} altitude {value:.2f} m is the first reading after "
                                 "a gap or an out-of-range report: waiting for a second one to confirm it")
         if t > self.last.t:
             rate = abs(value - self.last.value) / max(t - self.last.t, 1e-3)
             if rate > self.max_rate_mps and (t - self.last.t) < self.timeout_s:
-                p = self._pending
-                if p is not None and abs(value - p.value) <= self.max_rate_mps * max(t - p.t, 1e-3):
-                    self._pending = None
-                    self.last = r
-                    self._hist.append(r)
-                    return True
+                if self._confirms(r):          # a real step, seen twice
+                    return self._accept(r)
                 self._pending = r
                 return self._reject(f"{self.source} altitude jumped {self.last.value:.2f} -> "
                                     f"{value:.2f} m ({rate:.0f} m/s > {self.max_rate_mps:g} m/s)")
+        return self._accept(r)
+
+    def _confirms(self, r: "_Reading") -> bool:
+        """r agrees with the reading held back before it (newer, within the timeout, no faster
+        than max_rate_mps from it)."""
+        p = self._pending
+        return (p is not None and r.t > p.t and r.t - p.t <= self.timeout_s
+                and abs(r.value - p.value) <= self.max_rate_mps * max(r.t - p.t, 1e-3))
+
+    def _accept(self, r: "_Reading") -> bool:
         self._pending = None
+        self._gap = False
         self.last = r
         self._hist.append(r)
         return True
