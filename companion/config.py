@@ -144,6 +144,14 @@ class AttitudeConfig:
                         "or the companion's own filter on SCALED_IMU", choices=("ATTITUDE", "AHRS2", "IMU"))
     sigma_deg: float = param(1.5, "1-sigma attitude error assumed in the position covariance "
                              "(altitude x sigma)", "deg", min=0.0)
+    max_rate_dps: float = param(500.0, "a sample whose roll/pitch differs from the last one "
+                                "taken by more than this rate is a glitch (a 20 deg jump in one "
+                                "20 ms sample is 1000 deg/s) and dropped, until the new values "
+                                "have lasted step_confirm_s (then taken: a real step); 0 = off",
+                                "deg/s", min=0.0)
+    step_confirm_s: float = param(2.0, "how long a jumped attitude must last to be taken (a "
+                                  "real step: an estimator reset); the frames meanwhile get no "
+                                  "attitude (no position)", "s", min=0.0)
 
 
 @dataclass(frozen=True)
@@ -215,9 +223,9 @@ class KeyframeConfig:
 @dataclass(frozen=True)
 class KltConfig:
     """The KLT tracker (companion.core.odometry.klt)."""
-    points: str = param("shi-tomasi", "keyframe points from 'shi-tomasi' corners "
-                        "(min-eigenvalue, well conditioned for LK) or the keyframe's 'surf' "
-                        "keypoints", choices=("shi-tomasi", "surf"))
+    points: str = param("surf", "keyframe points: the keyframe's adaptive 'surf' keypoints (the "
+                        "paper's detector; each moved within its scale to the pixel best "
+                        "conditioned for LK) or 'shi-tomasi' corners", choices=("surf", "shi-tomasi"))
     max_points: int = param(300, "keyframe points tracked at most (spread on a grid)", "", min=8)
     window: int = param(15, "window side of the full-pyramid passes (images must be larger)",
                         "px", min=5, max=63)
@@ -263,6 +271,11 @@ class TiltConfig:
                           "(relief, slopes)", "rad", min=0.0)
     gain: float = param(0.05, "per keyframe, pull of the chained tilt estimate toward the "
                         "telemetry", "", min=0.0, max=1.0)
+    max_disagree_deg: float = param(5.0, "a frame whose image tilt (keyframe -> frame) differs "
+                                    "from the telemetry's by more than this gets no position "
+                                    "(status no_attitude, the keyframe kept): an attitude that "
+                                    "far off de-tilts the view wrongly (issue 13: a 20 deg jump "
+                                    "sent positions outside 3 sigma); 0 = off", "deg", min=0.0)
 
 
 @dataclass(frozen=True)
@@ -284,6 +297,11 @@ class AltitudeFilterConfig:
                           "(relief, slopes)", "", min=0.0)
     scale_noise: float = param(0.002, "process noise per frame: 1-sigma relative error of the "
                                "image depth ratio", "", min=0.0)
+    drift_tau_s: float = param(10.0, "the rangefinder cross-checked against the image scale: "
+                               "the innovations (reading - image prediction) summed with this "
+                               "forgetting time; the square of the sum is added to the height's "
+                               "sent variance (a stuck or slowly biased rangefinder adds up, "
+                               "noise does not); 0 = off", "s", min=0.0)
 
 
 @dataclass(frozen=True)
@@ -322,8 +340,9 @@ class CovarianceConfig:
 @dataclass(frozen=True)
 class OdometryConfig:
     """Keyframe visual odometry (companion.core.odometry); one sub-table per stage."""
-    tracker: str = param("klt", "features between keyframes: 'klt' (KLT of the keyframe's points) "
-                         "or 'surf' (the paper's SURF matching on every frame)",
+    tracker: str = param("klt", "how each frame finds its keyframe's adaptive SURF keypoints: "
+                         "'klt' (Lucas-Kanade from the keyframe image) or 'surf' (SURF detected, "
+                         "described and matched on every frame: ~4x the time)",
                          choices=("surf", "klt"))
     detector: str = param("surf", "keypoints on keyframes: 'surf' (companion.core.surf; ORB stands in "
                           "while it is not importable) or 'orb'", choices=("surf", "orb"))
@@ -338,6 +357,25 @@ class OdometryConfig:
                                       max=0.95)
     blank_std: float = param(3.0, "a frame whose grey-level standard deviation is below this is "
                              "blank", "grey levels", min=0.0)
+    min_view_ncc: float = param(0.5, "the motion fitted keyframe -> frame must explain the image: "
+                                "the frame warped back into the keyframe by it, both at 1/4 "
+                                "resolution, correlate (NCC over the common view) at least this "
+                                "much, else the frame is lost (true fits: 0.94-0.99 on the "
+                                "synthetic flights; a frame of noise, LK staying at its guesses: "
+                                "0.0); 0 = off", "", min=0.0, max=1.0)
+    frozen_mad: float = param(0.5, "a frame whose 1/4-subsampled grey levels differ from the "
+                              "previous frame's by at most this on average is the same image "
+                              "again (a camera or driver repeating its buffer: status frozen, no "
+                              "position); a real sensor's noise alone moves every pixel by about "
+                              "a grey level or more", "grey levels", min=0.0)
+    gap_accel_mps2: float = param(2.5, "re-initialising after frames without a position (lost, "
+                                  "frozen, a stall) for T s: the pose is the last one dead-reckoned "
+                                  "with the last velocity, its horizontal sigma grown by "
+                                  "(0.5 m/s + 0.2 |v|) T + a T^2 / 2 with this a (ArduCopter's "
+                                  "WPNAV_ACCEL default)", "m/s^2", min=0.0)
+    gap_speed_mps: float = param(5.0, "the speed the vehicle may have flown in such a gap when "
+                                 "the VO had no velocity yet (sigma grown by this x T)", "m/s",
+                                 min=0.0)
     timings: bool = param(True, "measure per-stage times (the only clock use of the core)")
     heading: str = param("telemetry", "the heading the views are de-rotated with and the VO's "
                          "steps are turned by: 'telemetry' (the autopilot's yaw at every frame) "
@@ -551,6 +589,13 @@ class OutputConfig:
                       "the last good estimate to keep rate_hz, or 'none'", choices=("extrapolate", "none"))
     hold_s: float = param(0.3, "'extrapolate' at most this long after the last VO result", "s",
                           min=0.0)
+    resume_max_s: float = param(120.0, "a restarted service (a crash, a power cut) with a flight "
+                                "log continues from the last position it sent when its first "
+                                "frame is at most this much later (the frames' clock): that pose, "
+                                "its sigma grown by the time in between ([odometry] gap_speed_mps, "
+                                "gap_accel_mps2), reset_counter one past the last one sent; later, "
+                                "or the autopilot's clock restarted: a new origin (reset_counter "
+                                "still bumped); 0 = never", "s", min=0.0)
     jump_m: float = param(5.0, "a position jump larger than this without a VO reset is sent with "
                           "reset_counter + 1", "m", min=0.0, min_open=True)
     time_base: str = param("auto", "VISION_* usec: 'autopilot' boot time (mapped via TIMESYNC), "

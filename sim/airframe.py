@@ -243,7 +243,10 @@ class CascadedController:
         self.att_cmd = (0.0, 0.0, 0.0)
 
     def update(self, nav: NavState, pos_sp: np.ndarray, yaw_sp: float,
-               vel_ff: np.ndarray | None = None, idle: bool = False) -> tuple[float, float, float, float]:
+               vel_ff: np.ndarray | None = None, idle: bool = False,
+               level: bool = False) -> tuple[float, float, float, float]:
+        """``level``: no horizontal control (roll and pitch held at 0, the vertical loop only), as
+        PX4's blind descent without a position."""
         g, dt = self.g, self.dt
         if idle:
             self.reset()
@@ -276,6 +279,9 @@ class CascadedController:
         ay_b = -sy * a[0] + cy * a[1]
         pitch_d = math.atan2(-ax_b, fz)
         roll_d = math.atan2(ay_b * math.cos(pitch_d), fz)
+        if level:
+            roll_d = pitch_d = 0.0
+            self.i_vel[:2] = 0.0
         tilt = math.hypot(roll_d, pitch_d)
         if tilt > g.tilt_max:
             roll_d *= g.tilt_max / tilt

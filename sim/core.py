@@ -118,6 +118,8 @@ class SimCore:
         self.ekf = InsEkf(self.ekf_params(s))
         self.ahrs = AttitudeFilter()
         self.k = 0
+        self._imu_sum = np.zeros((2, 3))    # specific force, rates summed since the IMU's last sample
+        self._imu_n = 0
         self.imu_every = max(1, int(round(s.physics_hz / s.imu_hz)))
         self._zupt_every = max(1, int(round(s.physics_hz / 5.0)) // self.imu_every) * self.imu_every
         self.rates = dict(attitude=s.attitude_hz, ahrs2=s.ahrs2_hz, imu=s.scaled_imu_hz,
@@ -136,8 +138,8 @@ class SimCore:
         self._gyro0: list = []
         self.gyro_offset = np.zeros(3)     # boot gyro calibration (INS_GYROFFS-like), rad/s
         self.failsafe = ""
-        self._disarmed = False              # px4: the land detector disarmed after the landing
         self._ev_yaw_t = -1e9               # sim time of the last vision yaw fused
+        self._blind = False                 # px4: in its blind descent (no horizontal control)
         self._gps_rng = np.random.default_rng(rng.integers(1 << 31))
         self.gps = Gps(rng=np.random.default_rng(rng.integers(1 << 31)))
 
@@ -166,17 +168,20 @@ class SimCore:
         sp, ff, yaw, idle = self.runner.update(t, nav.position, nav.velocity[2], near_ground)
         if not self.ekf.initialized or t < self.s.arm_delay_s:
             idle = True
-        if self.land is not None and self.runner.phase == "land" and self.land.maybe_landed:
-            idle = True           # PX4: no horizontal thrust once maybe-landed, idle once landed
-        return self.ctrl.update(nav, sp, yaw, ff, idle)
+        level = self._blind
+        if self.land is not None and self.runner.phase == "land":
+            # PX4's limit_thrust_during_landing: no horizontal thrust on ground contact, none at
+            # all once maybe-landed
+            level = level or self.land.ground_contact
+            idle = idle or self.land.maybe_landed
+        return self.ctrl.update(nav, sp, yaw, ff, idle, level=level)
 
     @property
     def armed(self) -> bool:
         """Armed once the arm delay is over (before: on the ground, disarmed, the EKF learning its
         biases); disarmed again when the mission has landed (px4: when its land detector
         disarms)."""
-        return (self.ekf.initialized and self.t >= self.s.arm_delay_s and not self.runner.done
-                and not self._disarmed)
+        return self.ekf.initialized and self.t >= self.s.arm_delay_s and not self.runner.done
 
     @property
     def landed_state(self) -> int:
@@ -256,6 +261,16 @@ class SimCore:
     def _imu(self, s: TrueState, t: float, yaw_meas: float | None) -> None:
         """One IMU sample: boot alignment until the EKF is aligned, then EKF prediction, the
         zero-velocity fusion while disarmed on the ground, AHRS2; SCALED_IMU at its rate."""
+        if self._imu_n:
+            # the mean specific force and rate over the physics steps since the last sample (a
+            # real IMU integrates at its own kHz rate and PX4 / ArduPilot fuse delta velocities):
+            # a point sample every imu_every steps aliased the touch-down's 0.01 s impact, the
+            # stand-in EKF's vz came out ~0.3 m/s wrong (climbing while on the ground), and
+            # PX4's land detector waited ~8 s for it while the controller skidded the vehicle
+            s = dataclasses.replace(s, specific_force=self._imu_sum[0] / self._imu_n,
+                                    rates=self._imu_sum[1] / self._imu_n)
+            self._imu_sum[:] = 0.0
+            self._imu_n = 0
         im = self.imu.sample(s)
         im.gyro = im.gyro - self.gyro_offset
         if not self.ekf.initialized:
@@ -312,8 +327,8 @@ class SimCore:
         """EKF failsafe. ArduPilot's: no position source for ``failsafe_s`` on the mission's legs
         -> land where it believes it is (flying a mission on dead reckoning is how it crashes).
         PX4's: the position invalid (:meth:`position_valid`) while armed and not landed -- on the
-        climb and the landing too -- -> "Failsafe: blind land" (PX4 descends without horizontal
-        control; here the landing is flown on the dead-reckoned estimate)."""
+        climb and the landing too -- -> "Failsafe: blind land": a level descent at the landing
+        speed without horizontal control, until its land detector says landed."""
         if self.s.nav != "ekf" or not self.ekf.initialized:
             return
         if self.px4:
@@ -325,6 +340,7 @@ class SimCore:
                                      f"{self.s.noaid_timeout_s:g} s) at t = {t:.1f} s, {h:.1f} m up, "
                                      f"phase {self.runner.phase}")
                 self.runner.land_now(nav_xy=self.ekf.pos[:2], z=self.ekf.pos[2])
+                self._blind = True        # PX4 descends level, without horizontal control
             return
         if self.runner.phase == "wp" and t - self.ekf.last_aid_t > self.s.failsafe_s:
             self.failsafe = f"no vision fused for {t - self.ekf.last_aid_t:.1f} s at t = {t:.1f} s: landing"
@@ -339,8 +355,7 @@ class SimCore:
         self.land.update(t, self.armed, collective, descending=self.runner.phase == "land",
                          vel=e.vel, vel_xy_valid=self.position_valid(), rates=e.rates,
                          range_valid=self.last_range is not None)
-        if self.land.disarm and not self._disarmed:
-            self._disarmed = True
+        if self.land.disarm and not self.runner.done:
             self.runner.touchdown()
 
     def _actuate(self, t: float, s: TrueState, nav: NavState) -> None:
@@ -356,6 +371,9 @@ class SimCore:
         self.k += 1
         self.truth = self.air.state()
         tr = self.truth
+        self._imu_sum[0] += tr.specific_force
+        self._imu_sum[1] += tr.rates
+        self._imu_n += 1
         self.log_truth.append((tr.t, *tr.position, *tr.velocity, *tr.attitude))
 
     # ------------------------------------------------------------------------------------------
@@ -400,6 +418,21 @@ class SimCore:
         return res
 
     # ------------------------------------------------------------------------------------------
+    def _vision_gaps(self, t_rx: np.ndarray, tr: np.ndarray) -> dict:
+        """The longest time without a vision estimate received (sim time) from the take-off (the
+        arm delay's end) to the end of the flight, and the longest of those that began below 3 m
+        (true height above the take-off point): the silence near the ground of issue 16."""
+        t0, t1 = float(self.s.arm_delay_s), float(self.t)
+        t = np.sort(t_rx[(t_rx > t0) & (t_rx < t1)])
+        edges = np.r_[t0, t, t1]
+        gaps = np.diff(edges)
+        if not len(gaps):
+            return {}
+        h = -np.interp(edges[:-1], tr[:, 0], tr[:, 3])
+        low = gaps[h < 3.0]
+        return dict(gap_max_s=round(float(gaps.max()), 3),
+                    gap_max_below_3m_s=round(float(low.max()), 3) if len(low) else None)
+
     def metrics(self) -> dict:
         """Figures of the flight so far (truth vs estimator vs vision)."""
         tr = np.array(self.log_truth) if self.log_truth else np.zeros((0, 10))
@@ -447,7 +480,8 @@ class SimCore:
                                  error_mean_m=round(float(verr.mean()), 3), error_max_m=round(float(verr.max()), 3),
                                  error_horizontal_mean_m=round(float(vh.mean()), 3),
                                  error_horizontal_max_m=round(float(vh.max()), 3),
-                                 sigma_used_median_m=round(float(np.median(v[:, 5])), 3))
+                                 sigma_used_median_m=round(float(np.median(v[:, 5])), 3),
+                                 **self._vision_gaps(v[:, 1], tr))
         out["ekf"] = dict(self.ekf.stats)
         out["autopilot"] = self.s.autopilot
         out["failsafe"] = self.failsafe

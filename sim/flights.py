@@ -32,7 +32,7 @@ from typing import Callable
 
 import numpy as np
 
-from companion.io.flight import FlightWriter, quat_xyzw_from_euler
+from companion.io.flight import FlightWriter, check_flight_target, quat_xyzw_from_euler
 from companion.core.geometry import Camera, wrap_pi
 
 __all__ = ["ROUTES", "Trajectory", "make_trajectory", "dense_trajectory", "generate_flight",
@@ -572,6 +572,7 @@ def generate_flight(route: str, out_dir, seed: int = 0, preset: str = "hard", fp
         raise ValueError(f"fps = {fps!r} must be > 0")
     if duration is not None and not duration > 0:
         raise ValueError(f"duration = {duration!r} s must be > 0")
+    check_flight_target(out_dir, overwrite)       # before the placement search and the telemetry
     camera = camera or default_camera()
     terrain = terrain if terrain is not None else ProceduralTerrain(seed=seed)
     dense = dense_trajectory(route, seed)

@@ -18,8 +18,9 @@ a vision position that makes the EKF jump on the ground reads as movement, i.e. 
 Simplifications: PX4 compares the thrust with MPC_THR_MIN and MPC_THR_HOVER (or its hover-thrust
 estimate); here "low thrust" is the collective below ``low_thrust`` times its mean over the
 flight's level legs (the stand-in's hover-thrust estimate), for maybe-landed as for ground
-contact. PX4's position controller zeroes the horizontal thrust once maybe-landed and idles once
-landed; the stand-in idles its controller from maybe-landed (:attr:`LandDetector.maybe_landed`).
+contact. PX4's position controller (``limit_thrust_during_landing``) zeroes the horizontal thrust
+on ground contact and all thrust once maybe-landed; the stand-in's controller does the same
+(:attr:`LandDetector.ground_contact`: level, :attr:`LandDetector.maybe_landed`: idle).
 No free-fall or ground-effect states. Pure: time is passed in (s).
 """
 from __future__ import annotations
@@ -87,8 +88,13 @@ class LandDetector:
         self._hover_n += 1
 
     @property
+    def ground_contact(self) -> bool:
+        """PX4's position controller zeroes the horizontal thrust from here on."""
+        return self._contact.state
+
+    @property
     def maybe_landed(self) -> bool:
-        """PX4's position controller idles the motors from here on (the vehicle sits down)."""
+        """PX4's position controller zeroes the thrust from here on (the vehicle sits down)."""
         return self._maybe.state
 
     @property
@@ -103,8 +109,9 @@ class LandDetector:
         p = self.p
         factor = 3.0 if range_valid is False else 1.0
         delay = p.trig_time_s / 3.0 * factor
-        if not armed:
-            contact = maybe = landed_now = True
+        if not armed:                       # disarmed = landed
+            self._contact.state = self._maybe.state = self._landed.state = True
+            landed_now = True
         else:
             low = collective <= p.low_thrust * self.hover
             vz_max = min(0.45 * max(p.land_speed, 0.1), p.z_vel_max)
@@ -120,8 +127,6 @@ class LandDetector:
             still = math.hypot(float(w[0]), float(w[1])) <= math.radians(p.rot_max_deg)
             maybe = self._maybe.update(contact and low and still, t, delay)
             landed_now = self._landed.update(maybe, t, delay)
-        if not armed:
-            self._contact.state = self._maybe.state = self._landed.state = True
         if armed and landed_now != self.landed:
             if landed_now:
                 self.landings += 1

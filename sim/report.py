@@ -48,15 +48,17 @@ def _band_row(vo: dict) -> str:
     if not kp.get("surf"):
         return f"{n}  -- {kp.get('detector')}"
     lo, hi = kp.get("band") or ("-", "-")
-    return f"{n}, {kp.get('in_band_pct')} % in the adaptive band [{lo}, {hi}]  -- {kp.get('detector')}"
+    th = kp.get("threshold")
+    h = f", Hessian threshold median {th['median']} ({th['min']}-{th['max']})" if th else ""
+    return f"{n}, {kp.get('in_band_pct')} % in the adaptive band [{lo}, {hi}]{h}  -- {kp.get('detector')}"
 
 
 def keyframe_points(flightlog_dir: Path) -> dict:
     """Keypoint counts N on the companion's keyframes, from its flight log (``est`` records),
     against its adaptive SURF band ([adaptive] range_min..range_max, from the log's config), and
     what detected them: the band is the SURF detector's target, so it says nothing when the
-    keyframe points are Shi-Tomasi corners (the KLT default) or ORB (the baseline)."""
-    cfg, n = {}, []
+    keyframe points are Shi-Tomasi corners (odometry.klt.points) or ORB (the baseline)."""
+    cfg, n, th = {}, [], []
     for f in sorted(Path(flightlog_dir).glob("*.jsonl")):
         with open(f, errors="replace") as fh:
             for ln in fh:
@@ -65,9 +67,10 @@ def keyframe_points(flightlog_dir: Path) -> dict:
                 except ValueError:
                     continue
                 if r.get("k") == "start":          # a new run in the same folder: only the last
-                    cfg, n = r.get("config") or {}, []
+                    cfg, n, th = r.get("config") or {}, [], []
                 elif r.get("k") == "est" and r.get("keyframe") and r.get("features") is not None:
                     n.append(int(r["features"]))
+                    th.append(r.get("threshold"))
     if not cfg and not n:
         return {}
     od, ad, op = cfg.get("odometry", {}), cfg.get("adaptive", {}), cfg.get("output", {})
@@ -76,7 +79,7 @@ def keyframe_points(flightlog_dir: Path) -> dict:
     if op.get("estimator") == "baseline":
         det = "ORB (the OpenCV baseline): no adaptive SURF band"
     elif (od.get("tracker", "klt") == "klt"
-          and od.get("klt", {}).get("points", "shi-tomasi") == "shi-tomasi"):
+          and od.get("klt", {}).get("points", "surf") == "shi-tomasi"):
         det = (f"Shi-Tomasi corners of the KLT tracker (at most odometry.klt.max_points = "
                f"{od.get('klt', {}).get('max_points')}): no adaptive SURF band "
                "(odometry.klt.points=surf has one)")
@@ -84,7 +87,10 @@ def keyframe_points(flightlog_dir: Path) -> dict:
         surf = od.get("detector", "surf") == "surf"
         det = f"{od.get('detector', 'surf').upper()} keypoints, adaptive mode {ad.get('mode')}"
     a = np.array(n, float)
-    return dict(keyframes=len(n), median=int(np.median(a)) if len(a) else None,
+    h = np.array([v for v in th if isinstance(v, (int, float)) and np.isfinite(v)], float)
+    thr = dict(median=round(float(np.median(h)), 1), min=round(float(h.min()), 1),
+               max=round(float(h.max()), 1)) if surf and len(h) else None
+    return dict(threshold=thr, keyframes=len(n), median=int(np.median(a)) if len(a) else None,
                 min=int(a.min()) if len(a) else None, max=int(a.max()) if len(a) else None,
                 band=[lo, hi], in_band_pct=round(100.0 * float(np.mean((a >= lo) & (a <= hi))), 1) if len(a) else None,
                 detector=det, surf=surf)
@@ -122,6 +128,8 @@ def format_table(m: dict) -> str:
                                                  f"{g(m, 'vision', 'received')} received)" if m.get("nav") == "truth" else
                                                  f"{g(m, 'vision', 'fused')} / {g(m, 'vision', 'rejected')} / "
                                                  f"{g(m, 'vision', 'resets')}"),
+        ("longest without an estimate, s", f"{g(m, 'vision', 'gap_max_s')}  (below 3 m: "
+                                           f"{g(m, 'vision', 'gap_max_below_3m_s')})"),
         ("fps (processed frames per wall s)", _fps_row(m)),
         ("latency frame -> VPE, ms", f"p50 {lat.get('p50')}  p99 {lat.get('p99')}  (published -> "
                                       f"received by the stand-in, wall)"),

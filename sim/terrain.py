@@ -14,7 +14,8 @@ Internally every level is cut into square tiles of ``tile_size`` pixels stored w
 apron (``(T+1, T+1)`` samples, the last row/column repeats the first of the neighbour tile), so
 bilinear sampling never needs two tiles. Tiles live in an LRU :class:`TileCache` (a fixed
 ``(capacity, T+1, T+1)`` atlas) and are made on demand: nothing larger than a tile is ever
-generated, so the procedural world is unbounded.
+generated, so the procedural world is unbounded. Procedural tiles are also kept on disk for the
+next process (sim/tile_store.py: ``~/.cache/companion/sim-tiles``, ``COMPANION_SIM_TILE_CACHE``).
 
 Pixel convention of every level: level pixel ``(row, col)`` has its centre at
 ``north = n0 + (row + 0.5) * s_L``, ``east = e0 + (col + 0.5) * s_L`` (rows grow northwards);
@@ -28,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 from numba import njit
+
+from sim import tile_store
 
 __all__ = ["TileCache", "TiledTerrain", "ProceduralTerrain", "OrthoTerrain"]
 
@@ -803,12 +806,20 @@ class ProceduralTerrain(TiledTerrain):
         amp = rng.uniform(0.5, 1.0, k)
         self._ha = amp / amp.sum()
         self._init_cache(cache_tiles)
+        # tiles shared on disk by the processes of the machine (sim/tile_store.py; None = off)
+        self.store: tile_store.TileStore | None = tile_store.from_env(
+            {"terrain": "procedural", "seed": self.seed, "mpp": repr(self.mpp), "tile_size": self.tile_size,
+             "n0": self.n0, "e0": self.e0}, self.tile_size)
 
     def _make_tile(self, level, ty, tx):
+        if self.store is not None and (hit := self.store.get(level, ty, tx)) is not None:
+            return hit
         T = self.tile_size
         s = self.mpp * 2.0 ** level
         out = np.empty((T + 1, T + 1), np.float32)
         _gen_tile(out, self.n0 + (ty * T + 0.5) * s, self.e0 + (tx * T + 0.5) * s, s, s, self.seed)
+        if self.store is not None:
+            self.store.put(level, ty, tx, out)
         return out
 
     def scene(self, north, east, pixel_m) -> np.ndarray:

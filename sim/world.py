@@ -405,7 +405,6 @@ class World:
         opts, info = self.opts, self.info
         tw0 = time.perf_counter()
         ok = await _await_answer(seq, self.answers, self.vo_docs, self.link, opts.answer_timeout_s, self.stop)
-        self.prof["wait_answer_s"] += time.perf_counter() - tw0
         if ok:
             # the VPE may trail the telemetry message by a moment: wait for it briefly
             if self.vo_docs[-1].get("sent"):
@@ -419,7 +418,8 @@ class World:
             self.take_vision()
             info["frames_answered"] += 1
             self._missed = 0
-        else:
+        self.prof["wait_answer_s"] += time.perf_counter() - tw0    # with the VPE's wait
+        if not ok:
             info["frames_unanswered"] += 1
             self._missed += 1
             if self._missed >= opts.max_missed:
@@ -530,8 +530,10 @@ class World:
             vm = self.link.vision.get_nowait()
             if vm.name != "VISION_POSITION_ESTIMATE":
                 continue
-            self.vpe_by_usec[vm.usec] = vm
             t_cap = vm.t_sample              # the autopilot's stamp (PX4: its timesync map)
+            # by usec and by the stand-in's stamp: PX4's usec is on the companion's clock, and in
+            # lockstep its stamp is the frame's capture time (_sim_at), which the answer waits for
+            self.vpe_by_usec[vm.usec] = self.vpe_by_usec[int(round(t_cap * 1e6))] = vm
             self.core.fuse_vision(t_cap, vm.position, vm.covariance, vm.reset_counter, self.core.t,
                                   yaw=vm.attitude[2])
             seq = next((s for s, (tc, _) in self.pending.items() if abs(tc - t_cap) < 0.0015), None)
@@ -574,7 +576,9 @@ class World:
                                                if realtime else None),
                            render_ms_p50=_percentile(info["render_ms"], 50),
                            render_ms_p90=_percentile(info["render_ms"], 90),
-                           tiles_generated=getattr(getattr(self.terrain, "cache", None), "generated", None))
+                           tiles_generated=getattr(getattr(self.terrain, "cache", None), "generated", None),
+                           # of which read from the on-disk tile cache (sim/tile_store.py)
+                           tiles_from_disk_cache=getattr(getattr(self.terrain, "store", None), "hits", None))
         m["latency_ms"] = dict(p50=_percentile(info["latency_ms"], 50), p99=_percentile(info["latency_ms"], 99))
         m["link"] = dict(self.link.stats, usec_mismatch=info["usec_mismatch"], usec_late=info["usec_late"],
                          malformed_examples=self.link.malformed_examples)

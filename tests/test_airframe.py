@@ -11,10 +11,16 @@ from sim.airframe import F450, CascadedController, nav_from_truth
 from sim.missions import Mission, MissionRunner, Waypoint, get_mission, scurve_profile, waypoints_reached
 
 
-@functools.lru_cache(maxsize=None)
 def _fly(mission, t_max=200.0):
     """(mission, runner, t, position, attitude) of a mission (a name or a Mission) flown on the
-    truth; cached: the flights are what costs here, several tests read the same one."""
+    truth; cached: the flights are what costs here, several tests read the same one (the key
+    made here: lru_cache alone keys ``_fly("urban", t_max=250.0)``, ``_fly("urban", 250.0)``
+    and ``_fly("square")`` / ``_fly("square", 200.0)`` apart and flew them twice)."""
+    return _fly_cached(mission, float(t_max))
+
+
+@functools.lru_cache(maxsize=None)
+def _fly_cached(mission, t_max):
     m = get_mission(mission) if isinstance(mission, str) else mission
     a = F450()
     c = CascadedController(dt=a.dt)

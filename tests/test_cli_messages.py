@@ -28,15 +28,19 @@ def test_companion_help_is_written_for_users(capsys):
     assert "companion demo" in out and "companion render" in out and "companion replay" in out
 
 
-def test_render_into_an_existing_flight_names_the_flag(tmp_path, capsys):
-    """Issue 11.9: the message said "pass overwrite=True"; the flag is --overwrite."""
+def test_render_into_an_existing_flight_names_the_flag(tmp_path, capsys, monkeypatch):
+    """Issue 11.9: the message said "pass overwrite=True"; the flag is --overwrite. Refused
+    before any costly work (the route's placement search made ~70 terrain tiles first)."""
     pytest.importorskip("sim.cmd_render")
+    import sim.flights
     from companion.cli import main
     args = ["render", "--route", "hover", "--seconds", "0.3", "--fps", "5", "--width", "64",
             "--height", "48", "--out", str(tmp_path / "f"), "--no-progress"]
     assert main(args) == 0
     capsys.readouterr()
-    assert main(args) == 2
+    with monkeypatch.context() as mp:
+        mp.setattr(sim.flights, "place_over_low_texture", lambda *a, **k: pytest.fail("placed first"))
+        assert main(args) == 2
     err = capsys.readouterr().err
     assert "--overwrite" in err and "overwrite=True" not in err
     assert main(args + ["--overwrite"]) == 0

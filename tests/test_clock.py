@@ -207,7 +207,9 @@ def test_service_says_when_the_clock_does_not_fit_and_refuses_mapped_attitude():
         def said(svc):
             return any(m.text.startswith(("companion: clock rate", "companion: clock misfit"))
                        for m in peer.msgs("STATUSTEXT"))
-        svc = run_service(cfg, StandIn(), _sleep_until(said, 30.0))
+        # waits for the count too (a busy machine processes fewer frames a second)
+        svc = run_service(cfg, StandIn(), _sleep_until(
+            lambda s: said(s) and s.stats["vpe_declined"] > 50, 60.0))
         st = svc.clock.state()
         assert st.fit in ("rate", "misfit"), st
         texts = [m.text for m in peer.msgs("STATUSTEXT")]

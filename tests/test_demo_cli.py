@@ -92,3 +92,21 @@ def test_demo_table_prints_what_a_reader_can_interpret(tmp_path):
     assert "50.0 % in the adaptive band [700, 1300]" in s and "SURF keypoints" in s
     assert "GPS-aided" in rows["open"]["estimator error vs truth, m"]
     assert "GPS" not in rows["klt"]["estimator error vs truth, m"]
+
+
+def test_demo_table_gives_the_default_keyframes_band_and_threshold(tmp_path):
+    """Issue 17: the default VO (KLT from adaptive-SURF keyframe points) has the SURF band and
+    the eq. 2 threshold over its keyframes in the table."""
+    from sim.report import format_table, keyframe_points
+    d = _flightlog(tmp_path, {"tracker": "klt", "klt": {"points": "surf"}, "detector": "surf"})
+    f = d / "flight-1.jsonl"
+    recs = [json.loads(ln) for ln in f.read_text().splitlines()]
+    for r, h in zip(recs[1:], (900.0, 1200.0, 1000.0, 1500.0)):
+        r["threshold"] = h
+    f.write_text("".join(json.dumps(r) + "\n" for r in recs))
+    kp = keyframe_points(d)
+    assert kp["surf"] and kp["threshold"] == {"median": 1100.0, "min": 900.0, "max": 1500.0}
+    row = [ln for ln in format_table({"nav": "ekf", "vo": {"keyframe_points": kp}}).splitlines()
+           if ln.startswith("keyframe points N")][0]
+    assert "50.0 % in the adaptive band [700, 1300]" in row
+    assert "Hessian threshold median 1100.0 (900.0-1500.0)" in row

@@ -1,6 +1,7 @@
 """Robust 2-D estimators on synthetic match sets with known motion and outliers."""
 import math
 
+import cv2
 import numpy as np
 import pytest
 
@@ -106,6 +107,13 @@ def test_homography_ls_recovers_the_true_homography_and_rejects_degenerate_sets(
         H_fit = fit_homography_ls(src, dst)
         assert H_fit is not None and H_fit[2, 2] == 1.0
         assert np.abs(apply(H_fit, corners) - apply(H, corners)).max() < 12 * sigma
+        # the least-squares optimum of the transfer error: no worse than OpenCV's DLT + LM
+        H_cv, _ = cv2.findHomography(src, dst, 0)
+        rms = lambda M: float(np.sqrt(np.mean(((apply(M, src) - dst) ** 2).sum(1))))
+        assert rms(H_fit) <= rms(H_cv / H_cv[2, 2]) * (1 + 1e-9)
+    src = rng.uniform([0, 0], [640, 480], (50, 2))               # exact data: exact answer
+    H = np.array([[1.1, 0.05, 20.0], [-0.03, 0.95, -10.0], [2e-4, -1e-4, 1.0]])
+    assert np.abs(fit_homography_ls(src, apply(H, src)) - H).max() < 1e-9
     assert fit_homography_ls(np.zeros((10, 2)), np.zeros((10, 2))) is None     # coincident
     assert fit_homography_ls(np.zeros((7, 2)), np.zeros((7, 2))) is None       # too few
     line = np.stack([np.linspace(0, 600, 20), np.linspace(10, 400, 20)], 1)

@@ -384,3 +384,20 @@ def test_map_build_command_reads_a_geotiff(tmp_path, naip_bgr, capsys):
     assert "georeference from GeoTIFF tags: EPSG:32614 (WGS84 UTM zone 14N)" in out
     assert cmd.run(ap.parse_args(["build", str(tmp_path / "none.tif"), "--out", str(tmp_path / "x")])) == 2
     assert "no such orthophoto" in capsys.readouterr().err
+
+
+def test_build_resampled_to_mpp_keeps_the_georeference(tmp_path):
+    """--mpp resamples by exactly the asked factor: a blob stays at its lat/lon."""
+    import cv2
+    from companion.io.mapfile import build_map, read_ortho
+    H, W = 240, 301
+    yy, xx = np.mgrid[0:H, 0:W]
+    blob = (200 * np.exp(-0.5 * (((yy - 171.3) / 5.0) ** 2 + ((xx - 57.8) / 5.0) ** 2))).astype(np.uint8)
+    cv2.imwrite(str(tmp_path / "b.png"), blob)
+    (tmp_path / "b.yaml").write_text("lat: 47.0\nlon: -99.0\nmpp: 0.4\npixel: [10.0, 20.0]\n")
+    g0 = read_ortho(tmp_path / "b.png").georef
+    r = build_map(tmp_path / "b.png", tmp_path / "m", mpp=1.1, max_levels=1, progress=False)
+    g = cv2.imread(str(tmp_path / "m" / "level0_gray.png"), cv2.IMREAD_GRAYSCALE).astype(float)
+    cen = np.array([(g * yy[:g.shape[0], :g.shape[1]]).sum(), (g * xx[:g.shape[0], :g.shape[1]]).sum()]) / g.sum()
+    want = r.georef.ne_to_pixel(g0.pixel_to_ne([171.3, 57.8]))
+    assert r.georef.mpp == 1.1 and np.abs(cen - want).max() < 0.05, (cen, want)

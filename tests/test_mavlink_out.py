@@ -82,25 +82,30 @@ def test_without_velocity_no_speed_and_odometry_has_nan_velocity():
     assert [m.get_type() for m in wire2.msgs] == ["VISION_POSITION_ESTIMATE"]
 
 
-def test_statustext_rate_limited_newest_wins_and_heartbeat():
+def test_statustext_rate_limited_newest_of_a_topic_wins_no_topic_lost_and_heartbeat():
     wire = Wire()
     events = []
     out = MavlinkOut(Config().replace(output={"statustext_interval_s": 60.0}).output, wire.send,
                      lambda text, level=None: events.append(text))
     out.statustext(SEVERITY_INFO, "companion: VO tracking and a text longer than fifty characters")
-    out.statustext(4, "companion: VO lost (lost)")        # within the interval: pending
-    out.statustext(4, "companion: camera stalled")        # the newest pending wins
+    out.statustext(4, "companion: clock rate +-7 ms")   # within the interval: waits
+    out.statustext(4, "companion: VO lost (lost)")      # waits behind the clock text
+    out.statustext(4, "companion: VO lost (no_attitude)")   # the newest of its topic wins
     out.flush_status()
     texts = [m.text for m in wire.of("STATUSTEXT")]
     assert texts == ["companion: VO tracking and a text longer than fift"]   # 50 characters
     out.flush_status(force=True)
-    assert [m.text for m in wire.of("STATUSTEXT")][1:] == ["companion: camera stalled"]
-    assert wire.of("STATUSTEXT")[1].severity == 4 and out.stats["statustext"] == 2
+    out.flush_status(force=True)
+    out.flush_status(force=True)                          # nothing left: sends nothing
+    assert [m.text for m in wire.of("STATUSTEXT")][1:] == ["companion: clock rate +-7 ms",
+                                                          "companion: VO lost (no_attitude)"]
+    assert wire.of("STATUSTEXT")[1].severity == 4 and out.stats["statustext"] == 3
     assert events == ["STATUSTEXT: companion: VO tracking and a text longer than fift",
-                      "STATUSTEXT: companion: camera stalled"]
+                      "STATUSTEXT: companion: clock rate +-7 ms",
+                      "STATUSTEXT: companion: VO lost (no_attitude)"]
     wire.up = False                                       # not sent: stays pending
     out.statustext(4, "companion: VO lost (lost)", force=True)
-    assert out.stats["statustext"] == 2
+    assert out.stats["statustext"] == 3
     wire.up = True
     out.flush_status(force=True)
     assert wire.of("STATUSTEXT")[-1].text == "companion: VO lost (lost)"

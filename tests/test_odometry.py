@@ -154,12 +154,68 @@ def test_lost_then_recovery_from_last_good_pose(world):
     e = vo.process(seq[16].frame, seq[16].t, seq[16].attitude, seq[16].altitude)
     assert e.status is Status.INIT and e.keyframe
     assert e.reset_counter == 1
-    assert np.allclose(e.position[:2], last[:2])
+    # re-initialised at the last good pose carried on with its velocity over the two frames
+    # without a position, the sigma grown by them (issue 13)
+    p0 = seq[0].truth_pos
+    assert np.linalg.norm(e.position[:2] - last[:2]) < 6.0 * (seq[16].t - seq[14].t)
+    err = e.position[:2] - (seq[16].truth_pos - p0)[:2]
+    assert np.all(np.abs(err) < 3.0 * np.sqrt(e.covariance[[0, 6]]))
     e = vo.process(seq[17].frame, seq[17].t, seq[17].attitude, seq[17].altitude)
     assert e.status is Status.OK and e.reset_counter == 1
     # process never raises, whatever it gets
     for junk in ("frame", 3, np.zeros((480, 640, 7), np.uint8)):
         assert vo.process(junk, 99.0, seq[0].attitude, 20.0).status is Status.BAD_FRAME
+
+
+def test_a_frozen_camera_sends_no_hover_and_recovers_with_a_reset_and_an_honest_sigma(world):
+    """Issue 13: the same image repeated for 2 s while the vehicle flies 5 m/s looked like a
+    hover (31 estimates up to 19 m off, outside 3 sigma). Now: status frozen from the first
+    repeat, no position; then a re-initialisation (reset_counter + 1) dead-reckoned over the gap
+    with a sigma that covers it; every position after it within 3 sigma of the truth."""
+    c = cfg(detector="orb")
+    cam = Camera.from_config(c.camera)
+    seq = make_flight("line", 60, cam, world, seed=7, speed=5.0, fps=10.0, pixel_noise=1.5)
+    vo = VisualOdometry(c, cam)
+    for s in seq[:20]:
+        e = vo.process(s.frame, s.t, s.attitude, s.altitude)
+    assert e.status is Status.OK
+    held = seq[19].frame
+    for s in seq[20:40]:
+        e = vo.process(held, s.t, s.attitude, s.altitude)
+        assert e.status is Status.FROZEN and not e.status.has_position, e.message
+    p0 = seq[0].truth_pos
+    out = [vo.process(s.frame, s.t, s.attitude, s.altitude) for s in seq[40:]]
+    assert out[0].status is Status.INIT and out[0].reset_counter == 1
+    assert all(e.status.has_position and e.reset_counter == 1 for e in out)
+    for e, s in zip(out, seq[40:]):
+        err = e.position[:2] - (s.truth_pos - p0)[:2]
+        assert np.all(np.abs(err) < 3.0 * np.sqrt(e.covariance[[0, 6]])), (err, e.covariance[[0, 6]])
+
+
+def test_frames_of_noise_are_never_tracked_as_motion(world):
+    """Issue 13: KLT stays near its guesses on a frame of noise, and the guesses agree on a
+    motion; the photometric check (the view warped back by the fit does not correlate with the
+    keyframe) makes such a frame lost instead of sent 8 m off."""
+    c = cfg()
+    cam = Camera.from_config(c.camera)
+    seq = make_flight("line", 20, cam, world, seed=9, speed=5.0, fps=10.0, pixel_noise=1.0)
+    vo = VisualOdometry(c, cam)
+    for s in seq:
+        e = vo.process(s.frame, s.t, s.attitude, s.altitude)
+    assert e.status is Status.OK
+    rng = np.random.default_rng(0)
+    st = [vo.process(rng.integers(0, 256, s.frame.shape, dtype=np.uint8), s.t + 0.1 * (k + 1),
+                     s.attitude, s.altitude).status for k in range(10)]
+    assert Status.OK not in st, st
+
+
+def test_a_hover_with_sensor_noise_is_not_a_frozen_camera(world):
+    c = cfg(detector="orb")
+    cam = Camera.from_config(c.camera)
+    seq = make_flight("hover", 20, cam, world, seed=8, tilt_deg=0.0, pixel_noise=1.0)
+    vo = VisualOdometry(c, cam)
+    st = [vo.process(s.frame, s.t, s.attitude, s.altitude).status for s in seq]
+    assert Status.FROZEN not in st and st[-1] is Status.OK
 
 
 def test_fixed_step_policy_and_estimators(world):
@@ -430,3 +486,105 @@ def test_coarse_pass_subset_stays_inside_the_view(world, monkeypatch):
     assert calls.count(32) >= 100 and len(calls) == 2 * calls.count(32), calls[:12]
     e, truth = res[-1]
     assert float(np.linalg.norm(e.position[:2] - truth[:2])) < 0.005 * path_length(seq)
+
+
+def test_surf_keypoints_snap_to_pixels_lk_can_track():
+    """A SURF keypoint sits at a blob centre, where the gradient vanishes; snap_to_corners moves
+    it within its radius to the pixel whose structure tensor is best conditioned (the smaller
+    eigenvalue is largest there), never further than the radius."""
+    import cv2
+
+    from companion.core.odometry.klt import min_eigenvalue, snap_to_corners
+    img = np.full((120, 160), 60, np.uint8)
+    centres = np.array([[30.0, 40.0], [90.0, 70.0], [130.0, 30.0]])
+    for x, y in centres:
+        cv2.circle(img, (int(x), int(y)), 10, 200, -1)
+    img = cv2.GaussianBlur(img, (0, 0), 2.0)
+    # the structure tensor's smaller eigenvalue, from the gradients' moments over 9 x 9 px
+    gx = cv2.Sobel(img, cv2.CV_64F, 1, 0, ksize=3)
+    gy = cv2.Sobel(img, cv2.CV_64F, 0, 1, ksize=3)
+    a, b, c = (cv2.boxFilter(m, -1, (9, 9), normalize=False) for m in (gx * gx, gx * gy, gy * gy))
+    eig = 0.5 * (a + c) - np.sqrt((0.5 * (a - c)) ** 2 + b * b)
+    ev = min_eigenvalue(img, 9)
+    assert np.allclose(ev / ev.max(), eig / eig.max(), atol=1e-4)     # = it, up to a factor
+    eig = ev
+    radius = np.array([12, 12, 14])
+    p, v = snap_to_corners(eig, centres, radius)
+    for i, (x, y) in enumerate(centres):
+        assert eig[int(y), int(x)] < 0.05 * v[i]                  # the centre: ill-conditioned
+        assert np.all(np.abs(p[i] - centres[i]) <= radius[i])
+        r = radius[i]
+        assert v[i] == pytest.approx(eig[int(y) - r:int(y) + r + 1, int(x) - r:int(x) + r + 1].max())
+
+
+def test_default_tracks_adaptive_surf_keyframes_and_reports_the_threshold(world):
+    """The default VO detects adaptive SURF on its keyframes (N in the [adaptive] band, the
+    eq. 2 threshold reported on every frame) and tracks those keypoints with KLT."""
+    c = cfg()
+    assert c.odometry.tracker == "klt" and c.odometry.klt.points == "surf"
+    cam = Camera.from_config(c.camera)
+    seq = make_flight("line", 90, cam, world, seed=1, speed=6.0, altitude=22.0, tilt_deg=6.0,
+                      yaw_rate_dps=8.0)
+    res = run(VisualOdometry(c, cam), seq)
+    assert all(e.status.has_position for e, _ in res)
+    kfs = [e for e, _ in res if e.keyframe]
+    assert len(kfs) >= 2
+    ad = c.adaptive
+    assert all(ad.range_min <= e.features <= ad.range_max for e in kfs), [e.features for e in kfs]
+    assert all(e.threshold > 0 for e, _ in res)
+    from companion.tools.replay import threshold_kind
+    assert threshold_kind(VisualOdometry(c, cam)) == "Hessian threshold"
+    e, truth = res[-1]
+    assert float(np.linalg.norm(e.position[:2] - truth[:2])) < 0.004 * path_length(seq)
+
+
+def test_keyframe_detects_again_when_its_adaptive_detection_ends_below_the_band(world):
+    """A keyframe's adaptive SURF detection whose in-frame passes run out below the band (its
+    threshold set for another view: the first keyframe after a take-off) detects again from the
+    lowered threshold, until N is in the band (or the floor, or a few tries); one pass alone
+    would have left the keyframe with too few points to track."""
+    from companion.core.odometry.features import make_detector
+    from companion.core.odometry.keyframe import make_keyframe
+    from companion.core.odometry.klt import KltTracker
+    c = Config().replace(adaptive={"initial": 3000.0, "max_iterations": 3})
+    cam = Camera.from_config(c.camera)
+    frame = make_flight("hover", 1, cam, world, seed=2, altitude=22.0)[0].frame
+    mask = np.full(frame.shape, 255, np.uint8)
+    one = make_detector(c).detect_and_describe(frame, mask, describe=False)
+    assert one.n < c.adaptive.range_min                  # one detection: below the band
+    det = make_detector(c)
+    klt = KltTracker(c.odometry.klt, c.odometry.estimator, c.odometry.inlier_px)
+    kf, feats = make_keyframe(0, frame, mask, 0.0, (0, 0), 22.0, np.zeros(2), 1e-6, 0.0,
+                              c.odometry, det, klt)
+    assert kf is not None and feats.n > one.n and feats.threshold < one.threshold
+    assert feats.n >= c.adaptive.range_min or feats.threshold <= c.adaptive.h_min
+    orb = make_detector(Config().replace(odometry={"detector": "orb"}))
+    assert not orb.short(orb.detect_and_describe(frame, mask, describe=False))
+
+
+
+def test_view_ncc_is_the_ncc_over_the_common_view(world):
+    """photometric.view_ncc (cv2 masked means; the keyframe's reduced view passed in once per
+    keyframe) is the plain NCC over the 1/4 views' common pixels, eroded by one pixel."""
+    import cv2
+
+    from companion.core.odometry.photometric import reduce, view_ncc
+    cam = Camera.from_config(Config().camera)
+    kf = make_flight("hover", 1, cam, world, seed=5, altitude=22.0)[0].frame.copy()
+    kf[:, :70] = 0                                               # outside the view
+    rng = np.random.default_rng(2)
+    for noise in (False, True):
+        H = np.array([[1.02, 0.03, 12.0], [-0.02, 0.99, -7.0], [2e-5, -1e-5, 1.0]])
+        cur = (rng.integers(0, 256, kf.shape, dtype=np.uint8) if noise
+               else cv2.warpPerspective(kf, H, (kf.shape[1], kf.shape[0])))
+        a = cv2.resize(kf, (kf.shape[1] // 4, kf.shape[0] // 4), interpolation=cv2.INTER_AREA)
+        b = cv2.resize(cur, (cur.shape[1] // 4, cur.shape[0] // 4), interpolation=cv2.INTER_AREA)
+        S = np.diag([4.0, 4.0, 1.0])
+        bw = cv2.warpPerspective(b, np.linalg.inv(S) @ H @ S, (a.shape[1], a.shape[0]),
+                                 flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+        valid = cv2.erode(((a > 0) & (bw > 0)).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        x, y = a[valid] - a[valid].mean(), bw[valid] - bw[valid].mean()
+        want = float((x * y).sum() / np.sqrt((x * x).sum() * (y * y).sum()))
+        got = view_ncc(kf, cur, H, kf_small=reduce(kf))
+        assert got == pytest.approx(want, abs=1e-5) and got == pytest.approx(view_ncc(kf, cur, H))
+        assert (got < 0.2) if noise else (got > 0.9)

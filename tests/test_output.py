@@ -341,6 +341,18 @@ def test_landed_hold_sends_the_held_pose_while_disarmed_or_on_the_ground():
     assert all(d.sent == "vpe" and d.send.covariance[0] == pytest.approx(0.09) for d in ds)
 
 
+def test_the_landed_hold_before_any_vo_pose_carries_the_autopilots_yaw_as_it_is_now():
+    """Before the VO has a heading the held origin goes out with the autopilot's yaw of each
+    message (not 0 before the first ATTITUDE, nor the first one frozen): an autopilot that fuses
+    our yaw (PX4 EKF2_EV_CTRL yaw) must not be pulled to another heading on the ground."""
+    p = policy(landed_settle_mps=0.0)
+    yaws = [float("nan")] * 3 + [0.3] * 5 + [0.35] * 5          # no ATTITUDE yet, then a slow turn
+    ds = [step(p, estimate(t, status=Status.BAD_ALTITUDE), t, on_ground=True, attitude_yaw=y)
+          for t, y in zip(frames(0.0, len(yaws)), yaws)]
+    sent = [d.send.yaw for d in ds]
+    assert sent[:3] == [0.0] * 3 and sent[3:8] == [0.3] * 5 and sent[8:] == [0.35] * 5
+
+
 # --------------------------------------------------------------------------- fill
 def _run_fill(p, results, until, latency_s=0.012, on_estimate_kw=None):
     """The service's fill loop in simulated time: results (capture times, handled 10 ms later)

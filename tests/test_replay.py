@@ -216,12 +216,15 @@ def test_end_to_end_rendered_flight_real_vo(tmp_path, capsys):
     assert m["path_length_m"] > 10
     assert m["ate_rmse_m"] < 0.5 and m["final_drift_m"] < 0.6 and m["max_frame_error_m"] < 0.5
     assert 1 <= m["keyframes"] < 40
+    # the default's N is an adaptive SURF count: its band goes with it (shaded in the plot)
+    assert m["threshold_kind"] == "Hessian threshold" and m["adaptive_band"] == [700, 1300]
     est = np.loadtxt(tmp_path / "vo" / "estimate.tum")
     assert len(est) == m["frames"] - m["frames_lost"]
     assert (tmp_path / "vo" / "trajectory.png").stat().st_size > 20_000
     # the baseline runs over the same flight
     assert main(["replay", str(flight), "--baseline", "--json", "--no-plot"]) == 0
     mb = json.loads(capsys.readouterr().out)
+    assert "adaptive_band" not in mb
     assert mb["vo"] == "baseline" and mb["frames"] == 81 and math.isfinite(mb["ate_rmse_m"])
     assert (flight / "replay-baseline" / "estimate.tum").is_file()
 

@@ -278,9 +278,14 @@ def test_autopilot_reboot_rerequests_streams_and_bumps_reset_counter():
         holder["n_req"] = n_req
         await asyncio.get_running_loop().run_in_executor(None, peer.reboot, 5.0, 0.5)
         holder["boot0"] = peer.boot0
-        await until(lambda svc: svc.stats["reboots"] >= 1 and n_msgs(peer, "COMMAND_LONG") > n_req
+
+        def done(svc):
+            if abs(svc.clock.offset() - peer.boot0) < 1e-3:
+                holder["converged"] = True
+            return (svc.stats["reboots"] >= 1 and n_msgs(peer, "COMMAND_LONG") > n_req
                     and any(m.usec / 1e6 < 100 for m in peer.msgs("VISION_POSITION_ESTIMATE"))
-                    and abs(svc.clock.offset() - peer.boot0) < 1e-3)(svc)
+                    and abs(svc.clock.offset() - peer.boot0) < 1e-3)
+        await until(done)(svc)
     try:
         svc = run_service(make_cfg(peer), StandIn(), during)
         assert svc.stats["reboots"] == 1
@@ -288,7 +293,10 @@ def test_autopilot_reboot_rerequests_streams_and_bumps_reset_counter():
         vpe = peer.msgs("VISION_POSITION_ESTIMATE")
         after = [m for m in vpe if m.usec / 1e6 < 100]                      # new boot time base
         assert after and {m.reset_counter for m in after} == {1}
-        assert abs(svc.clock.offset() - holder["boot0"]) < 1e-3
+        # the clock converged on the new boot to 1 ms; by the end of the run a later TIMESYNC
+        # round trip stretched by a busy machine may have moved it by a few ms (2.9 ms seen at
+        # load 18): still the new boot's time base (the old one was ~295 s away)
+        assert holder.get("converged") and abs(svc.clock.offset() - holder["boot0"]) < 1.0
     finally:
         peer.close()
 

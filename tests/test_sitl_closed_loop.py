@@ -56,6 +56,23 @@ def stop(p, sig=signal.SIGTERM, wait=10.0):
     return p.returncode
 
 
+def fly_short_mission(tmp, *autopilot):
+    """The sim and the companion (both told ``autopilot``, e.g. ``--autopilot px4``) fly the short
+    mission in lockstep; both must exit 0. Returns the sim's metrics.json and the two processes."""
+    pm, pz = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
+    sim, slog = start_sim(tmp, pm, pz, "--mission", "short", "--seconds", "90", *autopilot)
+    comp, clog = start_companion(tmp, pm, pz, *autopilot)
+    try:
+        sim.wait(540)                       # lockstep: slower on a busy machine, same flight
+    finally:
+        stop(sim, signal.SIGINT, 20)
+        rc_comp = stop(comp)
+        slog.close(), clog.close()
+    assert sim.returncode == 0, (tmp / "sim.log").read_text()[-2000:]
+    assert rc_comp == 0
+    return json.loads((tmp / "out" / "metrics.json").read_text()), sim, comp
+
+
 def alive(pid):
     try:
         os.kill(pid, 0)
@@ -69,18 +86,7 @@ def alive(pid):
 
 
 def test_closed_loop_short_mission_flies_on_vision(tmp_path):
-    pm, pz = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
-    sim, slog = start_sim(tmp_path, pm, pz, "--mission", "short", "--seconds", "90")
-    comp, clog = start_companion(tmp_path, pm, pz)
-    try:
-        sim.wait(540)                       # lockstep: slower on a busy machine, same flight
-    finally:
-        stop(sim, signal.SIGINT, 20)
-        rc_comp = stop(comp)
-        slog.close(), clog.close()
-    assert sim.returncode == 0, (tmp_path / "sim.log").read_text()[-2000:]
-    assert rc_comp == 0
-    m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    m, sim, comp = fly_short_mission(tmp_path)
     # flew the mission on its own estimate, fed by the companion's vision only
     assert m["nav"] == "ekf" and m["mission_complete"]
     assert m["waypoints_reached"] >= 2
@@ -110,6 +116,28 @@ def test_closed_loop_short_mission_flies_on_vision(tmp_path):
     for f in ("groundtruth.tum", "estimate.tum", "vo.tum", "truth.npz", "track.png"):
         assert (tmp_path / "out" / f).stat().st_size > 0
     assert not alive(sim.pid) and not alive(comp.pid)
+
+
+def test_px4_stand_in_flies_on_vision_to_the_ground_without_a_failsafe(tmp_path):
+    """The stand-in in PX4 mode (issue 16) and the companion told so: PX4's land detector on the
+    EKF's velocities, EKF2's dead reckoning with its blind-land failsafe after 5 s without a
+    position (also on the climb and at touch-down), PX4's own TIMESYNC; the companion's usec on
+    its own clock. The service must keep the autopilot fed near the ground (a held pose with a
+    growing sigma, then the landed hold) without fighting the land detector."""
+    m, sim, comp = fly_short_mission(tmp_path, "--autopilot", "px4")
+    assert m["autopilot"] == "px4" and m["nav"] == "ekf"
+    # no blind land, and the mission ended by PX4's land detector disarming
+    assert m["failsafe"] == "" and m["mission_complete"]
+    # one landing and one take-off: the landed hold did not make the EKF jump (a take-off)
+    ld = m["land_detector"]
+    assert ld["landings"] == 1 and ld["takeoffs"] == 1, ld
+    # vision all the way down: never more than a few frames without an estimate (0.1 s each)
+    v = m["vision"]
+    assert v["gap_max_s"] < 1.0 and v["gap_max_below_3m_s"] < 1.0, v
+    assert v["fused"] > 150 and m["link"]["malformed"] == 0 and m["link"]["non_monotonic"] == 0
+    # and it flew the mission on it (ArduPilot's test above: 0.12 m mean, landing 0.26 m)
+    assert m["waypoints_reached"] == m["waypoints_total"]
+    assert m["estimator_error_m"]["mean"] < 0.5 and m["landing_error_m"] < 1.0
 
 
 def test_sim_without_companion_says_what_is_missing(tmp_path):

@@ -117,7 +117,9 @@ def test_realtime_short_mission_drops_counted_estimates_arrive_exit_clean(tmp_pa
 
 
 def test_realtime_ctrl_c_stops_both_and_keeps_outputs(tmp_path):
-    p, logs = _start(tmp_path)
+    # the square, not the short mission: the Ctrl-C comes a few estimates into the flight, and
+    # on a busy machine the short mission's 40 s could be over by then (it once was, at load ~6)
+    p, logs = _start(tmp_path, "--mission", "square")
     try:
         t_end = time.monotonic() + 300
         # wait until the vehicle flies (the progress bar shows a waypoint phase)
@@ -128,8 +130,10 @@ def test_realtime_ctrl_c_stops_both_and_keeps_outputs(tmp_path):
         # ... and the companion has processed frames in flight (its flight log, in the run's
         # folder until the demo ends), rather than a fixed sleep
         n0 = _est_records(tmp_path)
+        t_seen = time.monotonic()
         while time.monotonic() < t_end and p.poll() is None and _est_records(tmp_path) < n0 + 5:
             time.sleep(0.2)
+        n1, t_int = _est_records(tmp_path), time.monotonic()
         assert p.poll() is None, (tmp_path / "demo.err").read_text()[-2000:]
         os.kill(p.pid, signal.SIGINT)
         rc = p.wait(180)                   # stops by itself (a hang guard, not a speed check)
@@ -137,7 +141,10 @@ def test_realtime_ctrl_c_stops_both_and_keeps_outputs(tmp_path):
         _stop(p)
         for f in logs:
             f.close()
-    assert rc == 130
+    # (the message says what the waits saw if it fails)
+    assert rc == 130, (f"exit {rc}; estimates in the flight log {n0} when flying was seen, {n1} "
+                       f"{t_int - t_seen:.1f} s later at the Ctrl-C; demo.err: "
+                       + (tmp_path / "demo.err").read_text(errors="replace")[-1500:])
     m = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert m["clock"] == "realtime" and m["stop_reason"] == "interrupted"
     assert m["frames"]["published"] > 0 and m["frames"]["answered"] > 0

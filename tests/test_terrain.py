@@ -8,8 +8,18 @@ import pytest
 from sim.terrain import OrthoTerrain, ProceduralTerrain
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _generator_only():
+    """The on-disk tile cache off here (sim/tile_store.py, tested in test_tile_store.py): these
+    tests are of the generator (made twice, made again after an eviction), not of the cache."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("COMPANION_SIM_TILE_CACHE", "off")
+        yield
+
+
 @pytest.fixture(scope="module")
 def world():
+    assert ProceduralTerrain(seed=5).store is None
     return ProceduralTerrain(seed=5)
 
 

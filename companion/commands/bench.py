@@ -17,6 +17,7 @@ BENCHES = {
     "clock": "clock mapping error against a drifting / ArduPilot-back-dated autopilot peer",
     "vectorize": "which numba kernel loops LLVM vectorises here and on Pi cores (Cortex-A72/A76)",
     "dashboard": "companion dashboard: N vehicles at H Hz, lag publish -> page, server CPU/RSS",
+    "faults": "issue 13: faults, fuzz, overload, soak, power cut against companion run; wrong estimates",
 }
 
 

@@ -38,6 +38,7 @@ _STATUS_WHY = {
     "blank": "the frames are empty, uniform or without texture",
     "bad_frame": "the frames have the wrong size or dtype for camera.yaml, or NaN pixels",
     "bad_time": "frame times do not increase",
+    "frozen": "the same image repeated while time goes on: a stuck camera or driver buffer",
     "lost": "too few features matched between frames",
 }
 

@@ -362,13 +362,18 @@ class OutputPolicy:
                 pose = dict(pos=np.array(g.pos, float), yaw=g.yaw, reset=g.reset,
                             sigma0=math.sqrt(max(float(g.cov[0]), float(g.cov[6]), 0.0)))
             else:
-                yaw = attitude_yaw if math.isfinite(attitude_yaw) else 0.0
-                pose = dict(pos=np.zeros(3), yaw=yaw, reset=self._reset(est.reset_counter))
+                pose = dict(pos=np.zeros(3), yaw=0.0, reset=self._reset(est.reset_counter),
+                            follow_yaw=True)
             pose["t0"] = t_vo
             self._landed_pose = pose
             d.events.append(("info", f"vehicle landed/disarmed: holding the pose "
                                      f"{np.round(pose['pos'], 2).tolist()} "
                                      f"(sigma {self.oc.landed_sigma_m:g} m)"))
+        if self._landed_pose.get("follow_yaw") and math.isfinite(attitude_yaw):
+            # before any VO heading: the autopilot's own, at every message (an autopilot that
+            # fuses our yaw, PX4 EKF2_EV_CTRL yaw, is not pulled anywhere; a yaw of 0 fixed at
+            # the first message, before any ATTITUDE, turned its heading to 0)
+            self._landed_pose["yaw"] = attitude_yaw
         return self._landed_pose
 
     def _tracked(self, est, d, now, t_local, t_vo, usec, roll, pitch, altitude,

@@ -47,6 +47,7 @@ class Status(enum.Enum):
     NO_ATTITUDE = "no_attitude"      # attitude missing or NaN
     BAD_ALTITUDE = "bad_altitude"    # altitude <= 0, NaN or implausible
     BAD_TIME = "bad_time"            # timestamp not after the previous one
+    FROZEN = "frozen"                # the same image again while time goes on (a stuck camera)
 
     @property
     def has_position(self) -> bool:

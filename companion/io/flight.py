@@ -36,6 +36,7 @@ from companion.core.geometry import Camera
 
 __all__ = [
     "FlightFormatError",
+    "check_flight_target",
     "Georef",
     "read_georef",
     "Telemetry",
@@ -243,7 +244,11 @@ def _read_camera(p: Path) -> Camera:
         node = yaml.compose(text)
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:
-        raise FlightFormatError(p, _yaml_line(e), f"not valid YAML: {e}") from None
+        # one line: the problem and its column (PyYAML's message spans several, with a caret)
+        mark = getattr(e, "problem_mark", None)
+        what = " ".join(str(x) for x in (getattr(e, "context", None), getattr(e, "problem", None)) if x)
+        where = f" (column {mark.column + 1})" if mark is not None else ""
+        raise FlightFormatError(p, _yaml_line(e), f"not valid YAML: {what or e}{where}") from None
     if not isinstance(data, dict):
         raise FlightFormatError(p, 1, "expected a mapping of keys (width: 640, fx: 500.0, ...)")
     lines = {}
@@ -498,6 +503,15 @@ def quat_xyzw_from_euler(roll, pitch, yaw) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------
+def check_flight_target(out_dir: str | os.PathLike, overwrite: bool = False) -> None:
+    """FileExistsError if ``out_dir`` already holds a flight (frames.csv) and not ``overwrite``:
+    what :class:`FlightWriter` refuses, for a caller to check before any costly work."""
+    root = Path(out_dir)
+    if (root / "frames.csv").exists() and not overwrite:
+        raise FileExistsError(f"{root} already holds a flight (frames.csv); choose another "
+                              "folder or pass overwrite=True")
+
+
 class FlightWriter:
     """Write a flight folder incrementally (every row is flushed to disk as it comes, so a crash
     loses at most the current frame). Use as a context manager or call :meth:`close`.
@@ -514,9 +528,7 @@ class FlightWriter:
         if not 1 <= int(jpeg_quality) <= 100:
             raise ValueError(f"FlightWriter: jpeg_quality = {jpeg_quality}; use 1..100")
         self.root = Path(out_dir)
-        if (self.root / "frames.csv").exists() and not overwrite:
-            raise FileExistsError(f"{self.root} already holds a flight (frames.csv); choose another "
-                                  "folder or pass overwrite=True")
+        check_flight_target(self.root, overwrite)
         (self.root / "frames").mkdir(parents=True, exist_ok=True)
         if overwrite:
             for old in (self.root / "frames").glob("frame_*"):
@@ -536,8 +548,10 @@ class FlightWriter:
                 + yaml.safe_dump(georef.to_dict(), sort_keys=False))
         self._frames = open(self.root / "frames.csv", "w", newline="")
         self._frames.write("t,file\n")
+        self._frames.flush()
         self._tel = open(self.root / "telemetry.csv", "w", newline="")
         self._tel.write("t,roll,pitch,yaw,altitude\n")
+        self._tel.flush()
         self._gt = None
         self.n_frames = 0
         self._closed = False
@@ -584,6 +598,7 @@ class FlightWriter:
             raise ValueError("FlightWriter.add_telemetry: give roll, pitch and yaw together or none")
         self._tel.write(f"{float(t):.6f},{cell(roll, '.8f')},{cell(pitch, '.8f')},"
                         f"{cell(yaw, '.8f')},{cell(altitude, '.4f')}\n")
+        self._tel.flush()       # a process killed mid-flight leaves a readable folder
 
     def add_groundtruth(self, t: float, position_ned, quat_xyzw) -> None:
         """One ground-truth pose: position (3,) NED m, body attitude quaternion (4,) qx qy qz qw."""

@@ -25,6 +25,12 @@ def zenoh_config(listen: Sequence[str], connect: Sequence[str] = (), mode: str =
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
+    # shared memory stays on (zenoh 1.x's default): 640x480 frames from a publisher on this host
+    # go through it instead of TCP fragments, which a busy receiver can make a DROP publisher
+    # lose (issue 13: with it off, a lockstep fault flight lost a frame). Its known cost
+    # (eclipse-zenoh/zenoh#2787, #1700): a receiver keeps each sender session's pool mapped
+    # after that sender is gone -- 16 MiB and one fd per reconnect of the frame publisher
+    # (docs/reliability.md).
     return conf
 
 

@@ -55,12 +55,17 @@ class AttitudeFeed:
         self.last_yaw = float("nan")
         self._last_att_tb: float | None = None      # time_boot_ms of the latest ATTITUDE, s
         self._last_ahrs2_tb: float | None = None
-        self.stats = dict(att_rejected=0)
+        self.max_rate = math.radians(cfg.attitude.max_rate_dps)
+        self.step_confirm_s = cfg.attitude.step_confirm_s
+        self._prev_rx: tuple | None = None          # (t, roll, pitch) of the last sample received
+        self._step_since: float | None = None       # time of the first sample of a glitch
+        self.stats = dict(att_rejected=0, att_steps=0)
 
     def reset(self) -> None:
         """The autopilot rebooted: its boot time restarted."""
         self.buffer.clear()
         self.imu.reset()
+        self._prev_rx = self._step_since = None
 
     def tilt_rate(self, t_ap: float, h: float = 0.02) -> float:
         """|d(roll, pitch)/dt| (rad/s) around autopilot time ``t_ap`` (0 when unknown)."""
@@ -102,8 +107,32 @@ class AttitudeFeed:
                 a = self.imu.attitude(yaw=self.last_yaw)
                 self._push(tb, a.roll, a.pitch, a.yaw)
 
+    def _stepped(self, t: float, roll: float, pitch: float) -> bool:
+        """A jump between two consecutive samples faster than ``[attitude] max_rate_dps`` (a
+        20 deg step in one 20 ms sample is 1000 deg/s) starts a glitch: the samples are dropped
+        until a jump back (the glitch ended) or until the jumped values have lasted
+        ``step_confirm_s`` (a real step). A rectification with a glitched attitude sends a
+        wrongly de-tilted position."""
+        prev, self._prev_rx = self._prev_rx, (t, roll, pitch)
+        if self.max_rate <= 0 or prev is None or t <= prev[0]:
+            return self._step_since is not None
+        d = math.hypot(math.remainder(roll - prev[1], math.tau),
+                       math.remainder(pitch - prev[2], math.tau))
+        jump = d > self.max_rate * (t - prev[0])
+        if self._step_since is None:
+            if not jump:
+                return False
+            self._step_since = t                    # a glitch starts
+        elif jump or t - self._step_since >= self.step_confirm_s:
+            self._step_since = None                 # it ended (jumped back), or it is real
+            return False
+        self.stats["att_steps"] += 1
+        return True
+
     def _push(self, t, roll, pitch, yaw) -> None:
         if t is None:
+            return
+        if self._stepped(t, roll, pitch):
             return
         try:
             self.buffer.push(t, roll, pitch, yaw)

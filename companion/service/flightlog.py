@@ -43,7 +43,7 @@ import time
 from pathlib import Path
 from typing import Iterator
 
-__all__ = ["FlightLog", "read_log", "export_tum", "log_files"]
+__all__ = ["FlightLog", "read_log", "export_tum", "log_files", "last_sent"]
 
 _STOP = object()
 
@@ -210,6 +210,29 @@ def read_log(path: str | os.PathLike, kinds: tuple[str, ...] | None = None) -> I
                     continue
                 if kinds is None or rec.get("k") in kinds:
                     yield rec
+
+
+def last_sent(path: str | os.PathLike, tail_bytes: int = 1 << 18) -> dict | None:
+    """The last ``est`` record of the newest log in ``path`` (a directory) that put something
+    on the wire (``sent`` set), read from the file's last ``tail_bytes``; None when there is no
+    log or no such record. What a restarted service continues from (its reset_counter, its
+    last position); a line cut by a power loss is skipped."""
+    for f in reversed(log_files(path) if Path(path).is_dir() else []):
+        try:
+            with open(f, "rb") as fh:
+                fh.seek(0, os.SEEK_END)
+                fh.seek(max(0, fh.tell() - tail_bytes))
+                lines = fh.read().decode("utf-8", errors="replace").splitlines()
+        except OSError:
+            continue
+        for line in reversed(lines):
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if rec.get("k") == "est" and rec.get("sent"):
+                return rec
+    return None
 
 
 def export_tum(path: str | os.PathLike, out: str | os.PathLike, sent_only: bool = False) -> int:

@@ -2,8 +2,10 @@
 
 :class:`MavlinkOut` encodes a :class:`companion.core.output.Send` (decided by the output policy)
 as VISION_POSITION_ESTIMATE, plus VISION_SPEED_ESTIMATE (``[output] speed``, when the estimate has
-a velocity) and ODOMETRY (``[output] odometry``), all with the same ``usec``; queues STATUSTEXT at
-most one per ``[output] statustext_interval_s`` (the newest pending text wins); and sends our
+a velocity) and ODOMETRY (``[output] odometry``), all with the same ``usec``; sends STATUSTEXT at
+most one per ``[output] statustext_interval_s`` (pending texts wait in a queue with one place per
+topic, the text's first two words: a newer "companion: VO …" replaces an older one still waiting,
+but never a waiting "companion: clock …"); and sends our
 HEARTBEAT as an onboard controller. ``send(msg) -> bool`` is the link's.
 """
 from __future__ import annotations
@@ -29,7 +31,7 @@ class MavlinkOut:
         self.statustext_interval_s = output.statustext_interval_s
         self._send = send
         self._event = event
-        self._status_pending: tuple[int, str] | None = None
+        self._status_pending: dict[str, tuple[int, str]] = {}     # topic -> (severity, text)
         self._status_last = -1e9
         self.stats = dict(statustext=0)
 
@@ -62,20 +64,24 @@ class MavlinkOut:
                                                0, 0, state, 3))
 
     def statustext(self, severity: int, text: str, force: bool = False) -> None:
-        """Queue a STATUSTEXT (50 characters at most) and send it unless one went out less than
-        ``statustext_interval_s`` ago (then :meth:`flush_status` sends it later)."""
-        self._status_pending = (severity, text[:50])
+        """Queue a STATUSTEXT (50 characters at most) and send the oldest waiting one unless one
+        went out less than ``statustext_interval_s`` ago (then :meth:`flush_status` sends it
+        later). A text replaces a waiting one of its topic (its first two words) only: a burst of
+        VO state changes cannot push a clock or camera warning out."""
+        topic = " ".join(text.split()[:2])
+        self._status_pending[topic] = (severity, text[:50])     # keeps the topic's place in line
         self.flush_status(force)
 
     def flush_status(self, force: bool = False) -> None:
-        if self._status_pending is None:
+        """Send the oldest waiting text if the interval allows (``force``: regardless)."""
+        if not self._status_pending:
             return
         now = time.monotonic()
         if not force and now - self._status_last < self.statustext_interval_s:
             return
-        sev, text = self._status_pending
+        topic, (sev, text) = next(iter(self._status_pending.items()))
         if self._send(M.MAVLink_statustext_message(sev, text.encode())):
-            self._status_pending = None
+            del self._status_pending[topic]
             self._status_last = now
             self.stats["statustext"] += 1
             self._event(f"STATUSTEXT: {text}")

@@ -33,6 +33,7 @@ from companion.core.attitude import AttitudeUnavailable
 from companion.core.types import Attitude, Estimate, Status
 
 from .feeds import attitude_at
+from .frames import CLOCK_AUTOPILOT
 
 __all__ = ["FramePipeline", "FrameResult"]
 
@@ -73,6 +74,8 @@ class FramePipeline:
         self.vo_times: deque = deque(maxlen=200)    # (monotonic time, VO ms) of recent results
         self._vo_shift = 0.0
         self._last_t_vo: float | None = None
+        self._last_t_read: float | None = None
+        self.resume: dict | None = None     # the last pose sent before a restart (Service)
         self._stall_reported = False
         self._last_frames = -1
         self._last_change = time.monotonic()
@@ -128,12 +131,21 @@ class FramePipeline:
         else:
             log.info("VO kernels ready in %.1f s", time.monotonic() - t0)
 
-    def _vo_time(self, t_frame: float) -> float:
+    def _vo_time(self, t_frame: float, t_read: float | None = None) -> float:
+        """The frame's time for the VO: its own clock, shifted forward when that clock
+        restarted (an autopilot reboot) -- by the time that passed between the two frames'
+        arrivals (``t_read``, our monotonic clock; at least one frame period), so the VO knows
+        how long it saw nothing (a re-initialisation grows the sigma by it)."""
         t_vo = t_frame + self._vo_shift
         if self._last_t_vo is not None and t_vo < self._last_t_vo - 1.0:
-            self._vo_shift += self._last_t_vo - t_vo + 1.0 / max(self.cfg.frames.fps, 1.0)
+            step = 1.0 / max(self.cfg.frames.fps, 1.0)
+            if t_read is not None and self._last_t_read is not None:
+                step = max(step, t_read - self._last_t_read)
+            self._vo_shift += self._last_t_vo - t_vo + step
             t_vo = t_frame + self._vo_shift
         self._last_t_vo = t_vo if self._last_t_vo is None else max(self._last_t_vo, t_vo)
+        if t_read is not None:
+            self._last_t_read = t_read
         return t_vo
 
     async def run(self, stopping, at_end=None) -> None:
@@ -168,7 +180,9 @@ class FramePipeline:
                 why = "no clock mapping to the autopilot yet (no TIMESYNC answer, no ATTITUDE)"
             altitude, alt_why = self.altitude.at(t_ap, att)
             why = why or alt_why
-            t_vo = self._vo_time(frame.t)
+            t_vo = self._vo_time(frame.t, frame.t_read)
+            if self.resume is not None:
+                self._resume(frame, t_vo)
             t0 = time.perf_counter()
             try:
                 est = await loop.run_in_executor(self.executor, self._process, frame, t_vo, att, altitude)
@@ -183,6 +197,29 @@ class FramePipeline:
                 await self._maybe_fix(loop, frame, est, att)
                 est = self.map_aid.apply(est)
             self.on_result(FrameResult(frame, est, t_local, t_ap, t_vo, att, altitude, why, vo_ms))
+
+    def _resume(self, frame, t_vo: float) -> None:
+        """Before the first frame after a restart: continue the VO from the last pose sent if
+        that was at most ``[output] resume_max_s`` ago on this frame's clock (the autopilot's
+        boot time for frames stamped in it, else our monotonic clock, which a process restart
+        keeps, checked against the wall clock); else (longer, the autopilot or the computer
+        rebooted, an estimator without ``resume``) start from a new origin."""
+        r, self.resume = self.resume, None
+        t_last = r.get("t_ap") if frame.clock == CLOCK_AUTOPILOT else r.get("t")
+        gap = t_vo - t_last if t_last is not None else float("nan")
+        limit = self.cfg.output.resume_max_s
+        ok = 0.0 < gap <= limit and hasattr(self.estimator, "resume")
+        if ok and frame.clock != CLOCK_AUTOPILOT:
+            # our monotonic clock restarts with the computer: the wall clock must agree
+            ok = r.get("wall") is not None and abs(time.time() - r["wall"] - gap) < 5.0
+        if not ok:
+            self._event(f"restart: not continuing from the last pose sent ({gap:.1f} s ago; "
+                        f"[output] resume_max_s {limit:g}): new origin", logging.WARNING)
+            return
+        self.estimator.resume(r["pos"], r["var"], t_last)
+        self._event(f"restart: continuing from the last pose sent {gap:.1f} s ago "
+                    f"(north {r['pos'][0]:.1f} m, east {r['pos'][1]:.1f} m), its sigma grown by "
+                    f"the time in between")
 
     async def _maybe_fix(self, loop, frame, est, att) -> None:
         """Start a fix when one is due: on the map worker (the loop does not wait), or with

@@ -66,6 +66,8 @@ class Service:
         self.cfg = cfg
         self.mc = cfg.mavlink
         self.lockstep = lockstep
+        self._bad_frames = 0            # frames dropped on arrival (bad_size, wire_errors) so far
+        self._bad_said = False
         self.exit_at_end = exit_at_end
         self.estimator = estimator
         self.frames_spec = frames if frames is not None else cfg.frames.source
@@ -138,7 +140,8 @@ class Service:
             self.link.system_id = self.mc.target_system
         if self.cfg.log.dir:
             from companion.core.geometry import Camera
-            from .flightlog import FlightLog
+            from .flightlog import FlightLog, last_sent
+            self._resume_from(last_sent(self.cfg.log.dir))
             try:
                 self.flightlog = FlightLog(self.cfg.log.dir, self.cfg.log.max_bytes, self.cfg.log.fsync_s,
                                            self.cfg.log.keep_files, self.cfg.log.frames_every,
@@ -188,11 +191,26 @@ class Service:
                                       flightlog=self.flightlog, notifier=self.notifier,
                                       telemetry=self.telemetry, map_aid=self._map_factory(),
                                       on_fix=self._on_fix)
+        self.pipeline.resume = getattr(self, "_resume", None)
         try:
             self.source.start()
         except Exception as e:
             raise ServiceError(str(e)) from None
         await self.pipeline.warm_up()
+
+    def _resume_from(self, prev: dict | None) -> None:
+        """A restart (a crash, a power cut) with a flight log: the autopilot's EKF must see a
+        new series, so reset_counter starts one past the last one sent; and the VO continues
+        from the last position sent (the pipeline decides at the first frame, by the time
+        passed: ``[output] resume_max_s``) rather than from a new origin."""
+        if not prev:
+            return
+        self.policy.reset_offset = (int(prev.get("reset") or 0) + 1) & 0xFF
+        self._event(f"restarted after a previous run (last estimate sent: reset_counter "
+                    f"{prev.get('reset')}): reset_counter now starts at {self.policy.reset_offset}")
+        if prev.get("x") is not None and prev.get("y") is not None and prev.get("var"):
+            self._resume = dict(pos=(prev["x"], prev["y"]), var=max(prev["var"][:2]),
+                                t=prev.get("t"), t_ap=prev.get("t_ap"), wall=prev.get("wall"))
 
     def _map_factory(self):
         """None without ``[map] dir``; else a () -> MapAid | None that makes the MapAid once the
@@ -395,6 +413,17 @@ class Service:
             src = self.source
             if self.pipeline is not None and self.pipeline.check_stall(now):
                 self.out.statustext(SEVERITY_WARNING, "companion: camera stalled")
+            if src is not None:
+                # frames that arrive but are dropped (the wrong size or dtype, broken messages):
+                # said once when they start (again after a second without any)
+                bad = src.stats.get("bad_size", 0) + src.stats.get("wire_errors", 0)
+                if bad > self._bad_frames:
+                    if not self._bad_said:
+                        self.out.statustext(SEVERITY_WARNING, "companion: bad camera frames dropped")
+                    self._bad_said = True
+                else:
+                    self._bad_said = False
+                self._bad_frames = bad
             said = self.timesync.check()
             if said is not None:
                 # the clock's source or fit changed: log, flight log and (not in lockstep, whose

@@ -2,7 +2,7 @@
 
 :func:`plot_trajectory` writes trajectory.png: the estimate(s) over the ground truth seen from
 above, and over time the position error, the feature count N with the detector's threshold (the
-Hessian threshold, or the Shi-Tomasi quality level with the KLT default; and keyframes), and the
+Hessian threshold with the adaptive band shaded, or the Shi-Tomasi quality level; keyframes), and the
 altitude. Several runs (our VO and the baseline) share one figure.
 """
 from __future__ import annotations
@@ -62,8 +62,10 @@ def plot_trajectory(path, runs, groundtruth=None, title: str = "") -> Path:
         Pm = P.copy()
         Pm[~ok] = np.nan
         extra = ""
-        if m and "final_drift_pct" in m:
-            extra = f" (drift {m['final_drift_m']:.2f} m = {m['final_drift_pct']:.2f} %)"
+        if m and "final_drift_xy_pct" in m:        # the top view is horizontal: so is its drift
+            extra = f" (drift {m['final_drift_xy_m']:.2f} m = {m['final_drift_xy_pct']:.3f} %)"
+        elif m and "final_drift_pct" in m:
+            extra = f" (3-D drift {m['final_drift_m']:.2f} m = {m['final_drift_pct']:.2f} %)"
         ax_top.plot(Pm[:, 1], Pm[:, 0], color=c, lw=1.2, label=f"{label}{extra}")
         kf = res.keyframes & ok
         ax_top.plot(P[kf, 1], P[kf, 0], ".", color=c, ms=3, alpha=0.6)
@@ -112,8 +114,11 @@ def plot_trajectory(path, runs, groundtruth=None, title: str = "") -> Path:
             ax_h.plot(res.t, res.thresholds, color=c, lw=0.8, ls="--", alpha=0.8,
                       label=f"{label}: threshold")
     ax_n.set_ylabel("N (ticks: keyframes)")
-    # what the threshold is depends on the tracker: the SURF Hessian threshold, or the KLT
-    # default's Shi-Tomasi quality level (replay_and_evaluate's threshold_kind)
+    bands = {tuple(m["adaptive_band"]) for _, _, m in runs if (m or {}).get("adaptive_band")}
+    for lo, hi in bands:          # eq. 2's target: N of the adaptive SURF detections in [lo, hi]
+        ax_n.axhspan(lo, hi, color="0.85", alpha=0.5, lw=0, label=f"adaptive band [{lo}, {hi}]")
+    # what the threshold is depends on the tracker: the SURF Hessian threshold, or the
+    # Shi-Tomasi quality level (replay_and_evaluate's threshold_kind)
     kinds = sorted({(m or {}).get("threshold_kind") or "threshold" for _, _, m in runs})
     ax_h.set_ylabel(f"{' / '.join(kinds)} (dashed)")
     ax_n.grid(alpha=0.3)
@@ -144,9 +149,13 @@ def plot_trajectory(path, runs, groundtruth=None, title: str = "") -> Path:
     lines = [title]
     for label, res, m in runs:
         if m and "ate_rmse_m" in m:
-            lines.append(f"{label}: ATE {m['ate_rmse_m']:.2f} m ({m['ate_pct']:.2f} %), drift "
-                         f"{m['final_drift_m']:.2f} m ({m['final_drift_pct']:.2f} %), max frame error "
-                         f"{m['max_frame_error_m']:.2f} m, {m.get('keyframes', 0)} keyframes, "
+            # horizontal first (what the VO is judged by); 3-D adds the relief under the vehicle
+            xy = (f"horizontal ATE {m['ate_xy_rmse_m']:.2f} m ({m['ate_xy_pct']:.3f} %), drift "
+                  f"{m['final_drift_xy_m']:.2f} m ({m['final_drift_xy_pct']:.3f} %); "
+                  if "ate_xy_rmse_m" in m else "")
+            lines.append(f"{label}: {xy}3-D ATE {m['ate_rmse_m']:.2f} m ({m['ate_pct']:.2f} %), drift "
+                         f"{m['final_drift_m']:.2f} m, max frame error {m['max_frame_error_m']:.2f} m; "
+                         f"{m.get('keyframes', 0)} keyframes, "
                          f"{m.get('frames_lost', 0)} lost, over {m['path_length_m']:.0f} m")
     fig.suptitle("\n".join(lines), fontsize=10)
     path = Path(path)

@@ -280,7 +280,7 @@ def threshold_kind(vo) -> str:
     """What the per-frame ``threshold`` of this VO's estimates is (for plot labels)."""
     cfg = getattr(vo, "config", None)
     od = getattr(cfg, "odometry", None)
-    if od is None:
+    if od is None or type(vo).__name__ == "BaselineOdometry":    # ORB, no threshold reported
         return "detector threshold"
     if od.tracker == "klt" and od.klt.points == "shi-tomasi":
         return "Shi-Tomasi quality level"
@@ -298,6 +298,9 @@ def replay_and_evaluate(flight, vo, label: str, progress: bool = True, lookahead
     wall = time.perf_counter() - t0
     m: dict = {"vo": label, "vo_class": res.vo_name, "flight": str(flight.root),
                "frames": len(res), "threshold_kind": threshold_kind(vo)}
+    if m["threshold_kind"] == "Hessian threshold":          # N is an adaptive SURF count
+        ad = vo.config.adaptive
+        m["adaptive_band"] = [int(ad.range_min), int(ad.range_max)]
     if flight.groundtruth is not None and res.valid.sum() >= 2:
         m.update(evaluate(res.t, res.positions, res.yaws, flight.groundtruth,
                           statuses=res.statuses, keyframes=res.keyframes))

@@ -17,13 +17,20 @@ class AltitudeFilter:
     ``gate_sigma`` innovation sigmas or ``gate`` (fraction) is a glitch (also a partial
     one: a glitch sample interpolated with a good one at the frame time) and replaced by the
     prediction; after ``max_rejects`` rejections in a row the filter restarts on the reading
-    (a real step of the ground). ``ac``: the [odometry.altitude] config."""
+    (a real step of the ground). ``ac``: the [odometry.altitude] config.
+
+    ``drift`` (m): the cross-check against the image scale -- the innovations (reading - the
+    image's prediction) of the accepted readings, summed with a forgetting time of
+    ``drift_tau_s``. Noise averages out; a rangefinder that is stuck while the images zoom, or
+    biased slowly away from what the images say, adds up: ``drift**2`` goes into the height's
+    sent variance (issue 13: a stuck or drifting reading was sent with a 0.25 m sigma)."""
 
     def __init__(self, ac):
         self.ac = ac
         self.h = float("nan")         # filtered height (m); NaN before the first keyframe
         self.var = float("nan")       # its variance (m^2)
         self.rejects = 0              # readings rejected in a row
+        self.drift = 0.0              # image-scale cross-check (m), see the class docstring
 
     def range_var(self, r: float) -> float:
         """Variance (m^2) of a rangefinder reading of ``r`` m."""
@@ -34,9 +41,10 @@ class AltitudeFilter:
         self.h = reading
         self.var = self.range_var(reading)
 
-    def update(self, reading: float, pred: float, dxy: float) -> tuple[float, bool]:
+    def update(self, reading: float, pred: float, dxy: float, dt: float = 0.0) -> tuple[float, bool]:
         """The height at this frame and whether the reading was rejected. ``pred``: the
-        image-predicted height (m); ``dxy``: the horizontal step since the last frame (m)."""
+        image-predicted height (m); ``dxy``: the horizontal step since the last frame (m);
+        ``dt``: the time since it (s, for ``drift``)."""
         ac = self.ac
         var_r = self.range_var(reading)
         var_p = self.var + (ac.relief * dxy) ** 2 + (ac.scale_noise * pred) ** 2
@@ -54,6 +62,9 @@ class AltitudeFilter:
         if bad:                       # a real step: restart on the reading
             self.h, self.var = reading, var_r
             return reading, False
+        tau = ac.drift_tau_s
+        if tau > 0 and math.isfinite(nu):
+            self.drift = self.drift * math.exp(-max(dt, 0.0) / tau) + nu
         k = var_p / S
         self.h, self.var = pred + k * nu, (1.0 - k) * var_p
         return self.h, False

@@ -77,24 +77,155 @@ def fit_similarity_ls(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 
 
 def fit_homography_ls(src: np.ndarray, dst: np.ndarray) -> np.ndarray | None:
-    """Least-squares homography src -> dst (cv2.findHomography, method 0: normalised DLT + a
-    Levenberg-Marquardt refinement); None if degenerate. src, dst: (N, 2) px, N >= 8; returns
-    (3, 3) with H[2, 2] = 1. Degenerate sets (all points on one line, coincident points) return
-    None: OpenCV then gives H22 = 0 or a non-finite matrix, and a rank test on the source points
-    catches sets OpenCV still fits."""
+    """Least-squares homography src -> dst (:func:`_homography_py`: normalised DLT + Gauss-Newton
+    on the transfer error, a numba kernel); None if degenerate. src, dst: (N, 2) px, N >= 8;
+    returns (3, 3) with H[2, 2] = 1. Degenerate sets (all points on one line, coincident
+    points) return None."""
     if len(src) < 8:
         return None
-    src = np.asarray(src, np.float64)
-    dst = np.asarray(dst, np.float64)
-    for p in (src, dst):                 # need spread in two directions (not one line)
-        c = p - p.mean(0)
-        ev = np.linalg.eigvalsh(c.T @ c)
-        if not np.all(np.isfinite(ev)) or ev[0] <= 1e-9 * max(ev[1], 1e-300):
-            return None
-    H, _ = cv2.findHomography(src, dst, 0)
-    if H is None or not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-12:
+    src = np.ascontiguousarray(src, np.float64)
+    dst = np.ascontiguousarray(dst, np.float64)
+    H = (_homography_nb or _homography_py)(src, dst, 2)
+    if not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-12:
         return None
     return H / H[2, 2]
+
+
+def _normaliser(p):
+    """(3, 3) similarity moving the points' centroid to 0 and their mean distance to sqrt(2)
+    (Hartley, "In Defense of the Eight-Point Algorithm", PAMI 1997)."""
+    n = p.shape[0]
+    mx = my = 0.0
+    for i in range(n):
+        mx += p[i, 0]
+        my += p[i, 1]
+    mx /= n
+    my /= n
+    d = 0.0
+    for i in range(n):
+        d += np.sqrt((p[i, 0] - mx) ** 2 + (p[i, 1] - my) ** 2)
+    d /= n
+    s = np.sqrt(2.0) / d if d > 0 else 1.0
+    T = np.eye(3)
+    T[0, 0] = T[1, 1] = s
+    T[0, 2] = -s * mx
+    T[1, 2] = -s * my
+    return T
+
+
+def _homography_py(src, dst, iters):
+    """Least-squares homography src -> dst: the normalised DLT (the null vector of the 2N x 9
+    design matrix, as the eigenvector of its 9 x 9 normal matrix with the smallest eigenvalue),
+    then ``iters`` Gauss-Newton steps on the forward transfer error sum |H(src) - dst|^2 over
+    the 8 entries of H with H22 = 1 (Hartley and Zisserman, Multiple View Geometry, 2nd ed.,
+    sec. 4.4 and 4.5). NaN entries for a degenerate set (all points on one line, coincident)."""
+    n = src.shape[0]
+    if not (_spread(src) and _spread(dst)):
+        return np.full((3, 3), np.nan)
+    T1 = _normaliser(src)
+    T2 = _normaliser(dst)
+    G = np.zeros((9, 9))
+    r1 = np.zeros(9)
+    r2 = np.zeros(9)
+    for i in range(n):
+        x = T1[0, 0] * src[i, 0] + T1[0, 2]
+        y = T1[1, 1] * src[i, 1] + T1[1, 2]
+        u = T2[0, 0] * dst[i, 0] + T2[0, 2]
+        v = T2[1, 1] * dst[i, 1] + T2[1, 2]
+        r1[0], r1[1], r1[2], r1[3], r1[4], r1[5] = x, y, 1.0, 0.0, 0.0, 0.0
+        r1[6], r1[7], r1[8] = -u * x, -u * y, -u
+        r2[0], r2[1], r2[2], r2[3], r2[4], r2[5] = 0.0, 0.0, 0.0, x, y, 1.0
+        r2[6], r2[7], r2[8] = -v * x, -v * y, -v
+        for a in range(9):
+            for b in range(a, 9):
+                G[a, b] += r1[a] * r1[b] + r2[a] * r2[b]
+    for a in range(9):
+        for b in range(a):
+            G[a, b] = G[b, a]
+    w, V = np.linalg.eigh(G)
+    Hn = np.empty((3, 3))
+    for k in range(9):
+        Hn[k // 3, k % 3] = V[k, 0]
+    H = np.linalg.inv(T2) @ Hn @ T1
+    if H[2, 2] == 0.0:
+        return H * np.nan
+    H = H / H[2, 2]
+    # Gauss-Newton on the 8 free entries (in pixels; the DLT start is close)
+    h = np.empty(8)
+    for k in range(8):
+        h[k] = H[k // 3, k % 3]
+    J = np.empty(8)
+    for _ in range(iters):
+        A = np.zeros((8, 8))
+        g = np.zeros(8)
+        for i in range(n):
+            x, y = src[i, 0], src[i, 1]
+            wd = h[6] * x + h[7] * y + 1.0
+            px = (h[0] * x + h[1] * y + h[2]) / wd
+            py = (h[3] * x + h[4] * y + h[5]) / wd
+            ex, ey = px - dst[i, 0], py - dst[i, 1]
+            # d px / d h, then d py / d h
+            for c in range(2):
+                J[0] = x / wd if c == 0 else 0.0
+                J[1] = y / wd if c == 0 else 0.0
+                J[2] = 1.0 / wd if c == 0 else 0.0
+                J[3] = x / wd if c == 1 else 0.0
+                J[4] = y / wd if c == 1 else 0.0
+                J[5] = 1.0 / wd if c == 1 else 0.0
+                q = px if c == 0 else py
+                J[6] = -q * x / wd
+                J[7] = -q * y / wd
+                e = ex if c == 0 else ey
+                for a in range(8):
+                    g[a] += J[a] * e
+                    for b in range(a, 8):
+                        A[a, b] += J[a] * J[b]
+        for a in range(8):
+            for b in range(a):
+                A[a, b] = A[b, a]
+        dh = np.linalg.solve(A, g)
+        step = 0.0
+        for k in range(8):
+            h[k] -= dh[k]
+            step += dh[k] * dh[k]
+        if step < 1e-24:
+            break
+    for k in range(8):
+        H[k // 3, k % 3] = h[k]
+    H[2, 2] = 1.0
+    return H
+
+
+def _median_rows(a: np.ndarray) -> np.ndarray:
+    """np.median(a, axis=0) of an (N, 2) array, N >= 1 (the same values, without its overhead)."""
+    n = len(a)
+    k = n // 2
+    if n % 2:
+        return np.partition(a, k, axis=0)[k]
+    p = np.partition(a, (k - 1, k), axis=0)
+    return 0.5 * (p[k - 1] + p[k])
+
+
+def _spread(p) -> bool:
+    """The points spread in two directions (not all on one line, not coincident): the smaller
+    eigenvalue of their 2x2 scatter matrix is above 1e-9 of the larger (closed form)."""
+    n = p.shape[0]
+    mx = my = 0.0
+    for i in range(n):
+        mx += p[i, 0]
+        my += p[i, 1]
+    mx /= n
+    my /= n
+    sxx = syy = sxy = 0.0
+    for i in range(n):
+        dx, dy = p[i, 0] - mx, p[i, 1] - my
+        sxx += dx * dx
+        syy += dy * dy
+        sxy += dx * dy
+    m = 0.5 * (sxx + syy)
+    d = np.sqrt(0.25 * (sxx - syy) ** 2 + sxy * sxy)
+    lo, hi = m - d, m + d
+    return np.isfinite(lo) and np.isfinite(hi) and lo > 1e-9 * max(hi, 1e-300)
 
 
 def apply(M: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -209,11 +340,14 @@ try:  # numba is a core dependency; the numpy path only keeps imports working wi
 except ImportError:  # pragma: no cover
     _njit = None
 if _njit is not None:
+    _normaliser = _njit(cache=True, nogil=True)(_normaliser)
+    _spread = _njit(cache=True, nogil=True)(_spread)
+    _homography_nb = _njit(cache=True, nogil=True)(_homography_py)
     _residuals_into = _njit(cache=True, nogil=True)(_residuals_into)
     _sim_ls_masked = _njit(cache=True, nogil=True)(_sim_ls_masked)
     _refine_nb = _njit(cache=True, nogil=True)(_refine_py)
 else:  # pragma: no cover
-    _refine_nb = None
+    _refine_nb = _homography_nb = None
 
 
 def _refine(M, src, dst, gates, min_pts=3):
@@ -268,7 +402,7 @@ def clustered_similarity(src: np.ndarray, dst: np.ndarray, inlier_px: float = 2.
     near = (np.abs(ij[:, 0] - px) <= 1) & (np.abs(ij[:, 1] - py) <= 1)
     if np.count_nonzero(near) < max(2, min_inliers):
         return _failed(n)
-    c = np.median(r[near], axis=0)
+    c = _median_rows(r[near])
     M = P.copy()
     M[:2, 2] += c                                   # correction of the prior's translation
     # verify on all, refine on inliers (loose gate first: the prior's scale/rotation may be off)

@@ -73,8 +73,8 @@ def check_input(frame, t, attitude, altitude, width: int, height: int, blank_std
     if not math.isfinite(altitude) or altitude <= 0.0:
         return Rejected(t, Status.BAD_ALTITUDE, f"altitude {altitude} m must be a finite "
                         "number > 0 (above ground)")
-    small = frame[::8, ::8]
-    if float(small.std()) < blank_std:
-        return Rejected(t, Status.BLANK, f"frame is uniform (grey std {small.std():.2f} < "
+    sd = float(cv2.meanStdDev(frame[::8, ::8])[1][0, 0])
+    if sd < blank_std:
+        return Rejected(t, Status.BLANK, f"frame is uniform (grey std {sd:.2f} < "
                         f"blank_std {blank_std})")
     return FrameInput(frame, t, att, altitude)

@@ -10,10 +10,15 @@ import numpy as np
 
 from .estimators import Fit, apply
 from .features import Features, shi_tomasi
-from .klt import KltImages, KltTracker, spread
+from .klt import KltImages, KltTracker, min_eigenvalue, snap_to_corners, spread
 from .tilt import TiltRegression
 
-__all__ = ["KeyFrame", "make_keyframe", "keyframe_due"]
+__all__ = ["KeyFrame", "make_keyframe", "keyframe_due", "SNAP_SCALE"]
+
+# KLT on SURF keypoints: each point moves to the best-conditioned pixel within this many SURF
+# scales s of it (a blob's rim is ~1 s from its centre; 2 s also reaches the structure around it)
+SNAP_SCALE = 2.0
+_DETECT_TRIES = 4
 
 
 @dataclass
@@ -35,23 +40,46 @@ class KeyFrame:
 
 def make_keyframe(index: int, image: np.ndarray, vmask: np.ndarray, t: float, pos, alt: float,
                   rho_prior, var_rho: float, var_chain: float, oc, detector,
-                  klt: KltTracker | None) -> tuple[KeyFrame | None, Features]:
+                  klt: KltTracker | None, lap=None) -> tuple[KeyFrame | None, Features]:
     """A keyframe of the virtual nadir view ``image`` (no view homography) with validity mask
     ``vmask``, or None (and the features found) when fewer than ``oc.min_inliers`` points are
-    found. Points: Shi-Tomasi corners or the detector's keypoints (``oc.klt.points``), grid-spread,
-    for the KLT tracker; the detector's keypoints with descriptors for SURF matching. The mask is
-    eroded by the KLT window's half plus 2 px."""
+    found. The mask is eroded by the KLT window's half plus 2 px.
+
+    KLT tracker: the detector's keypoints (adaptive SURF, ``oc.klt.points = "surf"``), each
+    moved within its scale to the best-conditioned pixel for LK (:func:`.klt.snap_to_corners`),
+    or Shi-Tomasi corners; up to ``klt.max_points`` of them, grid-spread, the best-conditioned
+    first in each cell. SURF matching: the detector's keypoints with descriptors. ``lap``: a
+    ``Stopwatch.lap`` (stages "detect", "describe")."""
     margin = oc.klt.window // 2 + 2
     mask = cv2.erode(vmask, np.ones((2 * margin + 1, 2 * margin + 1), np.uint8))
     if klt is not None and oc.klt.points == "shi-tomasi":
         feats = shi_tomasi(image, mask, oc.klt.max_points)
+        if lap is not None:
+            lap("detect")
     else:
-        feats = detector.detect_and_describe(image, mask, describe=klt is None)
+        # an adaptive detection that ended below its band (its threshold still set for another
+        # view: the first keyframe after a take-off at 2 m, blurred and magnified) detects
+        # again from the threshold it adapted to, a few times (the keyframe's points are tracked
+        # for many frames: too few of them lose the track)
+        for _ in range(_DETECT_TRIES):
+            feats = detector.detect_and_describe(image, mask, describe=klt is None, lap=lap)
+            if not detector.short(feats):
+                break
     if feats.n < oc.min_inliers:
         return None, feats
     if klt is not None:
-        sel = spread(feats.pts, feats.response, mask, oc.klt.max_points)
-        pts, des, kfi = np.ascontiguousarray(feats.pts[sel], np.float32), None, klt.keyframe_images(image)
+        pts, rank = feats.pts, feats.response
+        if feats.size is not None:
+            # SURF scale s = 1.2 size / 9 (the blob's radius is ~s): search within it
+            radius = np.maximum(1, np.rint(SNAP_SCALE * 1.2 * feats.size / 9.0)).astype(np.int64)
+            pts, rank = snap_to_corners(min_eigenvalue(image, oc.klt.fine_window), pts, radius)
+            # two blobs may snap to one pixel: keep it once
+            _, first = np.unique(np.rint(pts).astype(np.int64) @ np.array([1, 1 << 20]),
+                                 return_index=True)
+            first = np.sort(first)
+            pts, rank = pts[first], rank[first]
+        sel = spread(pts, rank, mask, oc.klt.max_points)
+        pts, des, kfi = np.ascontiguousarray(pts[sel], np.float32), None, klt.keyframe_images(image)
     else:
         pts, des, kfi = feats.pts, feats.descriptors, None
     reg = TiltRegression(rho_prior, var_rho, oc.tilt.relief)

@@ -7,9 +7,9 @@ LK unbiased):
 
 1. *coarse pass*: ``coarse_points`` of the keyframe points -- the first ones (ranked within
    grid cells, so well spread) among those the prediction puts inside the current view -- with
-   the full pyramid on the once-halved wide-band-passed images (cv2.pyrDown's pixel j is centred
-   on source pixel 2j, so x/2 maps a point; level 0 is left to the fine pass). A clustered
-   similarity and a LS homography of these refine the prediction. If fewer than 16 survive,
+   the full pyramid on the wide-band-passed once-halved images (cv2.pyrDown's pixel j is centred
+   on source pixel 2j, so x/2 maps a point; level 0 is left to the fine pass), forward only. A
+   clustered similarity and a LS homography of these refine the prediction. If fewer than 16 survive,
    all points are tracked with the full pyramid at full resolution.
 2. *fine pass*: all points from the refined prediction with few levels and a small window, on
    the narrow-band-passed images (small windows stay off the black border of the rectified view,
@@ -20,15 +20,14 @@ LK unbiased):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-
 import cv2
 import numpy as np
 
 from .estimators import apply, estimate, fit_homography_ls
 from .tracker import track_klt
 
-__all__ = ["highpass", "spread", "view_homography", "KltImages", "KltTracker"]
+__all__ = ["highpass", "spread", "view_homography", "KltImages", "KltTracker", "min_eigenvalue",
+           "snap_to_corners"]
 
 
 def highpass(image: np.ndarray, box: int) -> np.ndarray:
@@ -75,12 +74,37 @@ def view_homography(M_pred: np.ndarray, c: np.ndarray) -> np.ndarray | None:
     return V
 
 
-@dataclass
 class KltImages:
-    """The keyframe side of the KLT passes, made once per keyframe."""
-    fine: np.ndarray                  # narrow-band-passed keyframe view (fine pass)
-    coarse: np.ndarray                # wide-band-passed (full-pyramid passes)
-    coarse_half: np.ndarray | None = None   # cv2.pyrDown(coarse), made on first use
+    """One image's band-passed versions for the KLT passes, each made on first use (the
+    keyframe's once per keyframe, the frame's once per frame): ``fine`` (narrow band, full
+    resolution: the fine pass), ``coarse_half`` (wide band on the once-halved image: the coarse
+    pass), ``coarse`` (wide band, full resolution: the all-points fallback and the retry)."""
+
+    def __init__(self, image: np.ndarray, kc):
+        self.image = image
+        self._kc = kc
+        self._fine = self._coarse = self._coarse_half = None
+
+    @property
+    def fine(self) -> np.ndarray:
+        if self._fine is None:
+            self._fine = highpass(self.image, self._kc.highpass_px)
+        return self._fine
+
+    @property
+    def coarse(self) -> np.ndarray:
+        if self._coarse is None:
+            self._coarse = highpass(self.image, self._kc.coarse_highpass_px)
+        return self._coarse
+
+    @property
+    def coarse_half(self) -> np.ndarray:
+        """The wide band-pass of cv2.pyrDown(image), box half as wide (pixel j of the halved
+        image is centred on pixel 2j: x/2 maps a point)."""
+        if self._coarse_half is None:
+            self._coarse_half = highpass(cv2.pyrDown(self.image),
+                                         max(3, (self._kc.coarse_highpass_px // 2) | 1))
+        return self._coarse_half
 
 
 class KltTracker:
@@ -93,8 +117,7 @@ class KltTracker:
         self.inlier_px = inlier_px
 
     def keyframe_images(self, image: np.ndarray) -> KltImages:
-        return KltImages(highpass(image, self.kc.highpass_px),
-                         highpass(image, self.kc.coarse_highpass_px))
+        return KltImages(image, self.kc)
 
     def track(self, kfi: KltImages, pts: np.ndarray, image: np.ndarray, Mp: np.ndarray
               ) -> tuple[np.ndarray, np.ndarray]:
@@ -102,30 +125,29 @@ class KltTracker:
         already warped by the view homography) from the prediction ``Mp`` (3, 3) keyframe ->
         image. Returns (tracked (N, 2), ok (N,) bool)."""
         kc = self.kc
-        image_n = highpass(image, kc.highpass_px)
-        image_g = highpass(image, kc.coarse_highpass_px)
+        cur = KltImages(image, kc)
         Mr = Mp
-        Mp = self._refine(kfi, pts, image_g, Mp)
-        tracked, ok = track_klt(kfi.fine, image_n, pts, apply(Mp, pts), kc.fine_window,
+        Mp = self._refine(kfi, pts, cur, Mp)
+        tracked, ok = track_klt(kfi.fine, cur.fine, pts, apply(Mp, pts), kc.fine_window,
                                 kc.fine_levels, kc.fb_px)
         if np.count_nonzero(ok) < kc.retry_frac * len(pts):
             # the fine pass lost most points (a bad refined prediction, a sudden
             # attitude/velocity change): all points with the full pyramid from the motion
             # prediction, kept if it tracks more
-            tr_r, ok_r = track_klt(kfi.coarse, image_g, pts, apply(Mr, pts), kc.window,
+            tr_r, ok_r = track_klt(kfi.coarse, cur.coarse, pts, apply(Mr, pts), kc.window,
                                    kc.levels, kc.coarse_fb_px)
             if np.count_nonzero(ok_r) > np.count_nonzero(ok):
                 tracked, ok = tr_r, ok_r
         return tracked, ok
 
-    def _refine(self, kfi: KltImages, pts, image_g, Mp) -> np.ndarray:
+    def _refine(self, kfi: KltImages, pts, cur: KltImages, Mp) -> np.ndarray:
         """The coarse pass: the prediction refined by a well-spread subset tracked with the
         full pyramid (a similarity, then a homography: the residual tilt's projective terms)."""
         kc = self.kc
         nc = min(kc.coarse_points, len(pts))
         q = apply(Mp, pts)
         mg = kc.window
-        h, w = image_g.shape
+        h, w = cur.image.shape
         inside = np.flatnonzero((q[:, 0] >= mg) & (q[:, 1] >= mg)
                                 & (q[:, 0] < w - mg) & (q[:, 1] < h - mg))
         if len(inside) >= nc:
@@ -134,17 +156,17 @@ class KltTracker:
             sub = pts[:nc]
             guess = apply(Mp, sub)
         if kc.levels >= 1:
-            if kfi.coarse_half is None:
-                kfi.coarse_half = cv2.pyrDown(kfi.coarse)
-            tr_c, ok_c = track_klt(kfi.coarse_half, cv2.pyrDown(image_g), sub * 0.5, guess * 0.5,
-                                   kc.window, kc.levels - 1, 0.5 * kc.coarse_fb_px)
+            # forward only: this pass only refines the prediction, through a robust fit whose
+            # gate removes a failed track (the backward pass cost as much as the forward one)
+            tr_c, ok_c = track_klt(kfi.coarse_half, cur.coarse_half, sub * 0.5, guess * 0.5,
+                                   kc.window, kc.levels - 1, None)
             tr_c = tr_c * 2.0
         else:
-            tr_c, ok_c = track_klt(kfi.coarse, image_g, sub, guess, kc.window, kc.levels,
+            tr_c, ok_c = track_klt(kfi.coarse, cur.coarse, sub, guess, kc.window, kc.levels,
                                    kc.coarse_fb_px)
         if np.count_nonzero(ok_c) < 16:
             sub = pts
-            tr_c, ok_c = track_klt(kfi.coarse, image_g, sub, apply(Mp, sub), kc.window,
+            tr_c, ok_c = track_klt(kfi.coarse, cur.coarse, sub, apply(Mp, sub), kc.window,
                                    kc.levels, kc.coarse_fb_px)
         if np.count_nonzero(ok_c) >= 8:
             fc = estimate(self.estimator, sub[ok_c].astype(np.float64),
@@ -156,3 +178,52 @@ class KltTracker:
                     if Hc is not None:
                         Mp = Hc
         return Mp
+
+
+def min_eigenvalue(image: np.ndarray, window: int) -> np.ndarray:
+    """(H, W) float32: at every pixel the smaller eigenvalue of the LK structure tensor (the image
+    gradients' second moments summed over a ``window`` px square, Sobel 3x3 gradients;
+    cv2.cornerMinEigenVal, up to a constant factor) -- what conditions an LK track (Shi and
+    Tomasi, "Good Features to Track", CVPR 1994)."""
+    return cv2.cornerMinEigenVal(image, int(window), 3)
+
+
+def snap_to_corners(eig: np.ndarray, pts: np.ndarray, radius: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Each point (N, 2) moved to the pixel within its ``radius`` (N,) px (a square) where
+    ``eig`` (:func:`min_eigenvalue`) is largest; returns (points (N, 2) float32 at whole
+    pixels, that value (N,)).
+
+    A SURF keypoint is the centre of a blob (an extremum of the Hessian determinant), where the
+    image gradient vanishes: LK's structure tensor is weakest right there and strongest towards
+    the blob's rim. Moving the point by a fraction of its scale to the best-conditioned pixel
+    keeps it on the keyframe's SURF structure and makes it as trackable as a corner."""
+    xi = np.rint(np.asarray(pts, np.float64)[:, 0]).astype(np.int64)
+    yi = np.rint(np.asarray(pts, np.float64)[:, 1]).astype(np.int64)
+    out = np.empty((len(xi), 2), np.float32)
+    val = np.empty(len(xi), np.float32)
+    _snap(np.ascontiguousarray(eig, np.float32), xi, yi, np.asarray(radius, np.int64), out, val)
+    return out, val
+
+
+def _snap_py(eig, xi, yi, radius, out, val):
+    """Kernel of :func:`snap_to_corners` (the first maximum in row-major order wins)."""
+    h, w = eig.shape
+    for i in range(xi.shape[0]):
+        x0 = min(max(xi[i], 0), w - 1)
+        y0 = min(max(yi[i], 0), h - 1)
+        r = radius[i]
+        best, bx, by = -np.inf, x0, y0
+        for y in range(max(y0 - r, 0), min(y0 + r, h - 1) + 1):
+            row = eig[y]
+            for x in range(max(x0 - r, 0), min(x0 + r, w - 1) + 1):
+                if row[x] > best:
+                    best, bx, by = row[x], x, y
+        out[i, 0], out[i, 1], val[i] = bx, by, best
+
+
+try:  # numba is a core dependency; the Python loop only keeps imports working without it
+    from numba import njit as _njit
+    _snap = _njit(cache=True, nogil=True)(_snap_py)
+except ImportError:  # pragma: no cover
+    _snap = _snap_py

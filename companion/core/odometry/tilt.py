@@ -44,12 +44,15 @@ class Tilt:
     """The fused tilt of one frame (rad). rel: residual tilt keyframe -> frame; rho: the frame's
     own residual tilt (keyframe tilt as made, minus rel); var: its variance; rho_kf_best: the
     regression's estimate of the keyframe's tilt; frac: the share of the telemetry's tilt
-    variance left (1 = telemetry only)."""
+    variance left (1 = telemetry only); disagree: |the image's relative tilt - the
+    telemetry's| (rad; 0 without an image tilt): how far off the attitude the frame was
+    rectified with is."""
     rel: np.ndarray
     rho: np.ndarray
     var: float
     rho_kf_best: np.ndarray
     frac: float
+    disagree: float = 0.0
 
 
 def telemetry_tilt(reg: TiltRegression, var_tel: float) -> Tilt:
@@ -80,4 +83,5 @@ def fuse_tilt(reg: TiltRegression, rv: np.ndarray, tt: np.ndarray, si: np.ndarra
     rho_k = reg.rho_prior
     rel = g * rel_img + (1.0 - g) * rho_k
     var = var_tel * var_img / (var_tel + var_img)
-    return Tilt(rel, rho_k - rel, var, theta[0], var / var_tel)
+    return Tilt(rel, rho_k - rel, var, theta[0], var / var_tel,
+                float(np.linalg.norm(rel_img - rho_k)))

@@ -16,7 +16,7 @@ _CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 10, 0.02)
 
 
 def track_klt(kf_image: np.ndarray, image: np.ndarray, pts: np.ndarray, predicted: np.ndarray,
-              window: int = 21, levels: int = 3, fb_px: float = 0.5
+              window: int = 21, levels: int = 3, fb_px: float | None = 0.5
               ) -> tuple[np.ndarray, np.ndarray]:
     """Track ``pts`` (N, 2) of ``kf_image`` into ``image`` (both (H, W) uint8) from the guesses
     ``predicted`` (N, 2), with ``levels`` pyramid levels above the base and a ``window`` px
@@ -25,7 +25,7 @@ def track_klt(kf_image: np.ndarray, image: np.ndarray, pts: np.ndarray, predicte
     Returns (tracked (N, 2) float32, ok (N,) bool): ok where both LK passes (forward from the
     guesses, backward from the forward result; at most 10 iterations per level or a step below
     0.02 px) tracked the point, it is inside the image and the forward-backward error is below
-    ``fb_px``."""
+    ``fb_px``; ``fb_px`` None: the forward pass only (no backward check)."""
     if len(pts) == 0:
         return np.zeros((0, 2), np.float32), np.zeros(0, bool)
     p0 = np.ascontiguousarray(np.asarray(pts, np.float32).reshape(-1, 1, 2))
@@ -37,12 +37,14 @@ def track_klt(kf_image: np.ndarray, image: np.ndarray, pts: np.ndarray, predicte
     p1, st1, _ = cv2.calcOpticalFlowPyrLK(kf_image, image, p0, p1, winSize=win,
                                           maxLevel=int(levels), criteria=_CRITERIA,
                                           flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    q = p1.reshape(-1, 2)
+    h, w = image.shape[:2]
+    inside = (q[:, 0] >= 0) & (q[:, 1] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] <= h - 1)
+    if fb_px is None:
+        return q, (st1.ravel() == 1) & inside
     p0b, st2, _ = cv2.calcOpticalFlowPyrLK(image, kf_image, p1, p0.copy(), winSize=win,
                                            maxLevel=int(levels), criteria=_CRITERIA,
                                            flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
     fb = np.sqrt(((p0b - p0) ** 2).sum(-1)).ravel()
-    q = p1.reshape(-1, 2)
-    h, w = image.shape[:2]
-    inside = (q[:, 0] >= 0) & (q[:, 1] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] <= h - 1)
     ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < fb_px) & inside & np.isfinite(fb)
     return q, ok

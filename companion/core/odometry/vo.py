@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 
 from companion.core.geometry import (R_BC_DEFAULT, Camera, Rectifier, euler_from_rotation,
@@ -36,6 +37,7 @@ from .klt import KltTracker, view_homography
 from .low_altitude import LowAltitudeHold
 from .matching import match_descriptors
 from .metric import locate_nadir, position
+from .photometric import reduce as reduce_view, view_ncc
 from .prediction import MotionPrior, range_zoom
 from .tilt import Tilt, fuse_tilt, telemetry_tilt
 
@@ -121,12 +123,30 @@ class VisualOdometry:
         self._held = False               # the pose is held (low-altitude hold)
         self._hold_var = 0.0             # horizontal variance added by holds, in _cov (m^2)
         self._yaw_off = 0.0              # [odometry] heading = own: own heading - telemetry yaw
+        self._finger = None              # the last accepted frame, subsampled (frozen check)
+        self._kf_small = (None, None)    # (keyframe, its view reduced for the photometric check)
+        self._vel = None                 # smoothed NED velocity of the last good poses (m/s)
 
     def reset(self) -> None:
         """Forget everything; the next frame starts a new origin (counted as a reset)."""
         if self._good:
             self.reset_counter += 1
         self._init_state()
+
+    def resume(self, position, variance: float, t_last: float) -> None:
+        """Continue from a pose known from before instead of a new origin at (0, 0): a
+        restarted service's last position sent (north, east m; ``variance`` m^2 horizontal as
+        sent; ``t_last`` its time on the frames' clock). The next keyframe is a
+        re-initialisation there (a reset), dead-reckoned without a velocity over the time since
+        ``t_last`` (:meth:`_dead_reckon`: the sigma grows by ``gap_speed_mps`` per second)."""
+        self._init_state()
+        self._pos = np.array([float(position[0]), float(position[1])])
+        self._hold_var = max(0.0, float(variance))
+        self._cov = np.full(21, np.nan)
+        self._cov[0] = self._cov[6] = self._hold_var     # carried into the re-initialisation
+        self._good = True
+        self._need_reset = True
+        self._last_good_t = float(t_last)
 
     # ------------------------------------------------------------------ pipeline
     def process(self, frame, t, attitude, altitude) -> Estimate:
@@ -150,9 +170,14 @@ class VisualOdometry:
             # [odometry] heading = own: the views are de-rotated (and the steps turned) by the
             # VO's own heading, the telemetry's plus what the images measured it to be off
             inp.att = Attitude(inp.att.roll, inp.att.pitch, wrap_pi(inp.att.yaw + self._yaw_off))
+        frozen = self._same_image(inp.frame)
         sw.lap("validate")
         if self.low.applies(inp.altitude, self._kf is not None, self._alt.h):
             return self._hold_low(inp, sw)
+        if frozen:
+            return self._lost(inp.t, "the same image as the previous frame while time went on "
+                              f"(mean |difference| <= frozen_mad {oc.frozen_mad:g}): a camera or "
+                              "driver repeating its buffer, no position", sw, status=Status.FROZEN)
         if self._kf is None:
             return self._start(inp, sw)
         kf = self._kf
@@ -168,7 +193,27 @@ class VisualOdometry:
             return self._lost(inp.t, f"{sim.n_inliers} inliers of {len(obs.src)} (need "
                               f"{oc.min_inliers})", sw, features=obs.features,
                               threshold=obs.threshold, inliers=sim.n_inliers)
+        if oc.min_view_ncc > 0:
+            if self._kf_small[0] is not kf:       # the keyframe's reduced view, once
+                self._kf_small = (kf, reduce_view(kf.image))
+            ncc = view_ncc(kf.image, obs.rf.image, mo.H if obs.V is None else obs.V @ mo.H,
+                           kf_small=self._kf_small[1])
+            if ncc < oc.min_view_ncc:       # NaN (flat or too small an overlap): not judged
+                return self._lost(inp.t, f"the fitted motion does not explain the image (view "
+                                  f"NCC {ncc:.2f} < min_view_ncc {oc.min_view_ncc:g}): the points "
+                                  "agree on a motion the image does not show", sw,
+                                  features=obs.features, threshold=obs.threshold,
+                                  inliers=mo.n_inliers)
         tilt = self._tilt(kf, mo)
+        lim = oc.tilt.max_disagree_deg
+        if lim > 0 and tilt.disagree > math.radians(lim):
+            # the attitude this frame was rectified with is off (a glitch, a jump): its position
+            # would be de-tilted wrongly; the keyframe (made with a good one) is kept
+            return self._result(inp.t, Status.NO_ATTITUDE, f"the image tilt disagrees with the "
+                                f"attitude by {math.degrees(tilt.disagree):.1f} deg (> [odometry.tilt] "
+                                f"max_disagree_deg {lim:g}): attitude not used, no position", sw,
+                                features=obs.features, threshold=obs.threshold,
+                                inliers=mo.n_inliers)
         h_last = self._alt.h
         h, glitch, pos, s_loc = self._locate(kf, inp, mo, tilt)
         D_cur = rotmat([tilt.rho[0], tilt.rho[1], 0.0 - mo.rv[2]])
@@ -176,11 +221,14 @@ class VisualOdometry:
                 @ rotation_ned_body(inp.att.roll, inp.att.pitch, inp.att.yaw))
         yaw = euler_from_rotation(R_nb)[2]
         vel = self._velocity(inp.t, pos, h, h_last)
+        if vel is not None:
+            self._vel = vel if self._vel is None else 0.7 * self._vel + 0.3 * vel
         dist = float(np.linalg.norm(pos - kf.pos))
         cov, var_rel, parts = position_covariance(
             h, tilt.frac, mo.rms, mo.n_inliers, dist, h - kf.alt, kf.var_chain, self._hold_var,
             self.f, self.config.attitude.sigma_deg, oc.covariance.sigma_px,
             oc.covariance.sigma_yaw_deg)
+        cov[11] += self._alt.drift ** 2        # the rangefinder against the image scale
         sw.lap("motion")
         made_kf = self._keyframe_bookkeeping(kf, inp, mo, obs, pos, h, D_cur, tilt,
                                              kf.var_chain + var_rel, s_loc, sw, yaw)
@@ -210,6 +258,7 @@ class VisualOdometry:
             self._hold_var += v
             self._held = True
         self._good = True
+        self._yaw = inp.att.yaw          # no rotation measured while held: the telemetry's (+ own offset)
         self._alt.restart(inp.altitude)
         self._alt.rejects = 0
         self._prior.reset()
@@ -224,10 +273,12 @@ class VisualOdometry:
         sw.lap("rectify")
         reinit, held = self._need_reset, self._held
         carry = reinit or held
-        var0 = float(self._cov[0]) if carry and np.isfinite(self._cov[0]) else 0.0
+        var_gap = (self._dead_reckon(inp.t - self._last_good_t)
+                   if reinit and self._last_good_t is not None else 0.0)
+        var0 = (float(self._cov[0]) if carry and np.isfinite(self._cov[0]) else 0.0) + var_gap
         kf, feats = self._make_keyframe(rf.image, rf.mask, inp.t,
                                         self._pos.copy() if carry else np.zeros(2),
-                                        inp.altitude, np.zeros(2), self._var_tel, var0)
+                                        inp.altitude, np.zeros(2), self._var_tel, var0, sw)
         sw.lap("keyframe")
         if kf is None:
             return self._result(inp.t, Status.BLANK, f"only {feats.n} keypoints, need "
@@ -248,7 +299,7 @@ class VisualOdometry:
         self._last_good_t = inp.t
         self._cov, _, self._parts = self._covariance0(inp.altitude, kf.var_chain)
         msg = ("re-initialised at the last good pose" if reinit else
-               "first keyframe above min_altitude_m at the held pose" if held else
+               "first keyframe after the low-altitude hold, at the held pose" if held else
                "first keyframe: origin")
         self._keep_view(rf.image, kf.pts)
         return self._result(inp.t, Status.INIT, msg, sw, keyframe=True, features=feats.n,
@@ -281,8 +332,7 @@ class VisualOdometry:
             return _Observed(src, dst, len(kf.pts), kf.n_features, kf.threshold, rf, V)
         rf = self.rectifier.rectify(inp.frame, inp.att)
         sw.lap("rectify")
-        feats = self.detector.detect_and_describe(rf.image, None, describe=True)
-        sw.lap("detect")
+        feats = self.detector.detect_and_describe(rf.image, None, describe=True, lap=sw.lap)
         mc = self.oc.match
         pairs = match_descriptors(kf.des, feats.descriptors, mc.ratio, kf.binary, kf.pts, feats.pts,
                                   M_pred if mc.guided_radius_px > 0 else None, mc.guided_radius_px)
@@ -307,7 +357,8 @@ class VisualOdometry:
         last = self._alt.h
         pred = last * self._s_loc / nadir.s if math.isfinite(last) else inp.altitude
         step_px = float(np.linalg.norm(self._prior.step_px(mo.sim.M)))
-        h, glitch = self._alt.update(inp.altitude, pred, step_px * pred / self.f)
+        dt = inp.t - self._last_good_t if self._last_good_t is not None else 0.0
+        h, glitch = self._alt.update(inp.altitude, pred, step_px * pred / self.f, dt)
         pos = position(kf.pos, nadir, h, kf.tilt.rho_prior, tilt.rho_kf_best, self.c, self.f)
         return h, glitch, pos, nadir.s
 
@@ -333,10 +384,13 @@ class VisualOdometry:
                         self.camera.width, self.klt is not None):
             turn = wrap_pi(yaw - inp.att.yaw) if self.oc.heading == "own" and math.isfinite(yaw) else 0.0
             att = inp.att if turn == 0.0 else Attitude(inp.att.roll, inp.att.pitch, yaw)
-            rf = obs.rf if obs.V is None and turn == 0.0 else self.rectifier.rectify(inp.frame, att)
+            rf = obs.rf
+            if obs.V is not None or turn != 0.0:    # the keyframe is the plain nadir view
+                rf = self.rectifier.rectify(inp.frame, att)
+                sw.lap("rectify")
             nk, _ = self._make_keyframe(rf.image, rf.mask, inp.t, pos, h,
                                         rotvec(D_cur)[:2] * (1.0 - self.oc.tilt.gain),
-                                        max(tilt.var, 1e-12), var_chain)
+                                        max(tilt.var, 1e-12), var_chain, sw)
             sw.lap("keyframe")
             if nk is not None:
                 self._kf = nk
@@ -362,9 +416,9 @@ class VisualOdometry:
         self.view = dict(image=np.array(image, copy=True), pts=None if p is None else p.copy(),
                          inliers=None if inliers is None else np.array(inliers, dtype=bool))
 
-    def _make_keyframe(self, image, vmask, t, pos, alt, rho_prior, var_rho, var_chain):
+    def _make_keyframe(self, image, vmask, t, pos, alt, rho_prior, var_rho, var_chain, sw):
         kf, feats = make_keyframe(self._n_kf, image, vmask, t, pos, alt, rho_prior, var_rho,
-                                  var_chain, self.oc, self.detector, self.klt)
+                                  var_chain, self.oc, self.detector, self.klt, sw.lap)
         if kf is not None:
             self._n_kf += 1
         return kf, feats
@@ -375,10 +429,40 @@ class VisualOdometry:
                                    self.f, self.config.attitude.sigma_deg,
                                    self.oc.covariance.sigma_px, self.oc.covariance.sigma_yaw_deg)
 
-    def _lost(self, t, msg, sw, **kw) -> Estimate:
+    def _lost(self, t, msg, sw, status=Status.LOST, **kw) -> Estimate:
         self._kf = None
         self._need_reset = self._good
-        return self._result(t, Status.LOST, msg, sw, **kw)
+        return self._result(t, status, msg, sw, **kw)
+
+    def _same_image(self, frame) -> bool:
+        """This frame is the last accepted one again (mean |difference| of a 1/4 subsample at
+        most ``frozen_mad``): a stuck camera or driver re-sending its buffer with a new time.
+        Such a frame looks like a perfect hover to a keyframe VO; a real sensor's noise alone
+        changes every pixel by about a grey level (a perfectly still, noise-free rendering would
+        be taken for a frozen camera, and rightly: it brings no new information)."""
+        fp = np.ascontiguousarray(frame[::4, ::4])
+        prev, self._finger = self._finger, fp
+        return (prev is not None and prev.shape == fp.shape
+                and cv2.norm(fp, prev, cv2.NORM_L1) <= self.oc.frozen_mad * fp.size)
+
+    def _dead_reckon(self, gap: float) -> float:
+        """Re-initialising after ``gap`` s without a position: the vehicle flew on unobserved.
+        The pose is carried forward with the last (smoothed) velocity; returns the horizontal
+        variance to add, ((0.5 m/s + 0.2 |v|) gap + gap_accel_mps2 gap^2 / 2)^2 -- or
+        (gap_speed_mps gap + ...)^2 without a velocity -- kept for good (booked like a hold's:
+        a constant shift of the VO frame from here on)."""
+        if not (math.isfinite(gap) and gap > 0):
+            return 0.0
+        oc = self.oc
+        if self._vel is not None and np.all(np.isfinite(self._vel)):
+            v = self._vel[:2]
+            self._pos = self._pos + v * gap
+            s_v = 0.5 + 0.2 * float(np.linalg.norm(v))
+        else:
+            s_v = oc.gap_speed_mps
+        s = s_v * gap + 0.5 * oc.gap_accel_mps2 * gap * gap
+        self._hold_var += s * s
+        return s * s
 
     def _result(self, t, status, msg="", sw=None, **kw) -> Estimate:
         h = self._alt.h

@@ -20,10 +20,12 @@ def add_arguments(p):
     p.add_argument("--flight", metavar="DIR", help="flight folder to take frames and telemetry from "
                    "(default: a synthetic planar flight)")
     p.add_argument("--frames", type=int, default=150, help="frames per mode (default 150)")
-    p.add_argument("--modes", default="paper,klt,default,fixed-low,baseline",
-                   help="comma list of: paper, klt, default, fixed-low (SURF with a fixed low "
-                   "threshold), surf-klt (KLT from adaptive-SURF keyframe points), shi-tomasi "
-                   "(KLT from Shi-Tomasi keyframe corners), baseline")
+    p.add_argument("--modes", default="default,shi-tomasi,paper,baseline",
+                   help="comma list of: default (the config's VO: KLT from adaptive-SURF keyframe "
+                   "points), shi-tomasi (KLT from Shi-Tomasi keyframe corners, the default before "
+                   "issue 17), surf-klt (KLT from adaptive-SURF keyframe points), klt (the KLT "
+                   "tracker with the config's points), paper (SURF detected and matched on every "
+                   "frame), fixed-low (paper with a fixed low threshold), baseline (ORB + OpenCV)")
     p.add_argument("--sequential", action="store_true", help="run the modes one after the other "
                    "(default: interleaved frame by frame, fair ratios on a shared machine)")
     p.add_argument("--clock", choices=("wall", "cpu"), default="wall",

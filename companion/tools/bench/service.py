@@ -315,7 +315,8 @@ def run(args) -> dict:
                     tr = default if tr == "default" else tr
                     if any(r.get("tracker") == tr for r in rows):
                         continue
-                    row = _bench_service(frames, args, tmp, "vo", f"service + VO ({tr})", tr)
+                    what = f"{tr}, {Config().odometry.klt.points} points" if tr == "klt" else tr
+                    row = _bench_service(frames, args, tmp, "vo", f"service + VO ({what})", tr)
                     row["tracker"] = tr
                     rows.append(row)
                 if args.telemetry:
