@@ -18,7 +18,7 @@ import dataclasses
 import sys
 import time
 
-__all__ = ["warm_up", "main"]
+__all__ = ["warm_up", "surf_use", "main"]
 
 
 def warm_up(config=None, n_frames: int = 8, trackers: tuple[str, ...] | None = None) -> dict:
@@ -27,9 +27,10 @@ def warm_up(config=None, n_frames: int = 8, trackers: tuple[str, ...] | None = N
     config: a :class:`companion.config.Config` (None = defaults); its camera size and odometry
     settings are used. trackers: ``[odometry] tracker`` values to warm (None = the configured
     one). Returns {tracker: {"s": seconds, "tracked": frames tracked against a keyframe (the
-    kernels that matter ran only if > 0)}}, and under "surf-kernels" the SURF kernels exercised
-    for the configured [surf]/[adaptive] options (:func:`companion.core.surf.warm.warm_kernels`;
-    "tracked" = keypoints described). The baseline estimator (``output.estimator = baseline``)
+    kernels that matter ran only if > 0)}}, and under "surf-kernels" (when a tracker uses SURF:
+    :func:`surf_use`) the SURF kernels exercised for the configured [surf]/[adaptive] options
+    (:func:`companion.core.surf.warm.warm_kernels`; "tracked" = keypoints found; orientation and
+    descriptors only when a tracker describes). The baseline estimator (``output.estimator = baseline``)
     needs no warm-up (OpenCV only). Never raises for a bad frame (the VO does not); a broken
     install raises what the import raises."""
     from companion.config import Config
@@ -43,12 +44,17 @@ def warm_up(config=None, n_frames: int = 8, trackers: tuple[str, ...] | None = N
     flight = make_flight("line", int(n_frames), cam, world, fps=10.0, altitude=20.0, speed=4.0)
     from companion.core.surf.warm import warm_kernels
     out = {}
-    t0 = time.perf_counter()
-    # SURF's kernels for the configured options, including paths a short flight may not reach
-    # (the in-frame loop lowering the threshold, the lazy layers' fallback, the mask tests)
-    described = warm_kernels(cfg.surf, cfg.adaptive, (cam.height, cam.width))
-    out["surf-kernels"] = {"s": round(time.perf_counter() - t0, 3), "tracked": described}
-    for tr in trackers or (cfg.odometry.tracker,):
+    trackers = tuple(trackers or (cfg.odometry.tracker,))
+    uses = {surf_use(cfg.odometry, tr) for tr in trackers}
+    if uses - {None}:
+        t0 = time.perf_counter()
+        # SURF's kernels for the configured options, including paths a short flight may not
+        # reach (the in-frame loop lowering the threshold, the lazy layers' fallback, the mask
+        # tests); orientation and descriptors only where a tracker describes
+        described = warm_kernels(cfg.surf, cfg.adaptive, (cam.height, cam.width),
+                                 describe="describe" in uses)
+        out["surf-kernels"] = {"s": round(time.perf_counter() - t0, 3), "tracked": described}
+    for tr in trackers:
         c = dataclasses.replace(cfg, odometry=dataclasses.replace(cfg.odometry, tracker=tr))
         vo = VisualOdometry(c, clock=None)
         t0 = time.perf_counter()
@@ -58,6 +64,18 @@ def warm_up(config=None, n_frames: int = 8, trackers: tuple[str, ...] | None = N
             tracked += int(e.status.has_position and not e.keyframe)
         out[tr] = {"s": round(time.perf_counter() - t0, 3), "tracked": tracked}
     return out
+
+
+def surf_use(odometry, tracker: str) -> str | None:
+    """What of SURF the VO runs with ``odometry`` (an OdometryConfig) and ``tracker``:
+    "describe" (oriented keypoints and descriptors: SURF matching on every frame), "detect"
+    (keyframe keypoints without orientation: KLT on SURF points) or None (ORB keypoints, or
+    KLT on Shi-Tomasi corners)."""
+    if odometry.detector != "surf":
+        return None
+    if tracker == "surf":
+        return "describe"
+    return "detect" if odometry.klt.points == "surf" else None
 
 
 def tracker_choices() -> tuple[str, ...]:
@@ -85,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
           file=sys.stderr)
     res = warm_up(cfg, trackers=trackers)
     print("warmup: " + ", ".join(f"{k} {v['s']:.1f} s ({v['tracked']} "
-                                 f"{'keypoints described' if k == 'surf-kernels' else 'frames tracked'})"
+                                 f"{'keypoints' if k == 'surf-kernels' else 'frames tracked'})"
                                  for k, v in res.items()), file=sys.stderr)
     if not all(v["tracked"] for v in res.values()):
         print("warmup: the VO tracked no synthetic frame: the kernels may not all be compiled",

@@ -2,8 +2,10 @@
 are thrown away), so that numba compiles (or loads from its cache) all of them before the first
 real frame -- including the ones a short VO warm-up may never hit: the unfused NMS the in-frame
 loop runs when it lowers the threshold below the cached maxima, the whole-layer fallback of the
-lazy outer layers at very low thresholds, the mask tests, and the configured descriptor
-variant (fast levels, exact, extended, upright)."""
+lazy outer layers at very low thresholds, the mask tests, and (``describe=True``) the orientation
+and the configured descriptor variant (fast levels, exact, extended, upright). The default VO
+(KLT on the keyframes' SURF points) detects without orientation or descriptors: warming only
+those kernels loads ~10 MB less into the service (numba keeps every loaded kernel's code)."""
 from __future__ import annotations
 
 import cv2
@@ -12,7 +14,7 @@ import numpy as np
 from companion.config import AdaptiveConfig, SurfConfig
 
 from .adaptive import SurfDetector
-from .describe import describe
+from .describe import describe as describe_keypoints
 from .detect import HessianPyramid
 
 __all__ = ["warm_kernels"]
@@ -25,9 +27,10 @@ def _texture(h: int, w: int) -> np.ndarray:
 
 
 def warm_kernels(surf: SurfConfig | None = None, adaptive: AdaptiveConfig | None = None,
-                 shape: tuple[int, int] = (480, 640)) -> int:
+                 shape: tuple[int, int] = (480, 640), describe: bool = True) -> int:
     """Exercise the SURF kernels for ``surf``/``adaptive`` (defaults if None) on a synthetic
-    ``shape`` frame; returns the number of keypoints described (> 0 when all ran)."""
+    ``shape`` frame; returns the number of keypoints described (``describe=False``: detected
+    without orientation, as the KLT tracker's keyframes are), > 0 when all ran."""
     surf = surf if surf is not None else SurfConfig()
     adaptive = adaptive if adaptive is not None else AdaptiveConfig()
     img = _texture(*shape)
@@ -38,11 +41,13 @@ def warm_kernels(surf: SurfConfig | None = None, adaptive: AdaptiveConfig | None
     # without a mask; then the unfused NMS below the cached maxima and the whole-layer fallback
     det = SurfDetector(surf, adaptive)
     for m in (mask, None):
-        n += det.detect_and_describe(img, m).n
+        n += det.detect_and_describe(img, m).n if describe else len(det.detect(img, m, orient=False)[0])
     pyr = HessianPyramid(img, surf.octaves, surf.layers, threshold=3000.0)
     pyr.count(300.0, mask)                          # find_maxima (unfused), mask test
-    kp = pyr.keypoints(50.0, upright=surf.upright)  # low: lazy layers completed whole
+    kp = pyr.keypoints(50.0, upright=surf.upright or not describe)  # low: lazy layers whole
+    if not describe:
+        return n + len(kp)
     sub = kp.subset(np.arange(min(len(kp), 200)))
-    n += len(describe(img, sub, upright=surf.upright, extended=surf.extended,
-                      exact=surf.exact_descriptor, sum_image=pyr.sum))
+    n += len(describe_keypoints(img, sub, upright=surf.upright, extended=surf.extended,
+                                  exact=surf.exact_descriptor, sum_image=pyr.sum))
     return n

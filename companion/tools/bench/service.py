@@ -16,7 +16,10 @@ Rows (same run, same peer):
 * ``service + VO``   -- the service with the real VO (companion.core.odometry.VisualOdometry).
 
 CPU share = process CPU time (user + system, all threads, including the frame stand-in) / wall
-time, in % of one core. RSS = this process's resident set after the run (VmRSS) and its peak.
+time, in % of one core. RSS = this process's resident set after the row (VmRSS; the rows run one
+after the other in this process, so a row's RSS includes what the earlier ones loaded) and its
+peak, split into private (anon) and file-backed pages (the libraries' code, shared); the
+pre-rendered frames (``frames_mb`` in the JSON) are part of anon.
 """
 from __future__ import annotations
 
@@ -163,15 +166,22 @@ def _cpu() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def _rss_mb() -> float:
+def _mem_mb() -> dict:
+    """This process's resident set (VmRSS) and its parts (Linux /proc/self/status), MiB:
+    ``anon_mb`` private memory (heap, arrays, the loaded numba kernels' code), ``file_mb`` pages
+    of files mapped (the libraries' code: shared with other processes, and the kernel may drop
+    them; numba's LLVM alone is ~100 MB of it), ``shmem_mb`` shared memory (Zenoh's pools)."""
+    keys = {"VmRSS": "rss_mb", "RssAnon": "anon_mb", "RssFile": "file_mb", "RssShmem": "shmem_mb"}
+    out = dict.fromkeys(keys.values(), float("nan"))
     try:
         with open("/proc/self/status") as f:
             for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
+                k = line.split(":", 1)[0]
+                if k in keys:
+                    out[keys[k]] = int(line.split()[1]) / 1024.0
     except OSError:
         pass
-    return float("nan")
+    return out
 
 
 def _summary(name, lat, n_frames, wall, cpu, extra=None) -> dict:
@@ -180,7 +190,7 @@ def _summary(name, lat, n_frames, wall, cpu, extra=None) -> dict:
            "p50_ms": float(np.percentile(lat, 50)) if len(lat) else math.nan,
            "p99_ms": float(np.percentile(lat, 99)) if len(lat) else math.nan,
            "max_ms": float(lat.max()) if len(lat) else math.nan,
-           "cpu_pct": 100.0 * cpu / wall if wall else math.nan, "rss_mb": _rss_mb(),
+           "cpu_pct": 100.0 * cpu / wall if wall else math.nan, **_mem_mb(),
            "frames": n_frames}
     row.update(extra or {})
     return row
@@ -329,11 +339,15 @@ def run(args) -> dict:
     for r in rows:
         r["p99_vs_raw"] = r["p99_ms"] / base["p99_ms"] if base["p99_ms"] > 0 else math.nan
     cols = ["path", "frames", "sent", "rate_hz", "p50_ms", "p99_ms", "max_ms", "p99_vs_raw",
-            "cpu_pct", "rss_mb", "dropped", "vo_p50_ms", "vo_p99_ms"]
+            "cpu_pct", "rss_mb", "anon_mb", "file_mb", "dropped", "vo_p50_ms", "vo_p99_ms"]
     if args.telemetry:
         cols += ["received_vo", "received_frames"]
     print(table(rows, cols, f"service latency capture -> VPE on the wire, {args.width}x{args.height} "
                             f"@ {args.fps:g} fps, {args.seconds:g} s per row (targets: p99 <= 25 ms, "
                             f"cpu <= 60 %)"))
+    frames_mb = sum(f.nbytes for f in frames) / 2 ** 20
+    print(f"RSS = this process after each row (rows accumulate); {frames_mb:.0f} MiB of its anon "
+          f"are the {len(frames)} pre-rendered frames, which the service on a vehicle does not hold")
     return {"rows": rows, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+            "frames_mb": frames_mb,
             "args": vars(args), "environment": environment()}
