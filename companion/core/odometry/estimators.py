@@ -91,16 +91,21 @@ def fit_homography_ls(src: np.ndarray, dst: np.ndarray) -> np.ndarray | None:
     return H / H[2, 2]
 
 
-def _normaliser(p):
-    """(3, 3) similarity moving the points' centroid to 0 and their mean distance to sqrt(2)
-    (Hartley, "In Defense of the Eight-Point Algorithm", PAMI 1997)."""
+def _centroid(p):
+    """Mean x, y of an (N, 2) array, N >= 1 (a loop: numba-compiled with its callers)."""
     n = p.shape[0]
     mx = my = 0.0
     for i in range(n):
         mx += p[i, 0]
         my += p[i, 1]
-    mx /= n
-    my /= n
+    return mx / n, my / n
+
+
+def _normaliser(p):
+    """(3, 3) similarity moving the points' centroid to 0 and their mean distance to sqrt(2)
+    (Hartley, "In Defense of the Eight-Point Algorithm", PAMI 1997)."""
+    n = p.shape[0]
+    mx, my = _centroid(p)
     d = 0.0
     for i in range(n):
         d += np.sqrt((p[i, 0] - mx) ** 2 + (p[i, 1] - my) ** 2)
@@ -210,12 +215,7 @@ def _spread(p) -> bool:
     """The points spread in two directions (not all on one line, not coincident): the smaller
     eigenvalue of their 2x2 scatter matrix is above 1e-9 of the larger (closed form)."""
     n = p.shape[0]
-    mx = my = 0.0
-    for i in range(n):
-        mx += p[i, 0]
-        my += p[i, 1]
-    mx /= n
-    my /= n
+    mx, my = _centroid(p)
     sxx = syy = sxy = 0.0
     for i in range(n):
         dx, dy = p[i, 0] - mx, p[i, 1] - my
@@ -340,6 +340,7 @@ try:  # numba is a core dependency; the numpy path only keeps imports working wi
 except ImportError:  # pragma: no cover
     _njit = None
 if _njit is not None:
+    _centroid = _njit(cache=True, nogil=True)(_centroid)
     _normaliser = _njit(cache=True, nogil=True)(_normaliser)
     _spread = _njit(cache=True, nogil=True)(_spread)
     _homography_nb = _njit(cache=True, nogil=True)(_homography_py)
