@@ -167,6 +167,33 @@ def test_lost_then_recovery_from_last_good_pose(world):
         assert vo.process(junk, 99.0, seq[0].attitude, 20.0).status is Status.BAD_FRAME
 
 
+def test_failed_reinit_tries_do_not_carry_the_pose_on_twice(world):
+    """A re-initialisation that finds too few keypoints (status blank) commits nothing: the
+    next try dead-reckons from the last good pose over the whole gap once. (Each failed try
+    used to move the pose on by the velocity times the gap so far: after 5 tries at 10 fps
+    and 4 m/s the re-initialisation was 8 m off, outside its sigma.)"""
+    c = cfg(detector="orb")
+    cam = Camera.from_config(c.camera)
+    seq = make_flight("line", 40, cam, world, seed=6, speed=4.0, fps=10.0)
+    vo = VisualOdometry(c, cam)
+    for s in seq[:15]:
+        e = vo.process(s.frame, s.t, s.attitude, s.altitude)
+    assert e.status is Status.OK
+    other = PlanarWorld(procedural_texture(1024, seed=99), 0.05)     # somewhere else entirely
+    f = other.render(cam, seq[15].truth_pos, seq[15].truth_att)
+    assert vo.process(f, seq[15].t, seq[15].attitude, seq[15].altitude).status is Status.LOST
+    ramp = np.tile(np.linspace(40, 200, cam.width), (cam.height, 1))
+    for k, s in enumerate(seq[16:21]):          # not uniform, but without a keypoint
+        e = vo.process((ramp + 2 * k).astype(np.uint8), s.t, s.attitude, s.altitude)
+        assert e.status is Status.BLANK, (e.status, e.message)
+    e = vo.process(seq[21].frame, seq[21].t, seq[21].attitude, seq[21].altitude)
+    assert e.status is Status.INIT and e.reset_counter == 1
+    p0 = seq[0].truth_pos
+    err = e.position[:2] - (seq[21].truth_pos - p0)[:2]
+    assert np.linalg.norm(err) < 1.0, err
+    assert np.all(np.abs(err) < 3.0 * np.sqrt(e.covariance[[0, 6]]))
+
+
 def test_a_frozen_camera_sends_no_hover_and_recovers_with_a_reset_and_an_honest_sigma(world):
     """Issue 13: the same image repeated for 2 s while the vehicle flies 5 m/s looked like a
     hover (31 estimates up to 19 m off, outside 3 sigma). Now: status frozen from the first

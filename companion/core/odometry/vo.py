@@ -273,17 +273,21 @@ class VisualOdometry:
         sw.lap("rectify")
         reinit, held = self._need_reset, self._held
         carry = reinit or held
-        var_gap = (self._dead_reckon(inp.t - self._last_good_t)
-                   if reinit and self._last_good_t is not None else 0.0)
+        pos0, var_gap = (self._dead_reckon(inp.t - self._last_good_t)
+                         if reinit and self._last_good_t is not None else (self._pos, 0.0))
         var0 = (float(self._cov[0]) if carry and np.isfinite(self._cov[0]) else 0.0) + var_gap
         kf, feats = self._make_keyframe(rf.image, rf.mask, inp.t,
-                                        self._pos.copy() if carry else np.zeros(2),
+                                        pos0.copy() if carry else np.zeros(2),
                                         inp.altitude, np.zeros(2), self._var_tel, var0, sw)
         sw.lap("keyframe")
         if kf is None:
+            # nothing committed: the next try dead-reckons from the last good pose again (the
+            # gap measured from it), not from this frame's carried-on pose
             return self._result(inp.t, Status.BLANK, f"only {feats.n} keypoints, need "
                                 f"{self.oc.min_inliers}: textureless view", sw,
                                 features=feats.n, threshold=feats.threshold)
+        self._pos = pos0
+        self._hold_var += var_gap      # booked like a hold's: a constant shift of the VO frame
         self._kf = kf
         self._held = False
         if reinit:
@@ -445,24 +449,24 @@ class VisualOdometry:
         return (prev is not None and prev.shape == fp.shape
                 and cv2.norm(fp, prev, cv2.NORM_L1) <= self.oc.frozen_mad * fp.size)
 
-    def _dead_reckon(self, gap: float) -> float:
+    def _dead_reckon(self, gap: float) -> tuple[np.ndarray, float]:
         """Re-initialising after ``gap`` s without a position: the vehicle flew on unobserved.
-        The pose is carried forward with the last (smoothed) velocity; returns the horizontal
-        variance to add, ((0.5 m/s + 0.2 |v|) gap + gap_accel_mps2 gap^2 / 2)^2 -- or
-        (gap_speed_mps gap + ...)^2 without a velocity -- kept for good (booked like a hold's:
-        a constant shift of the VO frame from here on)."""
+        Returns (the last good pose carried forward with the last (smoothed) velocity, the
+        horizontal variance to add: ((0.5 m/s + 0.2 |v|) gap + gap_accel_mps2 gap^2 / 2)^2 -- or
+        (gap_speed_mps gap + ...)^2 without a velocity). Changes nothing: :meth:`_start` keeps
+        them only when the keyframe is made (a failed try would else carry the pose on twice)."""
         if not (math.isfinite(gap) and gap > 0):
-            return 0.0
+            return self._pos, 0.0
         oc = self.oc
+        pos = self._pos
         if self._vel is not None and np.all(np.isfinite(self._vel)):
             v = self._vel[:2]
-            self._pos = self._pos + v * gap
+            pos = pos + v * gap
             s_v = 0.5 + 0.2 * float(np.linalg.norm(v))
         else:
             s_v = oc.gap_speed_mps
         s = s_v * gap + 0.5 * oc.gap_accel_mps2 * gap * gap
-        self._hold_var += s * s
-        return s * s
+        return pos, s * s
 
     def _result(self, t, status, msg="", sw=None, **kw) -> Estimate:
         h = self._alt.h
