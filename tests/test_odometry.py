@@ -194,6 +194,36 @@ def test_failed_reinit_tries_do_not_carry_the_pose_on_twice(world):
     assert np.all(np.abs(err) < 3.0 * np.sqrt(e.covariance[[0, 6]]))
 
 
+@pytest.mark.parametrize("tracker", ["klt", "surf"])
+def test_an_attitude_glitch_gets_no_position_and_keeps_the_keyframe(world, tracker):
+    """[odometry.tilt] max_disagree_deg: a frame rectified with a roll 6-20 deg off gets no
+    position. With SURF matching the points still agree on a motion; the plane homography's
+    tilt then shows the error, but fit_motion drops a homography tilted beyond 6 sigma of the
+    telemetry (~2 deg) for the similarity -- whose tilt is the telemetry's, so the check used
+    to see no disagreement and a 20 deg glitch went out OK, 9 m off at a 0.6 m sigma."""
+    c = cfg(tracker=tracker)
+    cam = Camera.from_config(c.camera)
+    seq = make_flight("line", 30, cam, world, seed=3, speed=4.0, fps=10.0, pixel_noise=1.0)
+    p0 = seq[0].truth_pos
+    for deg in (6.0, 20.0):
+        vo = VisualOdometry(c, cam)
+        for s in seq[:15]:
+            e = vo.process(s.frame, s.t, s.attitude, s.altitude)
+        assert e.status is Status.OK
+        s, a = seq[15], seq[15].attitude
+        e = vo.process(s.frame, s.t, Attitude(a.roll + math.radians(deg), a.pitch, a.yaw),
+                       s.altitude)
+        assert not e.status.has_position, (deg, e.status, e.position[:2] - (s.truth_pos - p0)[:2])
+        if tracker == "surf":
+            assert e.status is Status.NO_ATTITUDE, e.message
+        for s in seq[16:]:
+            e = vo.process(s.frame, s.t, s.attitude, s.altitude)
+            assert e.status.has_position
+            err = e.position[:2] - (s.truth_pos - p0)[:2]
+            assert np.all(np.abs(err) < 3.0 * np.sqrt(e.covariance[[0, 6]])), err
+        assert e.reset_counter == (0 if tracker == "surf" else 1)     # surf: the keyframe kept
+
+
 def test_a_frozen_camera_sends_no_hover_and_recovers_with_a_reset_and_an_honest_sigma(world):
     """Issue 13: the same image repeated for 2 s while the vehicle flies 5 m/s looked like a
     hover (31 estimates up to 19 m off, outside 3 sigma). Now: status frozen from the first

@@ -21,7 +21,9 @@ class Motion:
     """sim: the robust similarity (its inliers, residual); H: the map used for the metric step
     (the plane homography, or sim.M); inliers, n_inliers, rms: H's; si, di: H's inliers in the
     keyframe / current view; rv: (3,) rotation vector of the residual rotation keyframe -> frame
-    (the yaw change from the image in rv[2]); tt: (3,) camera translation over depth."""
+    (the yaw change from the image in rv[2]); tt: (3,) camera translation over depth; rv_h: the
+    rotation vector of a plane homography dropped for an implausible tilt (None: none was),
+    what the image says of an attitude that far off (VisualOdometry's tilt cross-check)."""
     sim: Fit
     H: np.ndarray
     inliers: np.ndarray
@@ -31,6 +33,7 @@ class Motion:
     di: np.ndarray
     rv: np.ndarray
     tt: np.ndarray
+    rv_h: np.ndarray | None = None
 
     @property
     def projective(self) -> bool:
@@ -65,10 +68,12 @@ def fit_motion(src: np.ndarray, dst: np.ndarray, prior: np.ndarray, oc, Kv: np.n
                 H, rms, inl, n_inl = Hh, rms_h, inl_h, n_h
     R_img, tt, _ = decompose_plane_homography(Kv_inv @ H @ Kv, _E3)  # level ground, keyframe view
     rv = rotvec(R_img)
+    rv_h = None
     if H is not fit.M:
-        # an implausible tilt (beyond 6 sigma of the telemetry) means a bad homography fit
+        # an implausible tilt (beyond 6 sigma of the telemetry) means a bad homography fit --
+        # or an attitude that far off: kept as rv_h for the caller to judge
         if float(np.linalg.norm(rv[:2])) > 6.0 * math.radians(oc.tilt.sigma_deg) * 1.42:
             R_s, tt, _ = decompose_plane_homography(Kv_inv @ fit.M @ Kv, _E3)
             H, rms, inl, n_inl = fit.M, fit.residual_px, fit.inliers, fit.n_inliers
-            rv = rotvec(R_s)
-    return Motion(fit, H, inl, n_inl, rms, src[inl], dst[inl], rv, tt), fit
+            rv_h, rv = rv, rotvec(R_s)
+    return Motion(fit, H, inl, n_inl, rms, src[inl], dst[inl], rv, tt, rv_h), fit

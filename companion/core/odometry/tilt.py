@@ -33,8 +33,10 @@ class TiltRegression:
     def add(self, tau: float, rv_xy: np.ndarray, var_obs: float) -> tuple[np.ndarray, np.ndarray]:
         """One frame's observation; returns (P = Lam^-1, theta = P b) after it."""
         x = np.array([1.0, tau])
-        self.Lam += np.outer(x, x) / var_obs
-        self.b += np.outer(x, rv_xy) / var_obs
+        # new arrays, not in place: a caller that rejects the frame afterwards puts the old
+        # (Lam, b) back (VisualOdometry's tilt cross-check)
+        self.Lam = self.Lam + np.outer(x, x) / var_obs
+        self.b = self.b + np.outer(x, rv_xy) / var_obs
         P = np.linalg.inv(self.Lam)
         return P, P @ self.b
 

@@ -204,13 +204,22 @@ class VisualOdometry:
                                   "agree on a motion the image does not show", sw,
                                   features=obs.features, threshold=obs.threshold,
                                   inliers=mo.n_inliers)
+        reg0 = (kf.tilt.Lam, kf.tilt.b)
         tilt = self._tilt(kf, mo)
         lim = oc.tilt.max_disagree_deg
-        if lim > 0 and tilt.disagree > math.radians(lim):
+        off = tilt.disagree
+        if mo.rv_h is not None:
+            # the homography was dropped for its tilt (beyond 6 sigma of the telemetry, ~2 deg
+            # by default) and the similarity used, whose tilt is the telemetry's: judge the
+            # dropped one, else no attitude error beyond that bound could ever be seen here
+            off = max(off, float(np.linalg.norm(mo.rv_h[:2] - kf.tilt.rho_prior)))
+        if lim > 0 and off > math.radians(lim):
             # the attitude this frame was rectified with is off (a glitch, a jump): its position
-            # would be de-tilted wrongly; the keyframe (made with a good one) is kept
+            # would be de-tilted wrongly; the keyframe (made with a good one) is kept, and so is
+            # its tilt regression, without this frame's observation
+            kf.tilt.Lam, kf.tilt.b = reg0
             return self._result(inp.t, Status.NO_ATTITUDE, f"the image tilt disagrees with the "
-                                f"attitude by {math.degrees(tilt.disagree):.1f} deg (> [odometry.tilt] "
+                                f"attitude by {math.degrees(off):.1f} deg (> [odometry.tilt] "
                                 f"max_disagree_deg {lim:g}): attitude not used, no position", sw,
                                 features=obs.features, threshold=obs.threshold,
                                 inliers=mo.n_inliers)
