@@ -224,6 +224,27 @@ def test_an_attitude_glitch_gets_no_position_and_keeps_the_keyframe(world, track
         assert e.reset_counter == (0 if tracker == "surf" else 1)     # surf: the keyframe kept
 
 
+def test_resume_keeps_its_sigma_through_a_low_altitude_hold(world):
+    """VisualOdometry.resume (a restarted service's last pose sent) followed by frames below
+    [odometry.low_altitude] min_m (a restart on the ground): the held pose is the resumed one
+    with at least its sigma, grown over the gap -- not the origin's 2 m hold sigma (the resumed
+    covariance has only its horizontal terms, and the hold replaced it as if there were no
+    pose); climbing above, the re-initialisation there is a reset."""
+    c = cfg(detector="orb")
+    cam = Camera.from_config(c.camera)
+    seq = make_flight("hover", 8, cam, world, seed=2, altitude=20.0)
+    vo = VisualOdometry(c, cam)
+    vo.resume((10.0, -5.0), 25.0, seq[0].t - 2.0)
+    for s in seq[:4]:
+        e = vo.process(s.frame, s.t, s.attitude, 1.0)
+        assert e.status is Status.INIT and np.allclose(e.position[:2], (10.0, -5.0))
+        assert np.all(e.covariance[[0, 6]] > 25.0 + (c.odometry.gap_speed_mps * 2.0) ** 2)
+    for s in seq[4:]:
+        e = vo.process(s.frame, s.t, s.attitude, s.altitude)
+    assert e.status is Status.OK and e.reset_counter == 1
+    assert np.allclose(e.position[:2], (10.0, -5.0), atol=0.5) and np.all(e.covariance[[0, 6]] > 25.0)
+
+
 def test_a_frozen_camera_sends_no_hover_and_recovers_with_a_reset_and_an_honest_sigma(world):
     """Issue 13: the same image repeated for 2 s while the vehicle flies 5 m/s looked like a
     hover (31 estimates up to 19 m off, outside 3 sigma). Now: status frozen from the first

@@ -262,7 +262,15 @@ class VisualOdometry:
         if not self._held:
             base, parts = self._cov, self._parts
             if not np.all(np.isfinite(base)):
-                base, _, parts = self._covariance0(inp.altitude, 0.0)
+                # no pose yet (the origin), or a resumed one (:meth:`resume`: only its
+                # horizontal variance known), which must not shrink to the origin's: carried,
+                # grown over the time since it was sent as a re-initialisation would
+                var0 = float(base[0]) if np.isfinite(base[0]) else 0.0
+                if self._need_reset and self._last_good_t is not None:
+                    self._pos, var_gap = self._dead_reckon(inp.t - self._last_good_t)
+                    self._hold_var += var_gap
+                    var0 += var_gap
+                base, _, parts = self._covariance0(inp.altitude, var0)
             self._cov, self._parts, v = self.low.inflate(base, parts)
             self._hold_var += v
             self._held = True
