@@ -118,6 +118,10 @@ def test_homography_ls_recovers_the_true_homography_and_rejects_degenerate_sets(
     assert fit_homography_ls(np.zeros((7, 2)), np.zeros((7, 2))) is None       # too few
     line = np.stack([np.linspace(0, 600, 20), np.linspace(10, 400, 20)], 1)
     assert fit_homography_ls(line, line + 3.0) is None                          # collinear
+    # all points but one on a line: spread in two directions, yet no homography (the
+    # Gauss-Newton step's matrix is singular: it raised LinAlgError out of the VO's fit)
+    one_off = np.array([[10.0 * i, 0.0] for i in range(8)] + [[30.0, 40.0]])
+    assert fit_homography_ls(one_off, one_off + 1.0) is None
 
 
 def test_decomposition_kernel_equals_svd_path():

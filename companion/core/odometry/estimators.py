@@ -85,7 +85,12 @@ def fit_homography_ls(src: np.ndarray, dst: np.ndarray) -> np.ndarray | None:
         return None
     src = np.ascontiguousarray(src, np.float64)
     dst = np.ascontiguousarray(dst, np.float64)
-    H = (_homography_nb or _homography_py)(src, dst, 2)
+    try:
+        H = (_homography_nb or _homography_py)(src, dst, 2)
+    except np.linalg.LinAlgError:
+        # a set the spread test passes but that fixes no homography (all points but one on a
+        # line): the Gauss-Newton normal matrix is singular
+        return None
     if not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-12:
         return None
     return H / H[2, 2]
