@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 
-from companion.service.flightlog import FlightLog, export_tum, log_files, read_log
+from companion.service.flightlog import FlightLog, export_tum, last_sent, log_files, read_log
 
 
 def test_records_reach_the_disk_within_fsync_s_and_read_back(tmp_path):
@@ -94,3 +94,25 @@ def test_frames_beside_the_log_form_a_flight_folder(tmp_path):
     assert t == pytest.approx(10.0) and img.shape == (48, 64)
     ts, alt = fl.telemetry.altitude_samples()
     assert len(ts) == 3 and alt[0] == pytest.approx(25.0)
+
+
+def test_last_sent_is_the_newest_record_sent_however_far_back_in_the_file(tmp_path):
+    """What a restarted service continues from: the last est record that went out -- also when
+    many records sent nothing after it (lost for a while before the crash), more than one read
+    block back, and not an older file's (a stale reset_counter); a cut last line is skipped."""
+    assert last_sent(tmp_path) is None
+    log = FlightLog(tmp_path, fsync_s=0.1)
+    log.write("est", t=1.0, x=1.0, y=2.0, reset=1, sent="vpe", var=[1.0, 1.0, 0.1])
+    log.close()
+    time.sleep(1.1)                              # the next file's name (its start second) sorts after
+    log = FlightLog(tmp_path, fsync_s=0.1)
+    log.write("est", t=2.0, x=5.0, y=6.0, reset=2, sent="vpe", var=[2.0, 2.0, 0.1])
+    for i in range(1500):                        # ~450 kB that sent nothing: > one block
+        log.write("est", t=3.0 + i, x=None, y=None, reset=2, sent=None, message="lost " * 50)
+    log.close()
+    assert len(log_files(tmp_path)) == 2
+    with open(log_files(tmp_path)[-1], "a") as f:
+        f.write('{"k":"est","sent":"vpe","reset":9,"x":')      # cut by the power loss
+    for block in ((), (1000,), (7,)):
+        r = last_sent(tmp_path, *block)
+        assert r is not None and r["reset"] == 2 and (r["x"], r["y"]) == (5.0, 6.0), (block, r)

@@ -212,27 +212,42 @@ def read_log(path: str | os.PathLike, kinds: tuple[str, ...] | None = None) -> I
                     yield rec
 
 
-def last_sent(path: str | os.PathLike, tail_bytes: int = 1 << 18) -> dict | None:
+def last_sent(path: str | os.PathLike, block_bytes: int = 1 << 18) -> dict | None:
     """The last ``est`` record of the newest log in ``path`` (a directory) that put something
-    on the wire (``sent`` set), read from the file's last ``tail_bytes``; None when there is no
-    log or no such record. What a restarted service continues from (its reset_counter, its
-    last position); a line cut by a power loss is skipped."""
+    on the wire (``sent`` set); None when there is no log or no such record. What a restarted
+    service continues from (its reset_counter, its last position); a line cut by a power loss
+    is skipped. The files are read backwards ``block_bytes`` at a time: the record is usually
+    in the last block, but a service that sent nothing for a while before the crash (lost,
+    ~600 records per 256 kB) has it further back -- an older file's would give a stale
+    reset_counter, possibly the very one last sent (the autopilot would then see no reset)."""
     for f in reversed(log_files(path) if Path(path).is_dir() else []):
         try:
             with open(f, "rb") as fh:
-                fh.seek(0, os.SEEK_END)
-                fh.seek(max(0, fh.tell() - tail_bytes))
-                lines = fh.read().decode("utf-8", errors="replace").splitlines()
+                for line in _lines_backward(fh, block_bytes):
+                    try:
+                        rec = json.loads(line)
+                    except (json.JSONDecodeError, UnicodeDecodeError):
+                        continue
+                    if isinstance(rec, dict) and rec.get("k") == "est" and rec.get("sent"):
+                        return rec
         except OSError:
             continue
-        for line in reversed(lines):
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if rec.get("k") == "est" and rec.get("sent"):
-                return rec
     return None
+
+
+def _lines_backward(fh, block: int) -> Iterator[bytes]:
+    """The lines of a binary file, last first, reading ``block`` bytes at a time from its end."""
+    fh.seek(0, os.SEEK_END)
+    pos, rest = fh.tell(), b""
+    while pos > 0:
+        n = min(block, pos)
+        pos -= n
+        fh.seek(pos)
+        lines = (fh.read(n) + rest).split(b"\n")
+        rest = lines[0]                 # maybe the end of a line that starts in the block before
+        yield from reversed(lines[1:])
+    if rest:
+        yield rest
 
 
 def export_tum(path: str | os.PathLike, out: str | os.PathLike, sent_only: bool = False) -> int:
