@@ -184,6 +184,7 @@ class Rig:
         self._answers: dict = {}
         self._cv = threading.Condition()
         self._err_path = os.path.join(self.workdir, "service.log")
+        self._err = None                # the service's stdout/stderr file (this process's handle)
         self.log_dir = os.path.join(self.workdir, "flightlog")
         self.t_sim = 0.0
         self.k = 0
@@ -238,6 +239,8 @@ class Rig:
         self.peer = peer or self.peer or AutopilotPeer()
         if self.session is None:
             self.open_zenoh()
+        if self._err is not None:
+            self._err.close()           # a restart (the power cut): the last process's handle
         self._err = open(self._err_path, "a")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         cpus = self.cpus
@@ -301,8 +304,9 @@ class Rig:
             self.close_zenoh()
             if self.peer is not None:
                 self.peer.close()
-            if getattr(self, "_err", None) is not None:
+            if self._err is not None:
                 self._err.close()
+                self._err = None
 
     # ------------------------------------------------------------------ flying
     def _sensors_until(self, t: float, faults: list) -> None:

@@ -172,6 +172,7 @@ def zenoh(workdir: str, quick: bool = True, args=None) -> dict:
 
     def churn():
         while not stop.is_set():
+            s = None
             try:
                 s = open_session(["tcp/127.0.0.1:0"], ep)
                 sub = s.declare_subscriber("companion/uav1/vo", lambda smp: got.__setitem__(
@@ -179,9 +180,15 @@ def zenoh(workdir: str, quick: bool = True, args=None) -> dict:
                 got["sessions"] += 1
                 stop.wait(1.0)
                 sub.undeclare()
-                s.close()
             except Exception:
                 stop.wait(0.5)
+            finally:
+                if s is not None:       # closed also when declaring failed (no session leak)
+                    try:
+                        s.close()
+                    except Exception:
+                        pass
+    slow = None
     try:
         rig.start()
         slow = open_session(["tcp/127.0.0.1:0"], ep)
@@ -200,11 +207,14 @@ def zenoh(workdir: str, quick: bool = True, args=None) -> dict:
         th.join(10.0)
         slow_sub.undeclare()
         slow.close()
+        slow = None
         # after they are gone: fly on, the service still answers every frame
         run = rig.fly(3.0 if quick else 5.0, run=run)
         rig.stop()
     finally:
         stop.set()
+        if slow is not None:
+            slow.close()
         rig.close()
     checked, _, _ = check_estimates(run)
     summ = summary_row(run, checked)
