@@ -374,8 +374,9 @@ class OdometryConfig:
                                   "(0.5 m/s + 0.2 |v|) T + a T^2 / 2 with this a (ArduCopter's "
                                   "WPNAV_ACCEL default)", "m/s^2", min=0.0)
     gap_speed_mps: float = param(5.0, "the speed the vehicle may have flown in such a gap when "
-                                 "the VO had no velocity yet (sigma grown by this x T)", "m/s",
-                                 min=0.0)
+                                 "the VO had no velocity yet (a resumed pose, a loss right after "
+                                 "the first keyframe): this x T in place of (0.5 m/s + 0.2 |v|) T, "
+                                 "the gap_accel_mps2 term added as well", "m/s", min=0.0)
     timings: bool = param(True, "measure per-stage times (the only clock use of the core)")
     heading: str = param("telemetry", "the heading the views are de-rotated with and the VO's "
                          "steps are turned by: 'telemetry' (the autopilot's yaw at every frame) "
@@ -593,7 +594,8 @@ class OutputConfig:
                                 "log continues from the last position it sent when its first "
                                 "frame is at most this much later (the frames' clock): that pose, "
                                 "its sigma grown by the time in between ([odometry] gap_speed_mps, "
-                                "gap_accel_mps2), reset_counter one past the last one sent; later, "
+                                "gap_accel_mps2), reset_counter one past the last one sent (one "
+                                "more at the VO's re-initialisation there); later, "
                                 "or the autopilot's clock restarted: a new origin (reset_counter "
                                 "still bumped); 0 = never", "s", min=0.0)
     jump_m: float = param(5.0, "a position jump larger than this without a VO reset is sent with "

@@ -137,8 +137,9 @@ class VisualOdometry:
         """Continue from a pose known from before instead of a new origin at (0, 0): a
         restarted service's last position sent (north, east m; ``variance`` m^2 horizontal as
         sent; ``t_last`` its time on the frames' clock). The next keyframe is a
-        re-initialisation there (a reset), dead-reckoned without a velocity over the time since
-        ``t_last`` (:meth:`_dead_reckon`: the sigma grows by ``gap_speed_mps`` per second)."""
+        re-initialisation there (a reset), dead-reckoned without a velocity over the time T since
+        ``t_last`` (:meth:`_dead_reckon`: the sigma grows by ``gap_speed_mps`` T +
+        ``gap_accel_mps2`` T^2 / 2)."""
         self._init_state()
         self._pos = np.array([float(position[0]), float(position[1])])
         self._hold_var = max(0.0, float(variance))
