@@ -74,7 +74,7 @@ def run(args) -> dict:
                               progress=progress_printer(name, 15.0), **kw)
                 r["summary"]["wall_s"] = round(time.monotonic() - t0, 1)
                 r["summary"]["packets_injected"] = r["run"].packets_injected
-                r["summary"]["proc"] = _proc_summary(r["run"].proc)
+                r["summary"]["proc"] = scenarios.flat(r["run"].proc)
                 out["groups"][name] = dict(rows=r["rows"], summary=r["summary"])
                 rows += r["rows"]
             else:
@@ -96,9 +96,9 @@ def run(args) -> dict:
         print(f"  {name}: {s['estimates']} estimates, {s['wrong']} wrong "
               f"({s['wrong_outside_faults']} outside faults), in time order {s['in_time_order']}, "
               f"crashed {s['crashed']}, frames unanswered {s['unanswered']}, "
-              f"RSS {s['proc'].get('rss_mb_first')}->{s['proc'].get('rss_mb_last')} MiB, "
-              f"fds {s['proc'].get('fds_first')}->{s['proc'].get('fds_last')}, "
-              f"threads {s['proc'].get('threads_first')}->{s['proc'].get('threads_last')}, "
+              f"RSS {s['proc'].get('rss_mb_start')}->{s['proc'].get('rss_mb_end')} MiB, "
+              f"fds {s['proc'].get('fds_start')}->{s['proc'].get('fds_end')}, "
+              f"threads {s['proc'].get('threads_start')}->{s['proc'].get('threads_end')}, "
               f"{s['wall_s']} s")
     for name, r in out["scenarios"].items():
         print(f"  {name}: " + ", ".join(f"{k} {v}" for k, v in r.items() if k not in ("rows", "detail")))
@@ -107,14 +107,3 @@ def run(args) -> dict:
     out["wall_s"] = round(time.monotonic() - t_all, 1)
     return out
 
-
-def _proc_summary(samples: list) -> dict:
-    """First / last / max of the service's RSS, fds and threads over a run (after the first
-    10 % of the samples: the VO's buffers fill up while it starts tracking)."""
-    if not samples:
-        return {}
-    skip = samples[max(0, len(samples) // 10):] or samples
-    rss = [s[1] for s in skip]
-    return dict(rss_mb_first=round(rss[0], 1), rss_mb_last=round(rss[-1], 1),
-                rss_mb_max=round(max(rss), 1), fds_first=skip[0][2], fds_last=skip[-1][2],
-                threads_first=skip[0][3], threads_last=skip[-1][3], samples=len(samples))
