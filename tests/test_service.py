@@ -593,3 +593,21 @@ def test_attitude_at_waits_briefly_for_a_sample_still_on_its_way():
         assert loop.time() - t0 < 5.0                               # no wait (not the 10 s)
 
     asyncio.run(main())
+
+
+def test_restart_resume_reads_the_last_record_sent_and_survives_null_fields():
+    """Service._resume_from (a restart with a flight log): reset_counter one past the last one
+    sent, the pose and the larger horizontal variance to continue from; a record whose
+    position or variance the log wrote as null (NaN) is no pose -- and must not stop the
+    start-up (max() of [None, None] raised TypeError)."""
+    import types
+    stub = types.SimpleNamespace(policy=types.SimpleNamespace(reset_offset=0), _event=lambda *a, **k: None)
+    rec = dict(k="est", sent="vpe", reset=4, x=3.0, y=-2.0, var=[1.5, 2.5, 0.1], t=10.0,
+               t_ap=1010.0, wall=1.0)
+    Service._resume_from(stub, rec)
+    assert stub.policy.reset_offset == 5
+    assert stub._resume == dict(pos=(3.0, -2.0), var=2.5, t=10.0, t_ap=1010.0, wall=1.0)
+    for bad in (dict(var=[None, None, None]), dict(x=None), dict(y=float("nan")), dict(var=None)):
+        stub = types.SimpleNamespace(policy=types.SimpleNamespace(reset_offset=0), _event=lambda *a, **k: None)
+        Service._resume_from(stub, {**rec, **bad})
+        assert stub.policy.reset_offset == 5 and not hasattr(stub, "_resume"), bad

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import time
 from collections import deque
 
@@ -208,9 +209,14 @@ class Service:
         self.policy.reset_offset = (int(prev.get("reset") or 0) + 1) & 0xFF
         self._event(f"restarted after a previous run (last estimate sent: reset_counter "
                     f"{prev.get('reset')}): reset_counter now starts at {self.policy.reset_offset}")
-        if prev.get("x") is not None and prev.get("y") is not None and prev.get("var"):
-            self._resume = dict(pos=(prev["x"], prev["y"]), var=max(prev["var"][:2]),
-                                t=prev.get("t"), t_ap=prev.get("t_ap"), wall=prev.get("wall"))
+        # the log writes NaN as null: a record without a finite position and horizontal
+        # variance is no pose to continue from (and must not stop the start-up)
+        var = [v for v in (prev.get("var") or [])[:2]
+               if isinstance(v, (int, float)) and math.isfinite(v)]
+        pos = (prev.get("x"), prev.get("y"))
+        if var and all(isinstance(v, (int, float)) and math.isfinite(v) for v in pos):
+            self._resume = dict(pos=pos, var=max(var), t=prev.get("t"), t_ap=prev.get("t_ap"),
+                                wall=prev.get("wall"))
 
     def _map_factory(self):
         """None without ``[map] dir``; else a () -> MapAid | None that makes the MapAid once the
