@@ -167,6 +167,84 @@ def test_lost_then_recovery_from_last_good_pose(world):
         assert vo.process(junk, 99.0, seq[0].attitude, 20.0).status is Status.BAD_FRAME
 
 
+def test_failed_reinit_tries_do_not_carry_the_pose_on_twice(world):
+    """A re-initialisation that finds too few keypoints (status blank) commits nothing: the
+    next try dead-reckons from the last good pose over the whole gap once. (Each failed try
+    used to move the pose on by the velocity times the gap so far: after 5 tries at 10 fps
+    and 4 m/s the re-initialisation was 8 m off, outside its sigma.)"""
+    c = cfg(detector="orb")
+    cam = Camera.from_config(c.camera)
+    seq = make_flight("line", 40, cam, world, seed=6, speed=4.0, fps=10.0)
+    vo = VisualOdometry(c, cam)
+    for s in seq[:15]:
+        e = vo.process(s.frame, s.t, s.attitude, s.altitude)
+    assert e.status is Status.OK
+    other = PlanarWorld(procedural_texture(1024, seed=99), 0.05)     # somewhere else entirely
+    f = other.render(cam, seq[15].truth_pos, seq[15].truth_att)
+    assert vo.process(f, seq[15].t, seq[15].attitude, seq[15].altitude).status is Status.LOST
+    ramp = np.tile(np.linspace(40, 200, cam.width), (cam.height, 1))
+    for k, s in enumerate(seq[16:21]):          # not uniform, but without a keypoint
+        e = vo.process((ramp + 2 * k).astype(np.uint8), s.t, s.attitude, s.altitude)
+        assert e.status is Status.BLANK, (e.status, e.message)
+    e = vo.process(seq[21].frame, seq[21].t, seq[21].attitude, seq[21].altitude)
+    assert e.status is Status.INIT and e.reset_counter == 1
+    p0 = seq[0].truth_pos
+    err = e.position[:2] - (seq[21].truth_pos - p0)[:2]
+    assert np.linalg.norm(err) < 1.0, err
+    assert np.all(np.abs(err) < 3.0 * np.sqrt(e.covariance[[0, 6]]))
+
+
+@pytest.mark.parametrize("tracker", ["klt", "surf"])
+def test_an_attitude_glitch_gets_no_position_and_keeps_the_keyframe(world, tracker):
+    """[odometry.tilt] max_disagree_deg: a frame rectified with a roll 6-20 deg off gets no
+    position. With SURF matching the points still agree on a motion; the plane homography's
+    tilt then shows the error, but fit_motion drops a homography tilted beyond 6 sigma of the
+    telemetry (~2 deg) for the similarity -- whose tilt is the telemetry's, so the check used
+    to see no disagreement and a 20 deg glitch went out OK, 9 m off at a 0.6 m sigma."""
+    c = cfg(tracker=tracker)
+    cam = Camera.from_config(c.camera)
+    seq = make_flight("line", 30, cam, world, seed=3, speed=4.0, fps=10.0, pixel_noise=1.0)
+    p0 = seq[0].truth_pos
+    for deg in (6.0, 20.0):
+        vo = VisualOdometry(c, cam)
+        for s in seq[:15]:
+            e = vo.process(s.frame, s.t, s.attitude, s.altitude)
+        assert e.status is Status.OK
+        s, a = seq[15], seq[15].attitude
+        e = vo.process(s.frame, s.t, Attitude(a.roll + math.radians(deg), a.pitch, a.yaw),
+                       s.altitude)
+        assert not e.status.has_position, (deg, e.status, e.position[:2] - (s.truth_pos - p0)[:2])
+        if tracker == "surf":
+            assert e.status is Status.NO_ATTITUDE, e.message
+        for s in seq[16:]:
+            e = vo.process(s.frame, s.t, s.attitude, s.altitude)
+            assert e.status.has_position
+            err = e.position[:2] - (s.truth_pos - p0)[:2]
+            assert np.all(np.abs(err) < 3.0 * np.sqrt(e.covariance[[0, 6]])), err
+        assert e.reset_counter == (0 if tracker == "surf" else 1)     # surf: the keyframe kept
+
+
+def test_resume_keeps_its_sigma_through_a_low_altitude_hold(world):
+    """VisualOdometry.resume (a restarted service's last pose sent) followed by frames below
+    [odometry.low_altitude] min_m (a restart on the ground): the held pose is the resumed one
+    with at least its sigma, grown over the gap -- not the origin's 2 m hold sigma (the resumed
+    covariance has only its horizontal terms, and the hold replaced it as if there were no
+    pose); climbing above, the re-initialisation there is a reset."""
+    c = cfg(detector="orb")
+    cam = Camera.from_config(c.camera)
+    seq = make_flight("hover", 8, cam, world, seed=2, altitude=20.0)
+    vo = VisualOdometry(c, cam)
+    vo.resume((10.0, -5.0), 25.0, seq[0].t - 2.0)
+    for s in seq[:4]:
+        e = vo.process(s.frame, s.t, s.attitude, 1.0)
+        assert e.status is Status.INIT and np.allclose(e.position[:2], (10.0, -5.0))
+        assert np.all(e.covariance[[0, 6]] > 25.0 + (c.odometry.gap_speed_mps * 2.0) ** 2)
+    for s in seq[4:]:
+        e = vo.process(s.frame, s.t, s.attitude, s.altitude)
+    assert e.status is Status.OK and e.reset_counter == 1
+    assert np.allclose(e.position[:2], (10.0, -5.0), atol=0.5) and np.all(e.covariance[[0, 6]] > 25.0)
+
+
 def test_a_frozen_camera_sends_no_hover_and_recovers_with_a_reset_and_an_honest_sigma(world):
     """Issue 13: the same image repeated for 2 s while the vehicle flies 5 m/s looked like a
     hover (31 estimates up to 19 m off, outside 3 sigma). Now: status frozen from the first

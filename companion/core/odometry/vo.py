@@ -137,8 +137,9 @@ class VisualOdometry:
         """Continue from a pose known from before instead of a new origin at (0, 0): a
         restarted service's last position sent (north, east m; ``variance`` m^2 horizontal as
         sent; ``t_last`` its time on the frames' clock). The next keyframe is a
-        re-initialisation there (a reset), dead-reckoned without a velocity over the time since
-        ``t_last`` (:meth:`_dead_reckon`: the sigma grows by ``gap_speed_mps`` per second)."""
+        re-initialisation there (a reset), dead-reckoned without a velocity over the time T since
+        ``t_last`` (:meth:`_dead_reckon`: the sigma grows by ``gap_speed_mps`` T +
+        ``gap_accel_mps2`` T^2 / 2)."""
         self._init_state()
         self._pos = np.array([float(position[0]), float(position[1])])
         self._hold_var = max(0.0, float(variance))
@@ -204,13 +205,22 @@ class VisualOdometry:
                                   "agree on a motion the image does not show", sw,
                                   features=obs.features, threshold=obs.threshold,
                                   inliers=mo.n_inliers)
+        reg0 = (kf.tilt.Lam, kf.tilt.b)
         tilt = self._tilt(kf, mo)
         lim = oc.tilt.max_disagree_deg
-        if lim > 0 and tilt.disagree > math.radians(lim):
+        off = tilt.disagree
+        if mo.rv_h is not None:
+            # the homography was dropped for its tilt (beyond 6 sigma of the telemetry, ~2 deg
+            # by default) and the similarity used, whose tilt is the telemetry's: judge the
+            # dropped one, else no attitude error beyond that bound could ever be seen here
+            off = max(off, float(np.linalg.norm(mo.rv_h[:2] - kf.tilt.rho_prior)))
+        if lim > 0 and off > math.radians(lim):
             # the attitude this frame was rectified with is off (a glitch, a jump): its position
-            # would be de-tilted wrongly; the keyframe (made with a good one) is kept
+            # would be de-tilted wrongly; the keyframe (made with a good one) is kept, and so is
+            # its tilt regression, without this frame's observation
+            kf.tilt.Lam, kf.tilt.b = reg0
             return self._result(inp.t, Status.NO_ATTITUDE, f"the image tilt disagrees with the "
-                                f"attitude by {math.degrees(tilt.disagree):.1f} deg (> [odometry.tilt] "
+                                f"attitude by {math.degrees(off):.1f} deg (> [odometry.tilt] "
                                 f"max_disagree_deg {lim:g}): attitude not used, no position", sw,
                                 features=obs.features, threshold=obs.threshold,
                                 inliers=mo.n_inliers)
@@ -253,7 +263,15 @@ class VisualOdometry:
         if not self._held:
             base, parts = self._cov, self._parts
             if not np.all(np.isfinite(base)):
-                base, _, parts = self._covariance0(inp.altitude, 0.0)
+                # no pose yet (the origin), or a resumed one (:meth:`resume`: only its
+                # horizontal variance known), which must not shrink to the origin's: carried,
+                # grown over the time since it was sent as a re-initialisation would
+                var0 = float(base[0]) if np.isfinite(base[0]) else 0.0
+                if self._need_reset and self._last_good_t is not None:
+                    self._pos, var_gap = self._dead_reckon(inp.t - self._last_good_t)
+                    self._hold_var += var_gap
+                    var0 += var_gap
+                base, _, parts = self._covariance0(inp.altitude, var0)
             self._cov, self._parts, v = self.low.inflate(base, parts)
             self._hold_var += v
             self._held = True
@@ -273,17 +291,21 @@ class VisualOdometry:
         sw.lap("rectify")
         reinit, held = self._need_reset, self._held
         carry = reinit or held
-        var_gap = (self._dead_reckon(inp.t - self._last_good_t)
-                   if reinit and self._last_good_t is not None else 0.0)
+        pos0, var_gap = (self._dead_reckon(inp.t - self._last_good_t)
+                         if reinit and self._last_good_t is not None else (self._pos, 0.0))
         var0 = (float(self._cov[0]) if carry and np.isfinite(self._cov[0]) else 0.0) + var_gap
         kf, feats = self._make_keyframe(rf.image, rf.mask, inp.t,
-                                        self._pos.copy() if carry else np.zeros(2),
+                                        pos0.copy() if carry else np.zeros(2),
                                         inp.altitude, np.zeros(2), self._var_tel, var0, sw)
         sw.lap("keyframe")
         if kf is None:
+            # nothing committed: the next try dead-reckons from the last good pose again (the
+            # gap measured from it), not from this frame's carried-on pose
             return self._result(inp.t, Status.BLANK, f"only {feats.n} keypoints, need "
                                 f"{self.oc.min_inliers}: textureless view", sw,
                                 features=feats.n, threshold=feats.threshold)
+        self._pos = pos0
+        self._hold_var += var_gap      # booked like a hold's: a constant shift of the VO frame
         self._kf = kf
         self._held = False
         if reinit:
@@ -445,24 +467,24 @@ class VisualOdometry:
         return (prev is not None and prev.shape == fp.shape
                 and cv2.norm(fp, prev, cv2.NORM_L1) <= self.oc.frozen_mad * fp.size)
 
-    def _dead_reckon(self, gap: float) -> float:
+    def _dead_reckon(self, gap: float) -> tuple[np.ndarray, float]:
         """Re-initialising after ``gap`` s without a position: the vehicle flew on unobserved.
-        The pose is carried forward with the last (smoothed) velocity; returns the horizontal
-        variance to add, ((0.5 m/s + 0.2 |v|) gap + gap_accel_mps2 gap^2 / 2)^2 -- or
-        (gap_speed_mps gap + ...)^2 without a velocity -- kept for good (booked like a hold's:
-        a constant shift of the VO frame from here on)."""
+        Returns (the last good pose carried forward with the last (smoothed) velocity, the
+        horizontal variance to add: ((0.5 m/s + 0.2 |v|) gap + gap_accel_mps2 gap^2 / 2)^2 -- or
+        (gap_speed_mps gap + ...)^2 without a velocity). Changes nothing: :meth:`_start` keeps
+        them only when the keyframe is made (a failed try would else carry the pose on twice)."""
         if not (math.isfinite(gap) and gap > 0):
-            return 0.0
+            return self._pos, 0.0
         oc = self.oc
+        pos = self._pos
         if self._vel is not None and np.all(np.isfinite(self._vel)):
             v = self._vel[:2]
-            self._pos = self._pos + v * gap
+            pos = pos + v * gap
             s_v = 0.5 + 0.2 * float(np.linalg.norm(v))
         else:
             s_v = oc.gap_speed_mps
         s = s_v * gap + 0.5 * oc.gap_accel_mps2 * gap * gap
-        self._hold_var += s * s
-        return s * s
+        return pos, s * s
 
     def _result(self, t, status, msg="", sw=None, **kw) -> Estimate:
         h = self._alt.h
