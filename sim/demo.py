@@ -190,13 +190,19 @@ def _run_demo(args, final: Path) -> int:
     quiet = args.json
     t0 = time.monotonic()
     # SIGTERM / SIGHUP (a service manager, a closed terminal, `kill PID`) stop the demo like
-    # Ctrl-C: the children (own sessions) are stopped in the finally below, never orphaned
+    # Ctrl-C: the children (own sessions) are stopped in the finally below, never orphaned.
+    # SIGINT is set too: a demo started from a script's background job (`cmd &` in a
+    # non-interactive shell) inherits SIGINT ignored, which Python keeps, and a Ctrl-C or
+    # `kill -INT` would be lost -- the mission flown to its end. An inherited SIGHUP ignore
+    # (`nohup`) is kept.
     def _as_interrupt(signum, frame):
         raise KeyboardInterrupt
     old_handlers = {}
     dash_log = None
     if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGTERM, signal.SIGHUP):
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+            if sig == signal.SIGHUP and signal.getsignal(sig) == signal.SIG_IGN:
+                continue
             old_handlers[sig] = signal.signal(sig, _as_interrupt)
     try:
         # own sessions: a terminal Ctrl-C reaches only us; we stop the children in order

@@ -52,11 +52,14 @@ def _est_records(tmp_path: Path) -> int:
     return n
 
 
-def _start(tmp_path: Path, *extra):
+def _start(tmp_path: Path, *extra, sigint_ignored: bool = False):
+    """The demo in its own session; ``sigint_ignored``: started as a script's background job
+    is (bash sets SIGINT to ignored for `cmd &`; children inherit it)."""
     err = open(tmp_path / "demo.err", "w")
     out = open(tmp_path / "demo.out", "w")
+    pre = (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if sigint_ignored else None
     p = subprocess.Popen([*DEMO, "--out", str(tmp_path / "out"), *extra], cwd=ROOT, stdout=out,
-                         stderr=err, start_new_session=True,
+                         stderr=err, start_new_session=True, preexec_fn=pre,
                          env=dict(os.environ, MPLBACKEND="Agg"))
     return p, (err, out)
 
@@ -118,8 +121,10 @@ def test_realtime_short_mission_drops_counted_estimates_arrive_exit_clean(tmp_pa
 
 def test_realtime_ctrl_c_stops_both_and_keeps_outputs(tmp_path):
     # the square, not the short mission: the Ctrl-C comes a few estimates into the flight, and
-    # on a busy machine the short mission's 40 s could be over by then (it once was, at load ~6)
-    p, logs = _start(tmp_path, "--mission", "square")
+    # on a busy machine the short mission's 40 s could be over by then. Started with SIGINT
+    # inherited as ignored, as from a script's background job (a CI runner may be one): the
+    # demo must still stop on it (it once flew the whole mission and exited 0 so)
+    p, logs = _start(tmp_path, "--mission", "square", sigint_ignored=True)
     try:
         t_end = time.monotonic() + 300
         # wait until the vehicle flies (the progress bar shows a waypoint phase)
