@@ -13,10 +13,17 @@ from companion.core.surf import HessianPyramid, Keypoints, describe, detect, res
 SHARED = Path(__file__).parents[1].parent / "shared"
 
 
+REAL = SHARED / "surf-reference" / "images" / "aukerman_park.png"
+# a working Hessian threshold for the image the tests get (about 1000-1500 keypoints, the
+# adaptive band's order): the real aerial image's responses are weaker than the synthetic
+# fallback's (which has ~3000 keypoints at 300: so many candidates that the lazy outer layers
+# fall back to whole-layer computation, as they should)
+WORKING_THR = 300.0 if REAL.is_file() else 2000.0
+
+
 def real_image() -> np.ndarray:
-    p = SHARED / "surf-reference" / "images" / "aukerman_park.png"
-    if p.is_file():
-        return cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+    if REAL.is_file():
+        return cv2.imread(str(REAL), cv2.IMREAD_GRAYSCALE)
     rng = np.random.default_rng(1)       # fallback: blurred noise texture with blobs
     img = cv2.GaussianBlur(rng.uniform(0, 255, (480, 640)).astype(np.float32), (0, 0), 3)
     return cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
@@ -81,11 +88,12 @@ def _full_pyramid(img, monkeypatch, octaves=4, layers=3):
     return full
 
 
-@pytest.mark.parametrize("layers,thr", [(3, 300), (1, 300), (3, 0.0)])
+@pytest.mark.parametrize("layers,thr", [(3, WORKING_THR), (1, WORKING_THR), (3, 0.0)])
 def test_lazy_outer_layers_equal_full_computation(img, monkeypatch, layers, thr):
     """Outer layers computed entry by entry at the NMS candidates (memoised) give bit-identical
-    responses and the same keypoints as the whole-layer computation; at threshold 0 on noise
-    (candidates everywhere) the layers are computed whole."""
+    responses and the same keypoints as the whole-layer computation, and at a working
+    threshold stay mostly uncomputed; at threshold 0 on noise (candidates everywhere) the layers
+    are computed whole."""
     src = img if thr > 0 else np.random.default_rng(3).integers(0, 256, (240, 320), dtype=np.uint8)
     full = _full_pyramid(src, monkeypatch, layers=layers)
     lazy = HessianPyramid(src, 4, layers)
