@@ -4,8 +4,8 @@ real frame -- including the ones a short VO warm-up may never hit: the unfused N
 loop runs when it lowers the threshold below the cached maxima, the whole-layer fallback of the
 lazy outer layers at very low thresholds, the mask tests, and (``describe=True``) the orientation
 and the configured descriptor variant (fast levels, exact, extended, upright). The default VO
-(KLT on the keyframes' SURF points) detects without orientation or descriptors: warming only
-those kernels loads ~10 MB less into the service (numba keeps every loaded kernel's code)."""
+(KLT on the keyframes' SURF points) detects without orientation or descriptors: only those
+kernels are warmed for it (the others would be loaded into the service for nothing; ~1 MB)."""
 from __future__ import annotations
 
 import cv2
