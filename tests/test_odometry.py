@@ -616,6 +616,70 @@ def test_default_tracks_adaptive_surf_keyframes_and_reports_the_threshold(world)
     assert float(np.linalg.norm(e.position[:2] - truth[:2])) < 0.004 * path_length(seq)
 
 
+@pytest.mark.parametrize("heading", ["telemetry", "own"])
+def test_a_due_keyframe_built_by_finish_gives_the_same_estimates(world, heading):
+    """A keyframe that is due is built after the frame's estimate: by finish() (the service,
+    once the estimate is sent) or else first thing in the next process(). Both give the same
+    estimates, bit for bit; with finish() the frame that made it due spends no detection time
+    (its timings have no "detect"), and the build's stage times go to the next estimate."""
+    c = cfg(heading=heading)
+    cam = Camera.from_config(c.camera)
+    seq = make_flight("line", 60, cam, world, seed=1, speed=8.0, altitude=20.0, tilt_deg=6.0,
+                      yaw_rate_dps=12.0)
+    a, b = VisualOdometry(c, cam), VisualOdometry(c, cam)
+    assert not a.finish()                                   # nothing due yet
+    due = 0
+    for s in seq:
+        ea = a.process(s.frame, s.t, s.attitude, s.altitude)
+        eb = b.process(s.frame, s.t, s.attitude, s.altitude)
+        if eb.keyframe and eb.status is Status.OK:
+            due += 1
+            assert b.pending and "detect" not in eb.timings
+            assert b.finish() and not b.pending
+            assert not b.finish()
+        for x, y in ((ea.position, eb.position), (ea.covariance, eb.covariance)):
+            np.testing.assert_array_equal(x, y)
+        assert (ea.yaw, ea.status, ea.keyframe, ea.features, ea.inliers, ea.message) == \
+               (eb.yaw, eb.status, eb.keyframe, eb.features, eb.inliers, eb.message)
+    assert due >= 2
+    # the build's time reaches the next estimate
+    b2 = VisualOdometry(c, cam)
+    got = False
+    for s in seq:
+        e = b2.process(s.frame, s.t, s.attitude, s.altitude)
+        if got:
+            assert "detect" in e.timings and "keyframe" in e.timings
+            break
+        if e.keyframe and e.status is Status.OK:
+            b2.finish()
+            got = True
+    assert got
+
+
+def test_a_due_keyframe_with_too_few_points_keeps_the_old_one_and_says_so(world):
+    """The build after the estimate finds too few points (a view gone blank in the frame
+    chosen as the keyframe: here the view is blanked between the estimate and the build): the
+    old keyframe stays, tracking goes on, and the next estimate says why."""
+    c = cfg()
+    cam = Camera.from_config(c.camera)
+    seq = make_flight("line", 60, cam, world, seed=1, speed=8.0, altitude=20.0)
+    vo = VisualOdometry(c, cam)
+    old = None
+    for i, s in enumerate(seq):
+        e = vo.process(s.frame, s.t, s.attitude, s.altitude)
+        if old is not None:
+            assert vo._kf is old                              # the old keyframe kept
+            assert e.status is Status.OK and "the old keyframe kept" in e.message, e.message
+            break
+        if e.keyframe and e.status is Status.OK and i > 3:
+            vo._pending.rf.image[:] = 128                    # the chosen view, blank
+            if vo._pending.frame is not None:                # (drawn again in the build)
+                vo._pending.frame[:] = 128
+            old = vo._kf
+            assert vo.finish()
+    assert old is not None
+
+
 def test_keyframe_detects_again_when_its_adaptive_detection_ends_below_the_band(world):
     """A keyframe's adaptive SURF detection whose in-frame passes run out below the band (its
     threshold set for another view: the first keyframe after a take-off) detects again from the

@@ -418,7 +418,9 @@ def test_camera_stall_and_wrong_size_are_reported_no_position_sent():
 
 def test_real_vo_end_to_end_positions_on_the_wire():
     """The real VO (companion.core.odometry.VisualOdometry) inside the service: frames of a textured
-    plane passing below at 3 m/s north, 20 m up, level; the estimates on the wire follow."""
+    plane passing below at 3 m/s north, 20 m up, level; the estimates on the wire follow. The
+    keyframes made due are built by the service after each estimate went out, before the next
+    frame (VisualOdometry.finish), never left for the next process()."""
     vo_mod = pytest.importorskip("companion.core.odometry")
     from companion.core.geometry import Camera
     from companion.core.odometry.synthetic import PlanarWorld, procedural_texture
@@ -445,9 +447,28 @@ def test_real_vo_end_to_end_positions_on_the_wire():
     try:
         cfg = make_cfg(peer, camera={"width": w, "height": h, "fx": 250.0, "fy": 250.0,
                                      "cx": (w - 1) / 2, "cy": (h - 1) / 2})
-        vo = vo_mod.VisualOdometry(cfg)
-        svc = run_service(cfg, vo, until(lambda svc: n_msgs(peer, "VISION_POSITION_ESTIMATE") >= 10),
+        cfg = cfg.replace(odometry={"keyframe": {"policy": "fixed", "fixed_step": 4}})
+
+        class VO(vo_mod.VisualOdometry):
+            """Records whether a keyframe made due was built by the service after the estimate
+            (finish) before the next frame came (process never finds one waiting)."""
+            waiting = built = due = 0
+
+            def process(self, *a):
+                self.waiting += self.pending
+                e = super().process(*a)
+                self.due += bool(e.keyframe and e.status.has_position and self.pending)
+                return e
+
+            def finish(self):
+                self.built += self.pending
+                return super().finish()
+
+        vo = VO(cfg)
+        svc = run_service(cfg, vo, until(lambda svc: n_msgs(peer, "VISION_POSITION_ESTIMATE") >= 14),
                           frames=Plane("plane", w, h))
+        assert vo.due >= 2 and vo.built >= vo.due - 1 and vo.waiting == 0, (vo.due, vo.built)
+        assert len(svc.pipeline.keyframe_times) >= 1
         vpe = peer.msgs("VISION_POSITION_ESTIMATE")
         assert len(vpe) >= 10, svc.stats
         x0 = vpe[0].x

@@ -72,6 +72,9 @@ class FramePipeline:
         self.event = asyncio.Event()
         source.slot.bind(asyncio.get_running_loop(), self.event)
         self.vo_times: deque = deque(maxlen=200)    # (monotonic time, VO ms) of recent results
+        # (monotonic time, ms) of recent deferred keyframe builds (VisualOdometry.finish, after
+        # the estimate went out; not in vo_times)
+        self.keyframe_times: deque = deque(maxlen=200)
         self._vo_shift = 0.0
         self._last_t_vo: float | None = None
         self._last_t_read: float | None = None
@@ -197,6 +200,15 @@ class FramePipeline:
                 await self._maybe_fix(loop, frame, est, att)
                 est = self.map_aid.apply(est)
             self.on_result(FrameResult(frame, est, t_local, t_ap, t_vo, att, altitude, why, vo_ms))
+            if getattr(self.estimator, "pending", False):
+                # the estimate is out: now the keyframe it made due (detection, points: ~2x a
+                # frame's work), before the next frame is taken, off the capture -> wire path
+                t0 = time.perf_counter()
+                try:
+                    await loop.run_in_executor(self.executor, self._finish)
+                except RuntimeError:    # executor shut down while stopping
+                    return
+                self.keyframe_times.append((time.monotonic(), (time.perf_counter() - t0) * 1e3))
 
     def _resume(self, frame, t_vo: float) -> None:
         """Before the first frame after a restart: continue the VO from the last pose sent if
@@ -255,6 +267,14 @@ class FramePipeline:
         self.stats["fixes_accepted"] += status == "accepted"
         if self.on_fix is not None:
             self.on_fix(fx, status)
+
+    def _finish(self) -> None:
+        """In the worker thread: the VO's deferred keyframe build (VisualOdometry.finish)."""
+        try:
+            self.estimator.finish()
+        except Exception:  # noqa: BLE001 - the VO contract says it never raises; be safe anyway
+            self.stats["vo_errors"] += 1
+            log.exception("VO finish raised")
 
     def _process(self, frame, t_vo, att, altitude) -> Estimate:
         """In the worker thread."""

@@ -12,6 +12,12 @@ is approximated: docs/odometry.md):
 6. the altitude filter (:mod:`.altitude`) and the metric position at the nadir (:mod:`.metric`),
    the covariance (:mod:`.covariance`);
 7. keyframe policy and bookkeeping (:mod:`.keyframe`).
+
+A keyframe that is due is built after the frame's estimate, in :meth:`VisualOdometry.finish`
+(the detection and the points: ~2x a frame's work), which a caller runs once the estimate has
+gone out (the service: after sending it); else the next :meth:`~VisualOdometry.process` runs it
+first. Either way the estimates are the same: the build changes nothing of the frame that made
+it, only the state the next frame starts from.
 """
 from __future__ import annotations
 
@@ -68,6 +74,21 @@ class _Observed:
         self.features, self.threshold, self.rf, self.V = features, threshold, rf, V
 
 
+class _Pending:
+    """A due keyframe's build (VisualOdometry.finish): the raw frame copy (None: ``rf``, the
+    frame's view, is the keyframe's), the frame's input, its heading turn and measured yaw, pose, height, tilt
+    prior and variances, the frame's similarity M, depth ratio s_loc, and the prior's carry."""
+    __slots__ = ("frame", "rf", "inp", "turn", "yaw", "pos", "h", "rho_prior", "var_rho", "var_chain",
+                 "M", "s_loc", "carry")
+
+    def __init__(self, frame, rf, inp, turn, yaw, pos, h, rho_prior, var_rho, var_chain, M,
+                 s_loc, carry):
+        self.frame, self.rf, self.inp, self.turn, self.yaw = frame, rf, inp, turn, yaw
+        self.pos, self.h = pos, h
+        self.rho_prior, self.var_rho, self.var_chain = rho_prior, var_rho, var_chain
+        self.M, self.s_loc, self.carry = M, s_loc, carry
+
+
 class VisualOdometry:
     """Keyframe VO. ``VisualOdometry(config, camera=None)``; camera from ``config.camera`` if None.
 
@@ -75,6 +96,10 @@ class VisualOdometry:
     the configured size; t in s (strictly increasing); attitude :class:`companion.core.types.Attitude`
     (rad, MAVLink ATTITUDE convention) or None; altitude above ground (m). Never raises on bad
     input. ``clock``: a ``() -> seconds`` function for Estimate.timings, None = no timings.
+
+    ``finish()``: after an estimate with ``keyframe`` True (``pending``), the new keyframe's
+    detection and build, off the estimate's path (module docstring); optional: ``process`` runs
+    it first when it was not called. Its stage times go into the next estimate's timings.
     """
 
     def __init__(self, config, camera: Camera | None = None, *, clock="default"):
@@ -126,6 +151,30 @@ class VisualOdometry:
         self._finger = None              # the last accepted frame, subsampled (frozen check)
         self._kf_small = (None, None)    # (keyframe, its view reduced for the photometric check)
         self._vel = None                 # smoothed NED velocity of the last good poses (m/s)
+        self._pending = None             # a due keyframe's build, for finish() (_Pending)
+        self._carry: dict = {}           # finish()'s stage times, for the next estimate
+        self._note = ""                  # finish()'s outcome, said in the next estimate
+
+    @property
+    def pending(self) -> bool:
+        """A due keyframe waits for :meth:`finish`."""
+        return self._pending is not None
+
+    def finish(self) -> bool:
+        """Build the keyframe the last estimate made due (its detection and points; the
+        class docstring); False when none was due. Never raises."""
+        if self._pending is None:
+            return False
+        sw = Stopwatch(self._clock)
+        try:
+            self._finish(sw)
+        except Exception as e:  # noqa: BLE001 - the contract: never raise; the old keyframe stays
+            self._pending = None
+            self._note = f"internal error building the keyframe, the old one kept: " \
+                         f"{type(e).__name__}: {e}"
+        for k, v in sw.times.items():
+            self._carry[k] = self._carry.get(k, 0.0) + v
+        return True
 
     def reset(self) -> None:
         """Forget everything; the next frame starts a new origin (counted as a reset)."""
@@ -161,6 +210,8 @@ class VisualOdometry:
     def _process(self, frame, t, attitude, altitude) -> Estimate:
         oc = self.oc
         sw = Stopwatch(self._clock)
+        if self._pending is not None:       # finish() was not called: the build comes first
+            self._finish(sw)
         inp = check_input(frame, t, attitude, altitude, self.camera.width, self.camera.height,
                           oc.blank_std, self._prev_t)
         if isinstance(inp, Rejected):
@@ -395,34 +446,53 @@ class VisualOdometry:
     def _keyframe_bookkeeping(self, kf: KeyFrame, inp: FrameInput, mo: Motion, obs: _Observed,
                               pos, h: float, D_cur, tilt: Tilt, var_chain: float, s_loc: float,
                               sw, yaw: float = float("nan")) -> bool:
-        """The keyframe policy (:func:`.keyframe.keyframe_due`); a new keyframe at this frame's
-        pose, its tilt prior pulled toward the telemetry by ``[odometry.tilt] gain``; the motion prior
-        advanced. With ``[odometry] heading = own`` the new keyframe's view is de-rotated by this
-        frame's measured heading ``yaw``, which the next frames' telemetry yaw is offset to.
-        Returns whether a keyframe was made."""
+        """The keyframe policy (:func:`.keyframe.keyframe_due`). A due keyframe is left for
+        :meth:`finish` (made at this frame's pose, its tilt prior pulled toward the telemetry by
+        ``[odometry.tilt] gain``); else the motion prior is advanced here. With ``[odometry]
+        heading = own`` the new keyframe's view is de-rotated by this frame's measured heading
+        ``yaw``, which the next frames' telemetry yaw is offset to. Returns whether a keyframe
+        is due."""
         self._since_kf += 1
-        made = False
         if keyframe_due(self.oc.keyframe, mo.sim, mo.n_inliers, len(kf.pts), self._since_kf, self.c,
                         self.camera.width, self.klt is not None):
             turn = wrap_pi(yaw - inp.att.yaw) if self.oc.heading == "own" and math.isfinite(yaw) else 0.0
-            att = inp.att if turn == 0.0 else Attitude(inp.att.roll, inp.att.pitch, yaw)
-            rf = obs.rf
-            if obs.V is not None or turn != 0.0:    # the keyframe is the plain nadir view
-                rf = self.rectifier.rectify(inp.frame, att)
-                sw.lap("rectify")
-            nk, _ = self._make_keyframe(rf.image, rf.mask, inp.t, pos, h,
-                                        rotvec(D_cur)[:2] * (1.0 - self.oc.tilt.gain),
-                                        max(tilt.var, 1e-12), var_chain, sw)
-            sw.lap("keyframe")
-            if nk is not None:
-                self._kf = nk
-                made = True
-                self._since_kf = 0
-                self._yaw_off = wrap_pi(self._yaw_off + turn)
-        self._prior.advance(mo.sim.M, made, carry=self._frames > 2)
+            # the raw frame is copied only when the keyframe view must be drawn again (the
+            # caller's buffer may be reused before finish() runs)
+            again = obs.V is not None or turn != 0.0
+            self._pending = _Pending(inp.frame.copy() if again else None, obs.rf, inp, turn, yaw, pos,
+                                     h, rotvec(D_cur)[:2] * (1.0 - self.oc.tilt.gain),
+                                     max(tilt.var, 1e-12), var_chain, mo.sim.M, s_loc,
+                                     self._frames > 2)
+            return True
+        self._prior.advance(mo.sim.M, False, carry=self._frames > 2)
         self._fresh = False
-        self._s_loc = 1.0 if made else s_loc
-        return made
+        self._s_loc = s_loc
+        return False
+
+    def _finish(self, sw) -> None:
+        """The due keyframe's build (:meth:`finish`); a view with too few points keeps the old
+        keyframe (said in the next estimate)."""
+        p, self._pending = self._pending, None
+        inp = p.inp
+        rf = p.rf
+        if p.frame is not None:             # the keyframe is the plain nadir view
+            att = inp.att if p.turn == 0.0 else Attitude(inp.att.roll, inp.att.pitch, p.yaw)
+            rf = self.rectifier.rectify(p.frame, att)
+            sw.lap("rectify")
+        nk, feats = self._make_keyframe(rf.image, rf.mask, inp.t, p.pos, p.h, p.rho_prior,
+                                        p.var_rho, p.var_chain, sw)
+        sw.lap("keyframe")
+        made = nk is not None
+        if made:
+            self._kf = nk
+            self._since_kf = 0
+            self._yaw_off = wrap_pi(self._yaw_off + p.turn)
+        else:
+            self._note = (f"the keyframe due at t={inp.t:.3f} s found only {feats.n} points "
+                          f"(need {self.oc.min_inliers}): the old keyframe kept")
+        self._prior.advance(p.M, made, carry=p.carry)
+        self._fresh = False
+        self._s_loc = 1.0 if made else p.s_loc
 
     # ------------------------------------------------------------------ helpers
     def _keep_view(self, image, pts=None, inliers=None, V=None) -> None:
@@ -487,9 +557,17 @@ class VisualOdometry:
         return pos, s * s
 
     def _result(self, t, status, msg="", sw=None, **kw) -> Estimate:
+        if self._note:
+            msg = f"{msg}; {self._note}" if msg else self._note
+            self._note = ""
+        timings = sw.total() if sw else {}
+        if self._carry:
+            for k, v in self._carry.items():
+                timings[k] = timings.get(k, 0.0) + v
+            self._carry = {}
         h = self._alt.h
         pos = np.array([self._pos[0], self._pos[1], -h if math.isfinite(h) else 0.0])
         return Estimate(t=float(t) if t is not None and np.isfinite(t) else float("nan"),
                         position=pos, yaw=float(self._yaw), covariance=self._cov.copy(),
                         status=status, reset_counter=self.reset_counter, message=msg,
-                        timings=sw.total() if sw else {}, variance_parts=dict(self._parts), **kw)
+                        timings=timings, variance_parts=dict(self._parts), **kw)

@@ -14,6 +14,9 @@ Rows (same run, same peer):
   no asyncio, no VO (the floor of the latency).
 * ``service, no VO`` -- the whole service with a zero-cost estimator (the shell's overhead).
 * ``service + VO``   -- the service with the real VO (companion.core.odometry.VisualOdometry).
+  ``vo_p50_ms``/``vo_p99_ms``: the VO's ``process`` per frame (to the estimate);
+  ``keyframe_builds``/``keyframe_p50_ms``: the keyframe builds the service ran after sending
+  (``VisualOdometry.finish``), outside capture -> wire.
 
 CPU share = process CPU time (user + system, all threads, including the frame stand-in) / wall
 time, in % of one core. RSS = this process's resident set after the row (VmRSS; the rows run one
@@ -285,7 +288,8 @@ def _bench_service(frames, args, tmpdir, estimator, name, tracker=None, telemetr
         await asyncio.sleep(args.seconds)
         out.update(wall=time.monotonic() - w0, cpu=_cpu() - c0, frames=src.stats["frames"] - n0,
                    dropped=src.slot.dropped - d0, t0=w0, stats=dict(svc.stats),
-                   vo_ms=[v for t, v in svc.pipeline.vo_times if t >= w0])
+                   vo_ms=[v for t, v in svc.pipeline.vo_times if t >= w0],
+                   kf_ms=[v for t, v in getattr(svc.pipeline, "keyframe_times", ()) if t >= w0])
         stop.set()
         await task
     asyncio.run(main())
@@ -293,7 +297,11 @@ def _bench_service(frames, args, tmpdir, estimator, name, tracker=None, telemetr
     lat = [l for l, u in zip(res["latency_ms"], res["usec"]) if out["t0"] <= u / 1e6 <= out["t0"] + out["wall"]]
     vo = np.asarray(out["vo_ms"]) if out["vo_ms"] else np.array([math.nan])
     extra = {"dropped": out["dropped"], "vo_p50_ms": float(np.median(vo)),
-             "vo_p99_ms": float(np.percentile(vo, 99)), "declined": out["stats"]["vpe_declined"]}
+             "vo_p99_ms": float(np.percentile(vo, 99)), "declined": out["stats"]["vpe_declined"],
+             # the keyframe builds the service ran after sending (VisualOdometry.finish)
+             "keyframe_builds": len(out["kf_ms"]),
+             "keyframe_p50_ms": float(np.median(out["kf_ms"])) if out["kf_ms"] else math.nan,
+             "keyframe_max_ms": float(np.max(out["kf_ms"])) if out["kf_ms"] else math.nan}
     if sub is not None:
         sub.stdin.write("\n")
         sub.stdin.flush()
@@ -342,6 +350,7 @@ def run(args) -> dict:
             "cpu_pct", "rss_mb", "anon_mb", "file_mb", "dropped", "vo_p50_ms", "vo_p99_ms"]
     if args.telemetry:
         cols += ["received_vo", "received_frames"]
+    cols += ["keyframe_builds", "keyframe_p50_ms"]
     print(table(rows, cols, f"service latency capture -> VPE on the wire, {args.width}x{args.height} "
                             f"@ {args.fps:g} fps, {args.seconds:g} s per row (targets: p99 <= 25 ms, "
                             f"cpu <= 60 %)"))
