@@ -666,3 +666,63 @@ def test_view_ncc_is_the_ncc_over_the_common_view(world):
         got = view_ncc(kf, cur, H, kf_small=reduce(kf))
         assert got == pytest.approx(want, abs=1e-5) and got == pytest.approx(view_ncc(kf, cur, H))
         assert (got < 0.2) if noise else (got > 0.9)
+
+
+def test_snap_kernel_picks_the_reference_loops_pixel():
+    """The row-wise snapping kernel (a vectorised maximum per row) returns what the reference
+    loop (one comparison per pixel, the first maximum in row-major order) returns: on the
+    min-eigenvalue map of a textured view and on maps full of ties, with squares reaching
+    over the borders and overlapping."""
+    from companion.core.odometry import klt as klt_mod
+    from companion.core.odometry.synthetic import procedural_texture
+    rng = np.random.default_rng(7)
+    tex = procedural_texture(512, seed=2)
+    maps = [klt_mod.min_eigenvalue(np.ascontiguousarray(tex[:240, :320]), 9)]
+    for _ in range(20):
+        levels = int(rng.integers(1, 6))            # few distinct values: many ties
+        maps.append(rng.integers(0, levels, (int(rng.integers(5, 60)),
+                                             int(rng.integers(5, 60)))).astype(np.float32))
+    maps.append(np.full((17, 23), -0.0, np.float32))
+    for eig in maps:
+        h, w = eig.shape
+        n = 200
+        xi = rng.integers(-4, w + 4, n).astype(np.int64)
+        yi = rng.integers(-4, h + 4, n).astype(np.int64)
+        r = rng.integers(0, 20, n).astype(np.int64)
+        ref_p, ref_v = np.empty((n, 2), np.float32), np.empty(n, np.float32)
+        klt_mod._snap_py(eig, xi, yi, r, ref_p, ref_v)
+        p, v = klt_mod.snap_to_corners(eig, np.stack([xi, yi], 1).astype(np.float64), r)
+        assert np.array_equal(p, ref_p)
+        assert np.array_equal(v, ref_v)
+
+
+def test_spread_ranks_within_cells_as_the_loop_did():
+    """spread's rank within each grid cell (vectorised) gives the order the per-cell loop gave:
+    rank 0 of every cell first (cell order), then rank 1, ..."""
+    from companion.core.odometry.klt import spread
+    rng = np.random.default_rng(3)
+    mask = np.full((240, 320), 255, np.uint8)
+    mask[:, :20] = 0
+    for _ in range(10):
+        n = int(rng.integers(50, 600))
+        pts = rng.uniform([0, 0], [320, 240], (n, 2)).astype(np.float32)
+        resp = rng.integers(0, 5, n).astype(np.float32)        # ties in the response
+        kmax = int(rng.integers(20, 200))
+        got = spread(pts, resp, mask, kmax)
+        # the loop it replaces
+        import math
+        xi, yi = np.clip(pts[:, 0].astype(int), 0, 319), np.clip(pts[:, 1].astype(int), 0, 239)
+        idx = np.nonzero(mask[yi, xi] > 0)[0]
+        if len(idx) <= kmax:
+            assert np.array_equal(got, idx)
+            continue
+        g = max(2, int(round(math.sqrt(kmax / 4))))
+        cell = (np.minimum(pts[idx, 1] * g / 240, g - 1).astype(int) * g
+                + np.minimum(pts[idx, 0] * g / 320, g - 1).astype(int))
+        order = np.lexsort((-resp[idx], cell))
+        idx, cell = idx[order], cell[order]
+        rank = np.zeros(len(idx), int)
+        start = np.r_[0, np.nonzero(np.diff(cell))[0] + 1]
+        for s, e in zip(start, np.r_[start[1:], len(idx)]):
+            rank[s:e] = np.arange(e - s)
+        assert np.array_equal(got, idx[np.argsort(rank, kind="stable")[:kmax]])

@@ -52,10 +52,9 @@ def spread(pts: np.ndarray, response: np.ndarray, mask: np.ndarray, kmax: int) -
             + np.minimum(pts[idx, 0] * g / w, g - 1).astype(int))
     order = np.lexsort((-response[idx], cell))
     idx, cell = idx[order], cell[order]
-    rank = np.zeros(len(idx), int)
+    # rank within the cell: position in the sorted order minus the cell's first position
     start = np.r_[0, np.nonzero(np.diff(cell))[0] + 1]
-    for s, e in zip(start, np.r_[start[1:], len(idx)]):
-        rank[s:e] = np.arange(e - s)
+    rank = np.arange(len(idx)) - np.repeat(start, np.diff(np.r_[start, len(idx)]))
     return idx[np.argsort(rank, kind="stable")[:kmax]]
 
 
@@ -191,8 +190,8 @@ def min_eigenvalue(image: np.ndarray, window: int) -> np.ndarray:
 def snap_to_corners(eig: np.ndarray, pts: np.ndarray, radius: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray]:
     """Each point (N, 2) moved to the pixel within its ``radius`` (N,) px (a square) where
-    ``eig`` (:func:`min_eigenvalue`) is largest; returns (points (N, 2) float32 at whole
-    pixels, that value (N,)).
+    ``eig`` (:func:`min_eigenvalue`; (H, W), no NaN) is largest, the first such pixel in
+    row-major order; returns (points (N, 2) float32 at whole pixels, that value (N,)).
 
     A SURF keypoint is the centre of a blob (an extremum of the Hessian determinant), where the
     image gradient vanishes: LK's structure tensor is weakest right there and strongest towards
@@ -207,7 +206,8 @@ def snap_to_corners(eig: np.ndarray, pts: np.ndarray, radius: np.ndarray
 
 
 def _snap_py(eig, xi, yi, radius, out, val):
-    """Kernel of :func:`snap_to_corners` (the first maximum in row-major order wins)."""
+    """Kernel of :func:`snap_to_corners` (the first maximum in row-major order wins): the
+    reference loop, one comparison per pixel."""
     h, w = eig.shape
     for i in range(xi.shape[0]):
         x0 = min(max(xi[i], 0), w - 1)
@@ -222,8 +222,48 @@ def _snap_py(eig, xi, yi, radius, out, val):
         out[i, 0], out[i, 1], val[i] = bx, by, best
 
 
+def _row_max(row, a, b):
+    """max(row[a:b]) (b > a; no NaN in it)."""
+    m = row[a]
+    for x in range(a + 1, b):
+        v = row[x]
+        m = v if v > m else m
+    return m
+
+
+def _snap_rows(eig, xi, yi, radius, out, val):
+    """:func:`_snap_py` by rows: each row's maximum (a branch-free reduction the compiler
+    vectorises), the first row holding the square's maximum, then the first pixel of it equal
+    to that maximum -- the pixel the reference loop picks (strictly greater replaces: the first
+    maximum in row-major order) wherever ``eig`` has no NaN (cv2.cornerMinEigenVal of an image
+    has none)."""
+    h, w = eig.shape
+    for i in range(xi.shape[0]):
+        x0 = min(max(xi[i], 0), w - 1)
+        y0 = min(max(yi[i], 0), h - 1)
+        r = radius[i]
+        ya, yb = max(y0 - r, 0), min(y0 + r, h - 1)
+        xa, xb = max(x0 - r, 0), min(x0 + r, w - 1)
+        best = eig[ya, xa]
+        by = ya
+        for y in range(ya, yb + 1):
+            m = _row_max(eig[y], xa, xb + 1)
+            if m > best:
+                best, by = m, y
+        row = eig[by]
+        bx = xa
+        for x in range(xa, xb + 1):
+            if row[x] == best:
+                bx = x
+                break
+        out[i, 0], out[i, 1], val[i] = bx, by, best
+
+
 try:  # numba is a core dependency; the Python loop only keeps imports working without it
     from numba import njit as _njit
-    _snap = _njit(cache=True, nogil=True)(_snap_py)
+    # nnan: lets LLVM vectorise the max reduction (the ordered compare-and-select it would
+    # otherwise keep is what NaN needs); the kernel's result assumes no NaN anyway
+    _row_max = _njit(cache=True, nogil=True, inline="always", fastmath={"nnan"})(_row_max)
+    _snap = _njit(cache=True, nogil=True)(_snap_rows)
 except ImportError:  # pragma: no cover
     _snap = _snap_py
