@@ -28,6 +28,12 @@ def add_arguments(p):
                    "frame), fixed-low (paper with a fixed low threshold), baseline (ORB + OpenCV)")
     p.add_argument("--sequential", action="store_true", help="run the modes one after the other "
                    "(default: interleaved frame by frame, fair ratios on a shared machine)")
+    p.add_argument("--block", type=int, default=1, metavar="N",
+                   help="interleave the modes in turns of N frames each (default 1: frame by "
+                   "frame). Frame by frame, every mode starts each frame with the caches the "
+                   "other modes left (the paper mode streams ~10 MB per frame); a service runs "
+                   "one VO, whose keyframe images stay cached between its frames: N = 10 keeps "
+                   "that and still spreads a shared machine's load over all modes")
     p.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                    help="clock of the per-stage times: wall, or this thread's CPU time (use on a "
                    "shared, loaded machine; frames/s are reported on both clocks either way)")
@@ -129,10 +135,10 @@ def _warm(modes, cfg, cam, frames):
             warm.process(*f)
 
 
-def _run_modes(modes, cfg, cam, frames, interleaved=True):
-    """All modes on the same frames. Interleaved (default): frame by frame, every mode once per
-    frame with the order rotating, so that the load of a shared machine weighs on all modes
-    alike; else one mode after the other."""
+def _run_modes(modes, cfg, cam, frames, interleaved=True, block=1):
+    """All modes on the same frames. Interleaved (default): in turns of ``block`` frames (1:
+    frame by frame), every mode once per turn with the order rotating, so that the load of a
+    shared machine weighs on all modes alike; else one mode after the other."""
     vos = {m: _make(m, cfg, cam) for m in modes}
     acc = {m: {"ts": [], "cpu": [], "stat": [], "feats": [], "stages": {}} for m in modes}
 
@@ -149,10 +155,12 @@ def _run_modes(modes, cfg, cam, frames, interleaved=True):
 
     if interleaved:
         _warm(modes, cfg, cam, frames)
-        for i, f in enumerate(frames):
-            k = i % len(modes)
+        block = max(1, int(block))
+        for i in range(0, len(frames), block):
+            k = (i // block) % len(modes)
             for m in modes[k:] + modes[:k]:
-                step(m, f)
+                for f in frames[i:i + block]:
+                    step(m, f)
     else:
         for m in modes:
             _warm([m], cfg, cam, frames)
@@ -341,7 +349,7 @@ def run(args) -> dict:
     cam = Camera.from_config(cfg.camera)
     frames, cam, source = _frames(args, cam)
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
-    rows = _run_modes(modes, cfg, cam, frames, interleaved=not args.sequential)
+    rows = _run_modes(modes, cfg, cam, frames, interleaved=not args.sequential, block=args.block)
     base = next((r for r in rows if r["mode"] == "baseline"), None)
     for r in rows:
         r["x_baseline_fps"] = r["fps"] / base["fps"] if base else float("nan")
@@ -351,11 +359,13 @@ def run(args) -> dict:
     fixed = next((r for r in rows if r["mode"] == "fixed-low"), None)
     paper = next((r for r in rows if r["mode"] == "paper"), None)
     env = common.environment()
+    order = ("one mode after the other" if args.sequential else "interleaved frame by frame"
+             if args.block <= 1 else f"interleaved in turns of {args.block} frames")
     print(common.table(rows, ["mode", "fps", "median_ms", "p90_ms", "x_baseline_fps", "cpu_fps",
                               "cpu_median_ms", "cpu_p90_ms", "x_baseline_cpu", "tracked_pct",
                               "features_mean"],
                        f"VO pipeline, one thread, {cam.width}x{cam.height}, {len(frames)} frames of "
-                       f"{source}; {common.env_line(env)}"))
+                       f"{source}, {order}; {common.env_line(env)}"))
     srows = [{"mode": r["mode"], "stage": k, "frames": d["frames"], "mean_ms_per_frame": d["mean_per_frame_ms"],
               "p50_ms": d["p50_ms"], "p90_ms": d["p90_ms"]}
              for r in rows for k, d in r["stages"].items() if k != "total"]
@@ -370,6 +380,7 @@ def run(args) -> dict:
                              "corner_err_px_max", "inlier_ratio", "true_inlier_ratio", "failures"],
                        "robust estimators on 400 synthetic matches (0.5 px noise), same sets"))
     doc = {"bench": "pipeline", "source": source, "frames": len(frames), "stage_clock": args.clock,
+           "order": order, "block": 0 if args.sequential else max(1, args.block),
            "modes": rows,
            "estimators": est, "environment": env}
     if fixed and paper:
