@@ -84,6 +84,23 @@ class KltImages:
         self.image = image
         self._kc = kc
         self._fine = self._coarse = self._coarse_half = None
+        self._half = self._quarter = None
+
+    @property
+    def half(self) -> np.ndarray:
+        """cv2.pyrDown(image): the once-halved image (Gaussian 5 x 5, then every other pixel)."""
+        if self._half is None:
+            self._half = cv2.pyrDown(self.image)
+        return self._half
+
+    @property
+    def quarter(self) -> np.ndarray:
+        """cv2.pyrDown of :attr:`half`: the image reduced 4 times, what the photometric check
+        compares (:func:`.photometric.view_ncc`; one more pyrDown of an image the coarse pass
+        has made anyway, instead of a separate INTER_AREA resize)."""
+        if self._quarter is None:
+            self._quarter = cv2.pyrDown(self.half)
+        return self._quarter
 
     @property
     def fine(self) -> np.ndarray:
@@ -102,7 +119,7 @@ class KltImages:
         """The wide band-pass of cv2.pyrDown(image), box half as wide (pixel j of the halved
         image is centred on pixel 2j: x/2 maps a point)."""
         if self._coarse_half is None:
-            self._coarse_half = highpass(cv2.pyrDown(self.image),
+            self._coarse_half = highpass(self.half,
                                          max(3, (self._kc.coarse_highpass_px // 2) | 1))
         return self._coarse_half
 
@@ -119,13 +136,14 @@ class KltTracker:
     def keyframe_images(self, image: np.ndarray) -> KltImages:
         return KltImages(image, self.kc)
 
-    def track(self, kfi: KltImages, pts: np.ndarray, image: np.ndarray, Mp: np.ndarray
-              ) -> tuple[np.ndarray, np.ndarray]:
+    def track(self, kfi: KltImages, pts: np.ndarray, image: np.ndarray | KltImages,
+              Mp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Track the keyframe points ``pts`` (N, 2) float32 into ``image`` (the current view,
-        already warped by the view homography) from the prediction ``Mp`` (3, 3) keyframe ->
-        image. Returns (tracked (N, 2), ok (N,) bool)."""
+        already warped by the view homography; or its :class:`KltImages`, which then keeps the
+        versions made for later use) from the prediction ``Mp`` (3, 3) keyframe -> image.
+        Returns (tracked (N, 2), ok (N,) bool)."""
         kc = self.kc
-        cur = KltImages(image, kc)
+        cur = image if isinstance(image, KltImages) else KltImages(image, kc)
         Mr = Mp
         Mp = self._refine(kfi, pts, cur, Mp)
         tracked, ok = track_klt(kfi.fine, cur.fine, pts, apply(Mp, pts), kc.fine_window,

@@ -7,13 +7,21 @@ issue 13 noise frames were "tracked" and sent 8 m off). The check: the current v
 into the keyframe by the fit, both reduced ``scale`` times (which averages the sensor noise out
 and keeps the ground's pattern), and their normalised cross-correlation over the pixels both
 views cover. A true fit of a textured ground correlates well above 0.5; unrelated images near 0.
+
+The KLT tracker's frames are reduced by :func:`pyramid_reduce` (two cv2.pyrDown, the first of
+which the KLT coarse pass makes anyway: ~0.03 ms instead of an INTER_AREA resize's ~0.2 ms);
+that is a Gaussian rather than a block average, so its NCC differs slightly from the
+INTER_AREA one (both views are reduced the same way; the pyrDown blur reaches ~1.5 reduced
+pixels into the black outside the view where a block reaches 1, so the pixels along the
+overlap's edge, which the 3 x 3 erosion keeps, are a little darkened -- a small bias toward a
+lower NCC, not toward passing an unrelated image).
 """
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-__all__ = ["view_ncc", "reduce"]
+__all__ = ["view_ncc", "reduce", "pyramid_reduce"]
 
 _K3 = np.ones((3, 3), np.uint8)
 
@@ -25,15 +33,24 @@ def reduce(image: np.ndarray, scale: int = 4) -> np.ndarray:
     return cv2.resize(image, (max(1, w // scale), max(1, h // scale)), interpolation=cv2.INTER_AREA)
 
 
+def pyramid_reduce(image: np.ndarray, half: np.ndarray | None = None) -> np.ndarray:
+    """``image`` (h, w) uint8 reduced 4 times by two cv2.pyrDown (Gaussian 5 x 5, every other
+    pixel; ``half``: cv2.pyrDown(image) if already made): the reduction of the KLT path's views
+    for :func:`view_ncc` (pass both views' as ``kf_small`` and ``small``, scale 4)."""
+    return cv2.pyrDown(cv2.pyrDown(image) if half is None else half)
+
+
 def view_ncc(kf_image: np.ndarray, image: np.ndarray, H: np.ndarray, scale: int = 4,
-             kf_small: np.ndarray | None = None) -> float:
+             kf_small: np.ndarray | None = None, small: np.ndarray | None = None) -> float:
     """NCC of ``kf_image`` and ``image`` (both (h, w) uint8 views, 0 = outside the view) after
     mapping ``image`` into the keyframe by ``H`` (3, 3: keyframe pixel -> image pixel), at
     1/``scale`` resolution; NaN when fewer than 100 pixels overlap or the overlap is flat.
-    ``kf_small``: ``reduce(kf_image, scale)`` if already made."""
+    ``kf_small``, ``small``: ``kf_image``, ``image`` already reduced ``scale`` times (by
+    :func:`reduce` if not given; :func:`pyramid_reduce` for scale 4 is the cheap alternative --
+    reduce both views the same way)."""
     a = reduce(kf_image, scale) if kf_small is None else kf_small
     sh, sw = a.shape
-    b = reduce(image, scale)
+    b = reduce(image, scale) if small is None else small
     # S^-1 H S with S = diag(scale, scale, 1): the same map between the reduced views
     Hs = np.array(H, np.float64)
     Hs[:2, 2] /= scale

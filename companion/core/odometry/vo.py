@@ -61,11 +61,12 @@ class _Observed:
     """The keyframe's points found in this frame: src (N, 2) keyframe px, dst (N, 2) px in the
     nominal current view, n_cand candidates, the frame's features/threshold for the Estimate;
     rf: the rectified frame (warped by the view homography V, or V None)."""
-    __slots__ = ("src", "dst", "n_cand", "features", "threshold", "rf", "V")
+    __slots__ = ("src", "dst", "n_cand", "features", "threshold", "rf", "V", "klt")
 
-    def __init__(self, src, dst, n_cand, features, threshold, rf, V=None):
+    def __init__(self, src, dst, n_cand, features, threshold, rf, V=None, klt=None):
         self.src, self.dst, self.n_cand = src, dst, n_cand
         self.features, self.threshold, self.rf, self.V = features, threshold, rf, V
+        self.klt = klt                      # the KLT path: the frame's KltImages
 
 
 class VisualOdometry:
@@ -195,10 +196,14 @@ class VisualOdometry:
                               f"{oc.min_inliers})", sw, features=obs.features,
                               threshold=obs.threshold, inliers=sim.n_inliers)
         if oc.min_view_ncc > 0:
-            if self._kf_small[0] is not kf:       # the keyframe's reduced view, once
-                self._kf_small = (kf, reduce_view(kf.image))
+            if obs.klt is not None:               # both views by two pyrDown (photometric.py)
+                small, kf_small = obs.klt.quarter, kf.klt.quarter
+            else:
+                if self._kf_small[0] is not kf:   # the keyframe's reduced view, once
+                    self._kf_small = (kf, reduce_view(kf.image))
+                small, kf_small = None, self._kf_small[1]
             ncc = view_ncc(kf.image, obs.rf.image, mo.H if obs.V is None else obs.V @ mo.H,
-                           kf_small=self._kf_small[1])
+                           kf_small=kf_small, small=small)
             if ncc < oc.min_view_ncc:       # NaN (flat or too small an overlap): not judged
                 return self._lost(inp.t, f"the fitted motion does not explain the image (view "
                                   f"NCC {ncc:.2f} < min_view_ncc {oc.min_view_ncc:g}): the points "
@@ -345,13 +350,14 @@ class VisualOdometry:
             rf = self.rectifier.rectify(inp.frame, inp.att, V)
             sw.lap("rectify")
             Mp = M_pred if V is None else V @ M_pred
-            tracked, ok = self.klt.track(kf.klt, kf.pts, rf.image, Mp)
+            cur = self.klt.keyframe_images(rf.image)   # the frame's versions, kept for the NCC
+            tracked, ok = self.klt.track(kf.klt, kf.pts, cur, Mp)
             src = kf.pts[ok].astype(np.float64)
             dst = tracked[ok].astype(np.float64)
             if V is not None:
                 dst = apply(np.linalg.inv(V), dst)
             sw.lap("track")
-            return _Observed(src, dst, len(kf.pts), kf.n_features, kf.threshold, rf, V)
+            return _Observed(src, dst, len(kf.pts), kf.n_features, kf.threshold, rf, V, cur)
         rf = self.rectifier.rectify(inp.frame, inp.att)
         sw.lap("rectify")
         feats = self.detector.detect_and_describe(rf.image, None, describe=True, lap=sw.lap)
