@@ -340,6 +340,88 @@ def _sim_ls_masked(src, dst, mask):
     return M
 
 
+def _clustered_py(src, dst, P, b, inlier_px, min_inliers, hyp_max):
+    """The vote and the fit of :func:`clustered_similarity` in loops (numba-compiled; the numpy
+    version's ~40 small array calls cost ~0.2 ms a call, twice a frame). Returns (M, inliers,
+    rms, hypotheses, state): state 0 = done (ok when >= min_inliers inliers), 1 = too few in
+    the peak's cells (failed), 2 = the vote grid would exceed ``hyp_max`` cells or no match
+    passed the loose gate (the caller's numpy path decides)."""
+    n = src.shape[0]
+    proj = P[2, 0] != 0.0 or P[2, 1] != 0.0 or P[2, 2] != 1.0
+    r = np.empty((n, 2))
+    ij = np.empty((n, 2), np.int64)
+    for i in range(n):
+        x, y = src[i, 0], src[i, 1]
+        qx = x * P[0, 0] + y * P[0, 1] + P[0, 2]
+        qy = x * P[1, 0] + y * P[1, 1] + P[1, 2]
+        if proj:
+            w = x * P[2, 0] + y * P[2, 1] + P[2, 2]
+            qx /= w
+            qy /= w
+        r[i, 0] = dst[i, 0] - qx
+        r[i, 1] = dst[i, 1] - qy
+        ij[i, 0] = np.int64(np.floor(r[i, 0] / b))
+        ij[i, 1] = np.int64(np.floor(r[i, 1] / b))
+    lo0, lo1 = ij[0, 0], ij[0, 1]
+    for i in range(n):
+        lo0 = min(lo0, ij[i, 0])
+        lo1 = min(lo1, ij[i, 1])
+    hi0 = hi1 = 0
+    for i in range(n):
+        ij[i, 0] -= lo0 - 1                     # one empty cell of margin on each side
+        ij[i, 1] -= lo1 - 1
+        hi0 = max(hi0, ij[i, 0])
+        hi1 = max(hi1, ij[i, 1])
+    w, h = hi0 + 2, hi1 + 2
+    dummy = np.zeros(n, np.bool_)
+    if w * h > hyp_max:
+        return P.copy(), dummy, np.nan, w * h, 2
+    grid = np.zeros((h, w), np.int64)
+    for i in range(n):
+        grid[ij[i, 1], ij[i, 0]] += 1
+    # the 3 x 3 box sum (zero outside), its first maximum in row-major order
+    best, py, px = -1, 0, 0
+    for yy in range(h):
+        for xx in range(w):
+            sacc = 0
+            for dy in range(max(yy - 1, 0), min(yy + 1, h - 1) + 1):
+                for dx in range(max(xx - 1, 0), min(xx + 1, w - 1) + 1):
+                    sacc += grid[dy, dx]
+            if sacc > best:
+                best, py, px = sacc, yy, xx
+    near = np.empty(n, np.bool_)
+    cnt = 0
+    for i in range(n):
+        near[i] = abs(ij[i, 0] - px) <= 1 and abs(ij[i, 1] - py) <= 1
+        if near[i]:
+            cnt += 1
+    if cnt < max(2, min_inliers):
+        return P.copy(), dummy, np.nan, w * h, 1
+    # the median of the peak's displacements (np.median: the mean of the two middle ones)
+    cx = np.sort(r[near, 0])
+    cy = np.sort(r[near, 1])
+    k = cnt // 2
+    if cnt % 2:
+        c0, c1 = cx[k], cy[k]
+    else:
+        c0, c1 = 0.5 * (cx[k - 1] + cx[k]), 0.5 * (cy[k - 1] + cy[k])
+    loose = np.empty(n, np.bool_)
+    nl = 0
+    for i in range(n):
+        d0, d1 = r[i, 0] - c0, r[i, 1] - c1
+        loose[i] = np.sqrt(d0 * d0 + d1 * d1) < 2.0 * b
+        if loose[i]:
+            nl += 1
+    if nl == 0:
+        return P.copy(), dummy, np.nan, w * h, 2
+    M = _sim_ls_masked(src, dst, loose)
+    gates = np.array([4.0 * inlier_px, 2.0 * inlier_px, inlier_px])
+    M2, inl, rms, got = _refine_nb(M, src, dst, gates, 3)
+    if not got:
+        return M, inl, np.nan, w * h, 0
+    return M2, inl, rms, w * h, 0
+
+
 try:  # numba is a core dependency; the numpy path only keeps imports working without it
     from numba import njit as _njit
 except ImportError:  # pragma: no cover
@@ -352,8 +434,9 @@ if _njit is not None:
     _residuals_into = _njit(cache=True, nogil=True)(_residuals_into)
     _sim_ls_masked = _njit(cache=True, nogil=True)(_sim_ls_masked)
     _refine_nb = _njit(cache=True, nogil=True)(_refine_py)
+    _clustered_nb = _njit(cache=True, nogil=True)(_clustered_py)
 else:  # pragma: no cover
-    _refine_nb = _homography_nb = None
+    _refine_nb = _homography_nb = _clustered_nb = None
 
 
 def _refine(M, src, dst, gates, min_pts=3):
@@ -391,8 +474,23 @@ def clustered_similarity(src: np.ndarray, dst: np.ndarray, inlier_px: float = 2.
     if n < max(2, min_inliers):
         return _failed(n)
     P = np.eye(3) if prior is None else np.asarray(prior, np.float64)
-    r = dst - apply(P, src)
     b = max(2.0 * float(inlier_px), 1.0)
+    if _clustered_nb is not None and np.isfinite(b):
+        M, inl, rms, hyp, state = _clustered_nb(
+            np.ascontiguousarray(src), np.ascontiguousarray(dst), np.ascontiguousarray(P),
+            b, float(inlier_px), int(min_inliers), 4_000_000)
+        if state == 1:
+            return _failed(n)
+        if state == 0:
+            return Fit(M, inl, float(rms), int(hyp), int(np.count_nonzero(inl)) >= min_inliers)
+    return _clustered_np(src, dst, P, b, inlier_px, prior, min_inliers)
+
+
+def _clustered_np(src, dst, P, b, inlier_px, prior, min_inliers) -> Fit:
+    """The numpy path of :func:`clustered_similarity` (the kernel's reference; wild
+    displacements)."""
+    n = len(src)
+    r = dst - apply(P, src)
     ij = np.floor(r / b).astype(np.int64)
     lo = ij.min(0)
     ij -= lo - 1                                     # one empty cell of margin on each side
