@@ -558,6 +558,11 @@ class Rectifier:
         self._r2max = self._radius2_limit() if camera.distorted else float("inf")
         self._kernel = np.ones((3, 3), np.uint8)
         self._bufs: dict = {}
+        # the exact homography's constant factors, made once (rectifying_homography rebuilds
+        # them on every call: ~0.1 ms a frame of Python)
+        self._Kv = self.virtual.K
+        self._K_inv = np.linalg.inv(camera.K)
+        self._R_bc = camera.R_bc
 
     @classmethod
     def from_config(cls, cfg) -> "Rectifier":
@@ -601,12 +606,13 @@ class Rectifier:
         view)."""
         v = self.virtual
         b = self._border_und
-        w = b @ H[2, :2] + H[2, 2]
-        if not np.all(w > 1e-9):
+        # apply_homography(H, b) without its NaN handling (not needed once all w > 1e-9)
+        p = b @ H[:, :2].T + H[:, 2]
+        if not p[:, 2].min() > 1e-9:
             return None
-        q = apply_homography(H, b)
+        q = p[:, :2] / p[:, 2:3]
         lim = 8.0 * max(v.width, v.height)
-        if not np.all(np.abs(q) < lim):
+        if not np.abs(q).max() < lim:
             return None
         return q
 
@@ -638,8 +644,17 @@ class Rectifier:
 
     def _build(self, key: tuple, post: np.ndarray | None = None) -> dict:
         c, v = self.camera, self.virtual
-        yaw = key[2] if self.derotate_yaw else None
-        H = rectifying_homography(c, key[0], key[1], yaw, v, self.method)
+        if self.method == "exact":
+            # rectifying_homography(c, roll, pitch, yaw, v, "exact"), the same products in the
+            # same order with its constant factors made once (key: checked finite angles)
+            Rvc = R_BC_DEFAULT.T @ rotation_ned_body(key[0], key[1],
+                                                     key[2] if self.derotate_yaw else 0.0) @ self._R_bc
+            H = self._Kv @ Rvc @ self._K_inv
+            if abs(H[2, 2]) > 1e-12:
+                H = H / abs(H[2, 2])
+        else:
+            H = rectifying_homography(c, key[0], key[1], key[2] if self.derotate_yaw else None, v,
+                                      self.method)
         if post is not None:
             H = post @ H
         entry: dict = {"H": H, "post": post, "mask": None}
