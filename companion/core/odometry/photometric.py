@@ -57,6 +57,21 @@ def view_ncc(kf_image: np.ndarray, image: np.ndarray, H: np.ndarray, scale: int 
     Hs[2, :2] *= scale
     bw = cv2.warpPerspective(b, Hs, (sw, sh), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    if _ncc_sums is not None:
+        # the masked sums in one numba pass (integers summed exactly, the means as cv2.mean
+        # forms them: the same value as the cv2 path below)
+        s = np.zeros(6)
+        _ncc_sums(np.ascontiguousarray(a), bw, s)
+        n = int(s[0])
+        if n < 100:
+            return float("nan")
+        r = 1.0 / n
+        mx, my = s[1] * r, s[2] * r
+        sxy = s[3] * r - mx * my
+        sxx = s[4] * r - mx * mx
+        syy = s[5] * r - my * my
+        den = float(np.sqrt(max(sxx, 0.0) * max(syy, 0.0)))
+        return float(sxy / den) if den > 1e-9 else float("nan")
     valid = cv2.erode(cv2.min(a, bw), _K3)          # both views cover the 3 x 3 around it
     n = cv2.countNonZero(valid)
     if n < 100:
@@ -69,3 +84,43 @@ def view_ncc(kf_image: np.ndarray, image: np.ndarray, H: np.ndarray, scale: int 
     syy = cv2.mean(cv2.multiply(y, y), valid)[0] - my * my
     den = float(np.sqrt(max(sxx, 0.0) * max(syy, 0.0)))
     return float(sxy / den) if den > 1e-9 else float("nan")
+
+
+def _ncc_sums_py(a, b, out):
+    """Over the pixels where min(a, b) and its 3 x 3 neighbours (those inside the image: the
+    border of cv2.erode's default) are all > 0: out = [count, sum a, sum b, sum ab, sum aa,
+    sum bb] (numba kernel of :func:`view_ncc`; the erosion separable, rows then columns)."""
+    h, w = a.shape
+    row = np.zeros((h, w), np.uint8)          # min(a, b) > 0 on the row's 3 neighbours
+    for y in range(h):
+        prev = 0
+        cur = 1 if (a[y, 0] != 0 and b[y, 0] != 0) else 0
+        for x in range(w):
+            nxt = 1 if (x + 1 < w and a[y, x + 1] != 0 and b[y, x + 1] != 0) else 0
+            if x + 1 >= w:
+                nxt = 1                       # outside the image: does not erode
+            if x == 0:
+                prev = 1
+            row[y, x] = prev & cur & nxt
+            prev, cur = cur, nxt
+    n = sa = sb = sab = saa = sbb = 0
+    for y in range(h):
+        y0, y1 = max(y - 1, 0), min(y + 1, h - 1)
+        for x in range(w):
+            if row[y0, x] & row[y, x] & row[y1, x]:
+                u = np.int64(a[y, x])
+                v = np.int64(b[y, x])
+                n += 1
+                sa += u
+                sb += v
+                sab += u * v
+                saa += u * u
+                sbb += v * v
+    out[0], out[1], out[2], out[3], out[4], out[5] = n, sa, sb, sab, saa, sbb
+
+
+try:  # numba is a core dependency; the cv2 path only keeps imports working without it
+    from numba import njit as _njit
+    _ncc_sums = _njit(cache=True, nogil=True)(_ncc_sums_py)
+except ImportError:  # pragma: no cover
+    _ncc_sums = None
