@@ -146,7 +146,16 @@ def _homography_py(src, dst, iters):
         r1[6], r1[7], r1[8] = -u * x, -u * y, -u
         r2[0], r2[1], r2[2], r2[3], r2[4], r2[5] = 0.0, 0.0, 0.0, x, y, 1.0
         r2[6], r2[7], r2[8] = -v * x, -v * y, -v
-        for a in range(9):
+        # G += r1 r1^T + r2 r2^T, upper triangle, the terms that are not exactly zero (r1 is 0
+        # at 3..5, r2 at 0..2; adding a zero product would leave the sums as they are)
+        for a in range(3):
+            for b in range(a, 3):
+                G[a, b] += r1[a] * r1[b]
+                G[a + 3, b + 3] += r2[a + 3] * r2[b + 3]
+            for b in range(6, 9):
+                G[a, b] += r1[a] * r1[b]
+                G[a + 3, b] += r2[a + 3] * r2[b]
+        for a in range(6, 9):
             for b in range(a, 9):
                 G[a, b] += r1[a] * r1[b] + r2[a] * r2[b]
     for a in range(9):
@@ -174,19 +183,24 @@ def _homography_py(src, dst, iters):
             px = (h[0] * x + h[1] * y + h[2]) / wd
             py = (h[3] * x + h[4] * y + h[5]) / wd
             ex, ey = px - dst[i, 0], py - dst[i, 1]
-            # d px / d h, then d py / d h
+            # d px / d h (non-zero at 0..2, 6, 7), then d py / d h (at 3..5, 6, 7); the
+            # products with the zero entries are left out (they would add exact zeros)
             for c in range(2):
-                J[0] = x / wd if c == 0 else 0.0
-                J[1] = y / wd if c == 0 else 0.0
-                J[2] = 1.0 / wd if c == 0 else 0.0
-                J[3] = x / wd if c == 1 else 0.0
-                J[4] = y / wd if c == 1 else 0.0
-                J[5] = 1.0 / wd if c == 1 else 0.0
+                o = 3 * c                       # the block of h that this coordinate depends on
+                J[0] = x / wd
+                J[1] = y / wd
+                J[2] = 1.0 / wd
                 q = px if c == 0 else py
                 J[6] = -q * x / wd
                 J[7] = -q * y / wd
                 e = ex if c == 0 else ey
-                for a in range(8):
+                for a in range(3):
+                    g[a + o] += J[a] * e
+                    for b in range(a, 3):
+                        A[a + o, b + o] += J[a] * J[b]
+                    for b in range(6, 8):
+                        A[a + o, b] += J[a] * J[b]
+                for a in range(6, 8):
                     g[a] += J[a] * e
                     for b in range(a, 8):
                         A[a, b] += J[a] * J[b]
