@@ -142,3 +142,44 @@ def test_decomposition_kernel_equals_svd_path():
     for A, n in ((np.zeros((3, 3)), np.array([0, 0, 1.0])), (np.eye(3), np.zeros(3))):
         R, t, lam = decompose_plane_homography(A, n)
         assert not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and np.isfinite(lam))
+
+
+def test_clustered_kernel_equals_the_numpy_path():
+    """clustered_similarity's numba kernel (_clustered_py) gives the numpy path's fit bit for bit:
+    the same M, inliers, residual and hypothesis count, on outlier-rich sets, projective priors,
+    a few points, and sets that fail."""
+    from companion.core.odometry import estimators as E
+    if E._clustered_nb is None:
+        pytest.skip("no numba")
+    rng = np.random.default_rng(4)
+    for k in range(150):
+        n = int(rng.integers(3, 400))
+        M = similarity(rng.uniform(0.9, 1.1), rng.uniform(-10, 10), *rng.uniform(-50, 50, 2))
+        src, dst, _ = match_set(M, n, rng.uniform(0, 0.9), 0.5, seed=k)
+        P = similarity(M[0, 0] and rng.uniform(0.95, 1.05), rng.uniform(-12, 12), 0, 0)
+        if k % 3 == 0:
+            P[2, :2] = rng.normal(0, 1e-5, 2)
+        mi = int(rng.integers(3, 12))
+        b = max(2.0 * 2.0, 1.0)
+        got = clustered_similarity(src, dst, 2.0, P, mi)
+        want = E._clustered_np(src, dst, P, b, 2.0, P, mi)
+        assert got.ok == want.ok and got.hypotheses == want.hypotheses
+        assert np.array_equal(got.inliers, want.inliers)
+        if want.ok:
+            assert np.array_equal(got.M, want.M) and got.residual_px == want.residual_px
+
+
+def test_homography_kernel_equals_its_python_form():
+    """The numba homography LS (structural zeros of the design rows left out) equals the same
+    function run as Python, and recovers a known homography."""
+    from companion.core.odometry import estimators as E
+    rng = np.random.default_rng(5)
+    H = np.array([[1.02, 0.03, 12.0], [-0.02, 0.99, -7.0], [2e-5, -1e-5, 1.0]])
+    for n in (8, 32, 300):
+        src = rng.uniform([0, 0], [640, 480], (n, 2))
+        dst = apply(H, src)
+        got = E.fit_homography_ls(src, dst)
+        assert np.allclose(got, H, rtol=1e-6, atol=1e-9)
+        noisy = dst + rng.normal(0, 0.5, (n, 2))
+        assert np.allclose(E.fit_homography_ls(src, noisy), E._homography_py(src, noisy, 2) /
+                           E._homography_py(src, noisy, 2)[2, 2], rtol=1e-9, atol=1e-12)

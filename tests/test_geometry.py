@@ -296,3 +296,18 @@ def test_wrap_pi_scalars_and_arrays():
     assert w.shape == a.shape and np.all((w >= -math.pi) & (w < math.pi))
     np.testing.assert_allclose(np.cos(w), np.cos(a), atol=1e-12)
     np.testing.assert_allclose(np.sin(w), np.sin(a), atol=1e-12)
+
+
+def test_rectifier_homography_is_rectifying_homographys():
+    """The Rectifier's per-frame homography (constant factors made once) is
+    rectifying_homography's bit for bit, with and without yaw de-rotation and a mount."""
+    from companion.core.geometry import rectifying_homography, virtual_camera
+    rng = np.random.default_rng(7)
+    cam = Camera(640, 480, 510.0, 505.0, 321.0, 238.0, mount=(1.0, -2.0, 3.0))
+    for derotate in (True, False):
+        r = Rectifier(cam, virtual_camera(cam, 1.1), derotate_yaw=derotate)
+        for _ in range(50):
+            roll, pitch, yaw = rng.uniform(-0.5, 0.5, 3)
+            key = r._key_of(Attitude(roll, pitch, yaw))
+            want = rectifying_homography(cam, roll, pitch, yaw if derotate else None, r.virtual)
+            assert np.array_equal(r._build(key)["H"], want)

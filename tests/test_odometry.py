@@ -666,3 +666,41 @@ def test_view_ncc_is_the_ncc_over_the_common_view(world):
         got = view_ncc(kf, cur, H, kf_small=reduce(kf))
         assert got == pytest.approx(want, abs=1e-5) and got == pytest.approx(view_ncc(kf, cur, H))
         assert (got < 0.2) if noise else (got > 0.9)
+        # the numba sums give the cv2 path's value
+        import companion.core.odometry.photometric as ph
+        if ph._ncc_sums is not None:
+            k, ph._ncc_sums = ph._ncc_sums, None
+            try:
+                assert view_ncc(kf, cur, H, kf_small=reduce(kf)) == got
+            finally:
+                ph._ncc_sums = k
+
+
+def test_view_ncc_on_the_pyramid_reduced_views_still_separates(world):
+    """The KLT path reduces both views by two cv2.pyrDown (photometric.pyramid_reduce, the first
+    the coarse pass's): a true fit still correlates far above min_view_ncc, a frame of noise, a
+    flat frame and an unrelated place of the same ground texture far below (or NaN)."""
+    import cv2
+
+    from companion.core.odometry.photometric import pyramid_reduce, reduce, view_ncc
+    cam = Camera.from_config(Config().camera)
+    kf = make_flight("hover", 1, cam, world, seed=5, altitude=22.0)[0].frame.copy()
+    kf[:, :70] = 0
+    other = make_flight("line", 60, cam, world, seed=6, speed=8.0, altitude=22.0)[-1].frame
+    rng = np.random.default_rng(3)
+    H = np.array([[1.02, 0.03, 12.0], [-0.02, 0.99, -7.0], [2e-5, -1e-5, 1.0]])
+    true = cv2.warpPerspective(kf, H, (kf.shape[1], kf.shape[0]))
+    noisy = np.clip(true + rng.normal(0, 6, true.shape), 0, 255).astype(np.uint8)
+    noise = rng.integers(0, 256, kf.shape, dtype=np.uint8)
+    ks = pyramid_reduce(kf, cv2.pyrDown(kf))
+    assert ks.shape == reduce(kf).shape and np.array_equal(ks, pyramid_reduce(kf))
+    lim = Config().odometry.min_view_ncc
+    for img, good in ((true, True), (noisy, True), (noise, False), (other, False)):
+        got = view_ncc(kf, img, H, kf_small=ks, small=pyramid_reduce(img))
+        ref = view_ncc(kf, img, H, kf_small=reduce(kf))
+        assert abs(got - ref) < 0.1, (got, ref)
+        assert (got > 0.9) if good else (got < 0.3), got
+        assert (got > lim) == good
+    flat = np.full(kf.shape, 90, np.uint8)
+    got = view_ncc(kf, flat, H, kf_small=ks, small=pyramid_reduce(flat))
+    assert not got >= lim                           # NaN (flat): not judged, never passes
