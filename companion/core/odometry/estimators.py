@@ -146,7 +146,16 @@ def _homography_py(src, dst, iters):
         r1[6], r1[7], r1[8] = -u * x, -u * y, -u
         r2[0], r2[1], r2[2], r2[3], r2[4], r2[5] = 0.0, 0.0, 0.0, x, y, 1.0
         r2[6], r2[7], r2[8] = -v * x, -v * y, -v
-        for a in range(9):
+        # G += r1 r1^T + r2 r2^T, upper triangle, the terms that are not exactly zero (r1 is 0
+        # at 3..5, r2 at 0..2; adding a zero product would leave the sums as they are)
+        for a in range(3):
+            for b in range(a, 3):
+                G[a, b] += r1[a] * r1[b]
+                G[a + 3, b + 3] += r2[a + 3] * r2[b + 3]
+            for b in range(6, 9):
+                G[a, b] += r1[a] * r1[b]
+                G[a + 3, b] += r2[a + 3] * r2[b]
+        for a in range(6, 9):
             for b in range(a, 9):
                 G[a, b] += r1[a] * r1[b] + r2[a] * r2[b]
     for a in range(9):
@@ -174,19 +183,24 @@ def _homography_py(src, dst, iters):
             px = (h[0] * x + h[1] * y + h[2]) / wd
             py = (h[3] * x + h[4] * y + h[5]) / wd
             ex, ey = px - dst[i, 0], py - dst[i, 1]
-            # d px / d h, then d py / d h
+            # d px / d h (non-zero at 0..2, 6, 7), then d py / d h (at 3..5, 6, 7); the
+            # products with the zero entries are left out (they would add exact zeros)
             for c in range(2):
-                J[0] = x / wd if c == 0 else 0.0
-                J[1] = y / wd if c == 0 else 0.0
-                J[2] = 1.0 / wd if c == 0 else 0.0
-                J[3] = x / wd if c == 1 else 0.0
-                J[4] = y / wd if c == 1 else 0.0
-                J[5] = 1.0 / wd if c == 1 else 0.0
+                o = 3 * c                       # the block of h that this coordinate depends on
+                J[0] = x / wd
+                J[1] = y / wd
+                J[2] = 1.0 / wd
                 q = px if c == 0 else py
                 J[6] = -q * x / wd
                 J[7] = -q * y / wd
                 e = ex if c == 0 else ey
-                for a in range(8):
+                for a in range(3):
+                    g[a + o] += J[a] * e
+                    for b in range(a, 3):
+                        A[a + o, b + o] += J[a] * J[b]
+                    for b in range(6, 8):
+                        A[a + o, b] += J[a] * J[b]
+                for a in range(6, 8):
                     g[a] += J[a] * e
                     for b in range(a, 8):
                         A[a, b] += J[a] * J[b]
@@ -340,6 +354,88 @@ def _sim_ls_masked(src, dst, mask):
     return M
 
 
+def _clustered_py(src, dst, P, b, inlier_px, min_inliers, hyp_max):
+    """The vote and the fit of :func:`clustered_similarity` in loops (numba-compiled; the numpy
+    version's ~40 small array calls cost ~0.2 ms a call, twice a frame). Returns (M, inliers,
+    rms, hypotheses, state): state 0 = done (ok when >= min_inliers inliers), 1 = too few in
+    the peak's cells (failed), 2 = the vote grid would exceed ``hyp_max`` cells or no match
+    passed the loose gate (the caller's numpy path decides)."""
+    n = src.shape[0]
+    proj = P[2, 0] != 0.0 or P[2, 1] != 0.0 or P[2, 2] != 1.0
+    r = np.empty((n, 2))
+    ij = np.empty((n, 2), np.int64)
+    for i in range(n):
+        x, y = src[i, 0], src[i, 1]
+        qx = x * P[0, 0] + y * P[0, 1] + P[0, 2]
+        qy = x * P[1, 0] + y * P[1, 1] + P[1, 2]
+        if proj:
+            w = x * P[2, 0] + y * P[2, 1] + P[2, 2]
+            qx /= w
+            qy /= w
+        r[i, 0] = dst[i, 0] - qx
+        r[i, 1] = dst[i, 1] - qy
+        ij[i, 0] = np.int64(np.floor(r[i, 0] / b))
+        ij[i, 1] = np.int64(np.floor(r[i, 1] / b))
+    lo0, lo1 = ij[0, 0], ij[0, 1]
+    for i in range(n):
+        lo0 = min(lo0, ij[i, 0])
+        lo1 = min(lo1, ij[i, 1])
+    hi0 = hi1 = 0
+    for i in range(n):
+        ij[i, 0] -= lo0 - 1                     # one empty cell of margin on each side
+        ij[i, 1] -= lo1 - 1
+        hi0 = max(hi0, ij[i, 0])
+        hi1 = max(hi1, ij[i, 1])
+    w, h = hi0 + 2, hi1 + 2
+    dummy = np.zeros(n, np.bool_)
+    if w * h > hyp_max:
+        return P.copy(), dummy, np.nan, w * h, 2
+    grid = np.zeros((h, w), np.int64)
+    for i in range(n):
+        grid[ij[i, 1], ij[i, 0]] += 1
+    # the 3 x 3 box sum (zero outside), its first maximum in row-major order
+    best, py, px = -1, 0, 0
+    for yy in range(h):
+        for xx in range(w):
+            sacc = 0
+            for dy in range(max(yy - 1, 0), min(yy + 1, h - 1) + 1):
+                for dx in range(max(xx - 1, 0), min(xx + 1, w - 1) + 1):
+                    sacc += grid[dy, dx]
+            if sacc > best:
+                best, py, px = sacc, yy, xx
+    near = np.empty(n, np.bool_)
+    cnt = 0
+    for i in range(n):
+        near[i] = abs(ij[i, 0] - px) <= 1 and abs(ij[i, 1] - py) <= 1
+        if near[i]:
+            cnt += 1
+    if cnt < max(2, min_inliers):
+        return P.copy(), dummy, np.nan, w * h, 1
+    # the median of the peak's displacements (np.median: the mean of the two middle ones)
+    cx = np.sort(r[near, 0])
+    cy = np.sort(r[near, 1])
+    k = cnt // 2
+    if cnt % 2:
+        c0, c1 = cx[k], cy[k]
+    else:
+        c0, c1 = 0.5 * (cx[k - 1] + cx[k]), 0.5 * (cy[k - 1] + cy[k])
+    loose = np.empty(n, np.bool_)
+    nl = 0
+    for i in range(n):
+        d0, d1 = r[i, 0] - c0, r[i, 1] - c1
+        loose[i] = np.sqrt(d0 * d0 + d1 * d1) < 2.0 * b
+        if loose[i]:
+            nl += 1
+    if nl == 0:
+        return P.copy(), dummy, np.nan, w * h, 2
+    M = _sim_ls_masked(src, dst, loose)
+    gates = np.array([4.0 * inlier_px, 2.0 * inlier_px, inlier_px])
+    M2, inl, rms, got = _refine_nb(M, src, dst, gates, 3)
+    if not got:
+        return M, inl, np.nan, w * h, 0
+    return M2, inl, rms, w * h, 0
+
+
 try:  # numba is a core dependency; the numpy path only keeps imports working without it
     from numba import njit as _njit
 except ImportError:  # pragma: no cover
@@ -352,8 +448,9 @@ if _njit is not None:
     _residuals_into = _njit(cache=True, nogil=True)(_residuals_into)
     _sim_ls_masked = _njit(cache=True, nogil=True)(_sim_ls_masked)
     _refine_nb = _njit(cache=True, nogil=True)(_refine_py)
+    _clustered_nb = _njit(cache=True, nogil=True)(_clustered_py)
 else:  # pragma: no cover
-    _refine_nb = _homography_nb = None
+    _refine_nb = _homography_nb = _clustered_nb = None
 
 
 def _refine(M, src, dst, gates, min_pts=3):
@@ -391,8 +488,23 @@ def clustered_similarity(src: np.ndarray, dst: np.ndarray, inlier_px: float = 2.
     if n < max(2, min_inliers):
         return _failed(n)
     P = np.eye(3) if prior is None else np.asarray(prior, np.float64)
-    r = dst - apply(P, src)
     b = max(2.0 * float(inlier_px), 1.0)
+    if _clustered_nb is not None and np.isfinite(b):
+        M, inl, rms, hyp, state = _clustered_nb(
+            np.ascontiguousarray(src), np.ascontiguousarray(dst), np.ascontiguousarray(P),
+            b, float(inlier_px), int(min_inliers), 4_000_000)
+        if state == 1:
+            return _failed(n)
+        if state == 0:
+            return Fit(M, inl, float(rms), int(hyp), int(np.count_nonzero(inl)) >= min_inliers)
+    return _clustered_np(src, dst, P, b, inlier_px, prior, min_inliers)
+
+
+def _clustered_np(src, dst, P, b, inlier_px, prior, min_inliers) -> Fit:
+    """The numpy path of :func:`clustered_similarity` (the kernel's reference; wild
+    displacements)."""
+    n = len(src)
+    r = dst - apply(P, src)
     ij = np.floor(r / b).astype(np.int64)
     lo = ij.min(0)
     ij -= lo - 1                                     # one empty cell of margin on each side
