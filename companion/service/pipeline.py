@@ -130,6 +130,14 @@ class FramePipeline:
             log.warning("VO warm-up failed (%r); the first frames may be slow", e)
         else:
             log.info("VO kernels ready in %.1f s", time.monotonic() - t0)
+        # what the warm-up needed and the flight does not: the C heap's free pages, numba's
+        # LLVM code pages (companion.service.memory; issue 17's RSS target)
+        from companion.service.memory import release_after_warmup
+        mem = await loop.run_in_executor(self.executor, release_after_warmup)
+        if mem:
+            b, a = mem["before"], mem["after"]
+            log.info("memory after the warm-up: RSS %.0f -> %.0f MB (anon %.0f -> %.0f, file %.0f -> %.0f)",
+                     b["rss_mb"], a["rss_mb"], b["anon_mb"], a["anon_mb"], b["file_mb"], a["file_mb"])
 
     def _vo_time(self, t_frame: float, t_read: float | None = None) -> float:
         """The frame's time for the VO: its own clock, shifted forward when that clock

@@ -14,9 +14,14 @@ Rows (same run, same peer):
   no asyncio, no VO (the floor of the latency).
 * ``service, no VO`` -- the whole service with a zero-cost estimator (the shell's overhead).
 * ``service + VO``   -- the service with the real VO (companion.core.odometry.VisualOdometry).
+* ``service + VO (default), own process`` -- the real service as a separate process
+  (``companion run``, with the systemd unit's environment :data:`SERVICE_ENV`), fed over Zenoh on
+  127.0.0.1 by this process (frames stamped when published: the latency includes the Zenoh
+  hop); its RSS, CPU and VO times are the child's own (/proc/PID, its flight log): the memory
+  the service has on a vehicle, without the bench's frames (``--no-child`` skips it).
 
 CPU share = process CPU time (user + system, all threads, including the frame stand-in) / wall
-time, in % of one core. RSS = this process's resident set after the row (VmRSS; the rows run one
+time, in % of one core (the own-process row: the child's CPU). RSS = this process's resident set after the row (VmRSS; the rows run one
 after the other in this process, so a row's RSS includes what the earlier ones loaded) and its
 peak, split into private (anon) and file-backed pages (the libraries' code, shared); the
 pre-rendered frames (``frames_mb`` in the JSON) are part of anon.
@@ -48,13 +53,16 @@ def add_arguments(p):
                    help="also the real-VO service (default tracker) with telemetry on, without and "
                         "with vo/frame JPEGs at 5 Hz, a Zenoh subscriber in another process "
                         "receiving them (issue 15: the frames must not slow the VO)")
+    p.add_argument("--no-child", action="store_true",
+                   help="skip the row with the service as its own process (`companion run` fed "
+                        "over Zenoh: the RSS the service has on a vehicle)")
     p.add_argument("--trackers", default="default,klt",
                    help="VO rows: comma-separated [odometry] tracker values ('default' = the "
                         "config's default)")
 
 
 # ------------------------------------------------------------------------------ peer process
-def _peer_main(port_file: str, seconds: float) -> None:
+def _peer_main(port_file: str, seconds: float, stop_file: str | None = None) -> None:
     from pymavlink.dialects.v20 import ardupilotmega as M
     mav = M.MAVLink(None, 1, 1)
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -66,8 +74,12 @@ def _peer_main(port_file: str, seconds: float) -> None:
     addr = None
     lat, usecs = [], []
     t_end = time.monotonic() + seconds
-    next_att = next_hb = next_d = time.monotonic()
+    next_att = next_hb = next_d = next_stop = time.monotonic()
     while time.monotonic() < t_end:
+        if stop_file is not None and time.monotonic() >= next_stop:
+            next_stop += 0.1
+            if os.path.exists(stop_file):
+                break
         try:
             data, addr = s.recvfrom(65536)
             t = time.monotonic()
@@ -97,10 +109,12 @@ def _peer_main(port_file: str, seconds: float) -> None:
 
 
 class _Peer:
-    def __init__(self, seconds: float, tmpdir: str):
+    def __init__(self, seconds: float, tmpdir: str, stoppable: bool = False):
         pf = os.path.join(tmpdir, f"peer-port-{os.getpid()}-{time.monotonic_ns()}")
+        self.stop_file = pf + ".stop" if stoppable else None
         self.proc = subprocess.Popen(
-            [sys.executable, "-c", f"from companion.tools.bench.service import _peer_main; _peer_main({pf!r}, {seconds})"],
+            [sys.executable, "-c", "from companion.tools.bench.service import _peer_main; "
+                                   f"_peer_main({pf!r}, {seconds}, {self.stop_file!r})"],
             stdout=subprocess.PIPE, text=True)
         t_end = time.monotonic() + 20
         while not (os.path.exists(pf) and open(pf).read().strip()):
@@ -111,6 +125,8 @@ class _Peer:
         os.unlink(pf)
 
     def result(self) -> dict:
+        if self.stop_file is not None:
+            open(self.stop_file, "w").close()
         out, _ = self.proc.communicate(timeout=60)
         return json.loads(out)
 
@@ -304,6 +320,182 @@ def _bench_service(frames, args, tmpdir, estimator, name, tracker=None, telemetr
     return _summary(name, lat, out["frames"], out["wall"], out["cpu"], extra)
 
 
+# ------------------------------------------------------------------ the service as its own process
+#: The environment the systemd unit (deploy/companion.service) gives the service, beside
+#: NUMBA_CACHE_DIR (the caller's is kept, so the bench uses the cache it warmed):
+#: tests/test_bench_service.py checks the unit sets the same.
+SERVICE_ENV = {"MALLOC_ARENA_MAX": "2", "PYTHONUNBUFFERED": "1"}
+FRAME_KEY = "companion/bench/camera/down"
+
+
+def _proc_mem_mb(pid: int) -> dict:
+    """Another process's VmRSS / RssAnon / RssFile / RssShmem and its peak VmHWM, MiB."""
+    keys = {"VmRSS": "rss_mb", "RssAnon": "anon_mb", "RssFile": "file_mb", "RssShmem": "shmem_mb",
+            "VmHWM": "peak_rss_mb"}
+    out = dict.fromkeys(keys.values(), float("nan"))
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                k = line.split(":", 1)[0]
+                if k in keys:
+                    out[keys[k]] = int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return out
+
+
+def _proc_cpu(pid: int) -> float:
+    """utime + stime of another process (all its threads), seconds."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def _bench_child(frames, args, tmpdir, name, tracker=None, env=None, start_timeout=300.0) -> dict:
+    """The real service as a separate process (``companion run``, the unit's environment
+    :data:`SERVICE_ENV`), fed over Zenoh on 127.0.0.1 by this process (framewire gray8 frames
+    stamped with CLOCK_MONOTONIC when published), talking to the same kind of peer. Its memory
+    is the child's /proc/PID/status at the end of the measurement (the RSS the service has on a
+    vehicle: it holds no pre-rendered frames); CPU = the child's utime + stime over the window;
+    VO ms from its flight log. Latency = capture (publish) -> on the wire, so it includes the
+    Zenoh hop that a local camera would not have."""
+    import threading
+
+    from companion.io import framewire
+    from companion.io.zenoh_session import open_session
+
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    session = open_session([ep])
+    pub = session.declare_publisher(FRAME_KEY)
+    peer = _Peer(start_timeout + args.seconds + 10.0, tmpdir, stoppable=True)
+    logdir = os.path.join(tmpdir, f"log-{time.monotonic_ns()}")
+    w, h = args.width, args.height
+    sets = [f"output.time_base='companion'", "output.fill='none'", f"camera.width={w}",
+            f"camera.height={h}", f"camera.fx={0.78 * w}", f"camera.fy={0.78 * w}",
+            f"camera.cx={(w - 1) / 2}", f"camera.cy={(h - 1) / 2}", f"frames.fps={args.fps}"]
+    if tracker:
+        sets.append(f"odometry.tracker='{tracker}'")
+    cmd = [sys.executable, "-c", "import sys; from companion.cli import main; sys.exit(main())", "run",
+           "--mavlink", f"udpout:127.0.0.1:{peer.port}", "--autopilot", "px4",
+           "--frames", f"zenoh:{FRAME_KEY}", "--zenoh-connect", ep, "--zenoh-listen", "tcp/127.0.0.1:0",
+           "--log-dir", logdir, "--log-json"]
+    for x in sets:
+        cmd += ["--set", x]
+    child_env = {**os.environ, **SERVICE_ENV, **(env or {})}
+    child_env = {k: v for k, v in child_env.items() if v is not None}     # None = unset
+    child = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                             env=child_env)
+    started = threading.Event()
+    err_tail: list[str] = []
+
+    def read_err():
+        for line in child.stderr:
+            err_tail.append(line)
+            del err_tail[:-50]
+            if '"msg": "started:' in line:
+                started.set()
+    threading.Thread(target=read_err, daemon=True).start()
+    stop = threading.Event()
+    published = [0]
+
+    def publish():                      # the camera stand-in, 30 fps, from the start (warm-up
+        period = 1.0 / args.fps         # included: a camera does not wait for the service)
+        t_next = time.monotonic()
+        i = 0
+        while not stop.is_set():
+            wait = t_next - time.monotonic()
+            if wait > 0:
+                stop.wait(wait)
+            t = time.monotonic()
+            pub.put(framewire.encode(frames[i % len(frames)], int(t * 1e6), i))
+            published[0] += 1
+            i += 1
+            t_next += period
+    cam = threading.Thread(target=publish, daemon=True)
+    cam.start()
+    out: dict = {}
+    try:
+        t_end = time.monotonic() + start_timeout
+        while not started.wait(0.1):
+            if child.poll() is not None or time.monotonic() > t_end:
+                raise RuntimeError(f"companion run did not start: {''.join(err_tail)[-2000:]}")
+        time.sleep(1.5)                                  # link up, timesync, frames flowing
+        n0, c0, w0 = published[0], _proc_cpu(child.pid), time.monotonic()
+        time.sleep(args.seconds)
+        out.update(wall=time.monotonic() - w0, cpu=_proc_cpu(child.pid) - c0,
+                   frames=published[0] - n0, t0=w0, mem=_proc_mem_mb(child.pid),
+                   threads=_proc_threads(child.pid), smaps=_smaps_top(child.pid))
+    finally:
+        stop.set()
+        cam.join(5)
+        child.terminate()
+        try:
+            rc = child.wait(30)
+        except subprocess.TimeoutExpired:
+            child.kill()
+            rc = child.wait(10)
+        res = peer.result()
+        pub.undeclare()
+        session.close()
+    lat = [l for l, u in zip(res["latency_ms"], res["usec"]) if out["t0"] <= u / 1e6 <= out["t0"] + out["wall"]]
+    vo_ms = []
+    from companion.service.flightlog import read_log
+    try:
+        for rec in read_log(logdir, kinds=("est",)):
+            if out["t0"] <= rec.get("t", -1) <= out["t0"] + out["wall"] and rec.get("vo_ms") is not None:
+                vo_ms.append(rec["vo_ms"])
+    except (OSError, ValueError):
+        pass
+    vo = np.asarray(vo_ms) if vo_ms else np.array([math.nan])
+    row = _summary(name, lat, out["frames"], out["wall"], out["cpu"],
+                   {"dropped": out["frames"] - len(vo_ms), "vo_p50_ms": float(np.median(vo)),
+                    "vo_p99_ms": float(np.percentile(vo, 99)), "process": "child", "exit_code": rc,
+                    "threads": out["threads"], "smaps_top": out["smaps"], "env": {**SERVICE_ENV, **(env or {})}})
+    row.update(out["mem"])                  # the child's memory, not this process's
+    return row
+
+
+def _smaps_top(pid: int, n: int = 12) -> list[dict]:
+    """Where a process's resident set is: /proc/PID/smaps summed per mapped file ("[anon]" for
+    the heap and anonymous mappings), the ``n`` largest, MiB."""
+    per: dict[str, list[float]] = {}
+    cur = "[anon]"
+    try:
+        with open(f"/proc/{pid}/smaps") as f:
+            for line in f:
+                parts = line.split()
+                if not parts:
+                    continue
+                if not parts[0].endswith(":") or "-" in parts[0]:
+                    cur = parts[5] if len(parts) > 5 else "[anon]"
+                    cur = "[anon]" if cur in ("[heap]", "[stack]") else cur
+                    per.setdefault(cur, [0.0, 0.0])
+                elif parts[0] == "Rss:":
+                    per[cur][0] += int(parts[1]) / 1024.0
+                elif parts[0] == "Anonymous:":
+                    per[cur][1] += int(parts[1]) / 1024.0
+    except OSError:
+        return []
+    top = sorted(per.items(), key=lambda kv: -kv[1][0])[:n]
+    return [{"map": os.path.basename(k) if k.startswith("/") else k, "rss_mb": round(v[0], 1),
+             "anon_mb": round(v[1], 1)} for k, v in top]
+
+
+def _proc_threads(pid: int) -> int:
+    try:
+        return len(os.listdir(f"/proc/{pid}/task"))
+    except OSError:
+        return -1
+
+
 def run(args) -> dict:
     import tempfile
     single_thread()
@@ -323,11 +515,15 @@ def run(args) -> dict:
                 default = Config().odometry.tracker
                 for tr in [t.strip() for t in args.trackers.split(",") if t.strip()]:
                     tr = default if tr == "default" else tr
-                    if any(r.get("tracker") == tr for r in rows):
+                    if any(r.get("tracker") == tr and r.get("process") != "child" for r in rows):
                         continue
                     what = f"{tr}, {Config().odometry.klt.points} points" if tr == "klt" else tr
                     row = _bench_service(frames, args, tmp, "vo", f"service + VO ({what})", tr)
                     row["tracker"] = tr
+                    rows.append(row)
+                if not getattr(args, "no_child", False):
+                    row = _bench_child(frames, args, tmp, f"service + VO ({default}), own process")
+                    row["tracker"] = default
                     rows.append(row)
                 if args.telemetry:
                     for fhz, label in ((0.0, "telemetry"), (5.0, "telemetry + vo/frame 5 Hz")):
@@ -348,6 +544,13 @@ def run(args) -> dict:
     frames_mb = sum(f.nbytes for f in frames) / 2 ** 20
     print(f"RSS = this process after each row (rows accumulate); {frames_mb:.0f} MiB of its anon "
           f"are the {len(frames)} pre-rendered frames, which the service on a vehicle does not hold")
+    for r in rows:
+        if r.get("process") == "child":
+            print(f"'{r['path']}': RSS of the `companion run` child itself (/proc/PID/status, "
+                  f"{' '.join(f'{k}={v}' for k, v in r['env'].items())}): {r['rss_mb']:.0f} MiB = anon "
+                  f"{r['anon_mb']:.0f} + file {r['file_mb']:.0f} + shmem {r['shmem_mb']:.0f} (Zenoh's "
+                  f"frame pool: a local camera has none), peak {r['peak_rss_mb']:.0f}; latency includes "
+                  f"the Zenoh hop; exit code {r['exit_code']}")
     return {"rows": rows, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
             "frames_mb": frames_mb,
             "args": vars(args), "environment": environment()}
