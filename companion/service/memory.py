@@ -120,3 +120,45 @@ def release_after_warmup() -> dict:
     except Exception as e:  # noqa: BLE001 - an optimisation; never fatal
         log.debug("release_after_warmup: %r", e)
         return {}
+
+
+def steps() -> list[tuple[str, dict]]:
+    """Where the service's RSS goes, step by step in this (fresh) interpreter: after each import
+    the service does, the warm-up, :func:`release_after_warmup`'s two parts, and a VO over 30
+    synthetic frames. [(step, rss_mb())]."""
+    import importlib
+    out = [("python", rss_mb())]
+    for mod in ("numpy", "cv2", "pymavlink.dialects.v20.common", "pymavlink.dialects.v20.ardupilotmega",
+                "zenoh", "companion.service.service", "numba", "companion.core.odometry"):
+        importlib.import_module(mod)
+        out.append((f"import {mod}", rss_mb()))
+    from companion.config import Config
+    from companion.service.warmup import warm_up
+    cfg = Config()
+    warm_up(cfg)
+    out.append(("warm_up(Config())", rss_mb()))
+    gc.collect()
+    out.append(("gc.collect()", rss_mb()))
+    libc = _libc()
+    if libc is not None:
+        libc.malloc_trim(0)
+        out.append(("malloc_trim(0)", rss_mb()))
+        drop_library_pages()
+        out.append(("drop_library_pages()", rss_mb()))
+    from companion.core.geometry import Camera
+    from companion.core.odometry import VisualOdometry
+    from companion.core.odometry.synthetic import PlanarWorld, make_flight, procedural_texture
+    cam = Camera.from_config(cfg.camera)
+    world = PlanarWorld(procedural_texture(1024, seed=2), m_per_px=0.05)
+    flight = make_flight("line", 30, cam, world, fps=10.0, altitude=20.0, speed=4.0)
+    out.append(("+ 30 synthetic frames held", rss_mb()))
+    vo = VisualOdometry(cfg)
+    for s in flight:
+        vo.process(s.frame, s.t, s.attitude, s.altitude)
+    out.append(("a VO over the 30 frames", rss_mb()))
+    return out
+
+
+if __name__ == "__main__":  # pragma: no cover - `python -m companion.service.memory`
+    for name, m in steps():
+        print(f"{name:45s} rss {m['rss_mb']:6.1f}  anon {m['anon_mb']:6.1f}  file {m['file_mb']:6.1f}")

@@ -56,6 +56,10 @@ def add_arguments(p):
     p.add_argument("--no-child", action="store_true",
                    help="skip the row with the service as its own process (`companion run` fed "
                         "over Zenoh: the RSS the service has on a vehicle)")
+    p.add_argument("--child-env", metavar="KEY=VALUE", action="append", default=[],
+                   help="environment of the own-process row's service on top of the unit's "
+                        "(SERVICE_ENV); KEY= unsets it (e.g. COMPANION_TRIM=0 MALLOC_ARENA_MAX= "
+                        "for the service as it was before issue 17's memory work)")
     p.add_argument("--trackers", default="default,klt",
                    help="VO rows: comma-separated [odometry] tracker values ('default' = the "
                         "config's default)")
@@ -458,7 +462,8 @@ def _bench_child(frames, args, tmpdir, name, tracker=None, env=None, start_timeo
     row = _summary(name, lat, out["frames"], out["wall"], out["cpu"],
                    {"dropped": out["frames"] - len(vo_ms), "vo_p50_ms": float(np.median(vo)),
                     "vo_p99_ms": float(np.percentile(vo, 99)), "process": "child", "exit_code": rc,
-                    "threads": out["threads"], "smaps_top": out["smaps"], "env": {**SERVICE_ENV, **(env or {})}})
+                    "threads": out["threads"], "smaps_top": out["smaps"],
+                    "env": {k: v for k, v in {**SERVICE_ENV, **(env or {})}.items() if v is not None}})
     row.update(out["mem"])                  # the child's memory, not this process's
     return row
 
@@ -522,7 +527,8 @@ def run(args) -> dict:
                     row["tracker"] = tr
                     rows.append(row)
                 if not getattr(args, "no_child", False):
-                    row = _bench_child(frames, args, tmp, f"service + VO ({default}), own process")
+                    env = {k: (v or None) for k, v in (x.split("=", 1) for x in getattr(args, "child_env", []))}
+                    row = _bench_child(frames, args, tmp, f"service + VO ({default}), own process", env=env)
                     row["tracker"] = default
                     rows.append(row)
                 if args.telemetry:
