@@ -616,6 +616,70 @@ def test_default_tracks_adaptive_surf_keyframes_and_reports_the_threshold(world)
     assert float(np.linalg.norm(e.position[:2] - truth[:2])) < 0.004 * path_length(seq)
 
 
+@pytest.mark.parametrize("heading", ["telemetry", "own"])
+def test_a_due_keyframe_built_by_finish_gives_the_same_estimates(world, heading):
+    """A keyframe that is due is built after the frame's estimate: by finish() (the service,
+    once the estimate is sent) or else first thing in the next process(). Both give the same
+    estimates, bit for bit; with finish() the frame that made it due spends no detection time
+    (its timings have no "detect"), and the build's stage times go to the next estimate."""
+    c = cfg(heading=heading)
+    cam = Camera.from_config(c.camera)
+    seq = make_flight("line", 60, cam, world, seed=1, speed=8.0, altitude=20.0, tilt_deg=6.0,
+                      yaw_rate_dps=12.0)
+    a, b = VisualOdometry(c, cam), VisualOdometry(c, cam)
+    assert not a.finish()                                   # nothing due yet
+    due = 0
+    for s in seq:
+        ea = a.process(s.frame, s.t, s.attitude, s.altitude)
+        eb = b.process(s.frame, s.t, s.attitude, s.altitude)
+        if eb.keyframe and eb.status is Status.OK:
+            due += 1
+            assert b.pending and "detect" not in eb.timings
+            assert b.finish() and not b.pending
+            assert not b.finish()
+        for x, y in ((ea.position, eb.position), (ea.covariance, eb.covariance)):
+            np.testing.assert_array_equal(x, y)
+        assert (ea.yaw, ea.status, ea.keyframe, ea.features, ea.inliers, ea.message) == \
+               (eb.yaw, eb.status, eb.keyframe, eb.features, eb.inliers, eb.message)
+    assert due >= 2
+    # the build's time reaches the next estimate
+    b2 = VisualOdometry(c, cam)
+    got = False
+    for s in seq:
+        e = b2.process(s.frame, s.t, s.attitude, s.altitude)
+        if got:
+            assert "detect" in e.timings and "keyframe" in e.timings
+            break
+        if e.keyframe and e.status is Status.OK:
+            b2.finish()
+            got = True
+    assert got
+
+
+def test_a_due_keyframe_with_too_few_points_keeps_the_old_one_and_says_so(world):
+    """The build after the estimate finds too few points (a view gone blank in the frame
+    chosen as the keyframe: here the view is blanked between the estimate and the build): the
+    old keyframe stays, tracking goes on, and the next estimate says why."""
+    c = cfg()
+    cam = Camera.from_config(c.camera)
+    seq = make_flight("line", 60, cam, world, seed=1, speed=8.0, altitude=20.0)
+    vo = VisualOdometry(c, cam)
+    old = None
+    for i, s in enumerate(seq):
+        e = vo.process(s.frame, s.t, s.attitude, s.altitude)
+        if old is not None:
+            assert vo._kf is old                              # the old keyframe kept
+            assert e.status is Status.OK and "the old keyframe kept" in e.message, e.message
+            break
+        if e.keyframe and e.status is Status.OK and i > 3:
+            vo._pending.rf.image[:] = 128                    # the chosen view, blank
+            if vo._pending.frame is not None:                # (drawn again in the build)
+                vo._pending.frame[:] = 128
+            old = vo._kf
+            assert vo.finish()
+    assert old is not None
+
+
 def test_keyframe_detects_again_when_its_adaptive_detection_ends_below_the_band(world):
     """A keyframe's adaptive SURF detection whose in-frame passes run out below the band (its
     threshold set for another view: the first keyframe after a take-off) detects again from the
@@ -666,3 +730,63 @@ def test_view_ncc_is_the_ncc_over_the_common_view(world):
         got = view_ncc(kf, cur, H, kf_small=reduce(kf))
         assert got == pytest.approx(want, abs=1e-5) and got == pytest.approx(view_ncc(kf, cur, H))
         assert (got < 0.2) if noise else (got > 0.9)
+
+
+def test_snap_kernel_picks_the_reference_loops_pixel():
+    """The row-wise snapping kernel (a vectorised maximum per row) returns what the reference
+    loop (one comparison per pixel, the first maximum in row-major order) returns: on the
+    min-eigenvalue map of a textured view and on maps full of ties, with squares reaching
+    over the borders and overlapping."""
+    from companion.core.odometry import klt as klt_mod
+    from companion.core.odometry.synthetic import procedural_texture
+    rng = np.random.default_rng(7)
+    tex = procedural_texture(512, seed=2)
+    maps = [klt_mod.min_eigenvalue(np.ascontiguousarray(tex[:240, :320]), 9)]
+    for _ in range(20):
+        levels = int(rng.integers(1, 6))            # few distinct values: many ties
+        maps.append(rng.integers(0, levels, (int(rng.integers(5, 60)),
+                                             int(rng.integers(5, 60)))).astype(np.float32))
+    maps.append(np.full((17, 23), -0.0, np.float32))
+    for eig in maps:
+        h, w = eig.shape
+        n = 200
+        xi = rng.integers(-4, w + 4, n).astype(np.int64)
+        yi = rng.integers(-4, h + 4, n).astype(np.int64)
+        r = rng.integers(0, 20, n).astype(np.int64)
+        ref_p, ref_v = np.empty((n, 2), np.float32), np.empty(n, np.float32)
+        klt_mod._snap_py(eig, xi, yi, r, ref_p, ref_v)
+        p, v = klt_mod.snap_to_corners(eig, np.stack([xi, yi], 1).astype(np.float64), r)
+        assert np.array_equal(p, ref_p)
+        assert np.array_equal(v, ref_v)
+
+
+def test_spread_ranks_within_cells_as_the_loop_did():
+    """spread's rank within each grid cell (vectorised) gives the order the per-cell loop gave:
+    rank 0 of every cell first (cell order), then rank 1, ..."""
+    from companion.core.odometry.klt import spread
+    rng = np.random.default_rng(3)
+    mask = np.full((240, 320), 255, np.uint8)
+    mask[:, :20] = 0
+    for _ in range(10):
+        n = int(rng.integers(50, 600))
+        pts = rng.uniform([0, 0], [320, 240], (n, 2)).astype(np.float32)
+        resp = rng.integers(0, 5, n).astype(np.float32)        # ties in the response
+        kmax = int(rng.integers(20, 200))
+        got = spread(pts, resp, mask, kmax)
+        # the loop it replaces
+        import math
+        xi, yi = np.clip(pts[:, 0].astype(int), 0, 319), np.clip(pts[:, 1].astype(int), 0, 239)
+        idx = np.nonzero(mask[yi, xi] > 0)[0]
+        if len(idx) <= kmax:
+            assert np.array_equal(got, idx)
+            continue
+        g = max(2, int(round(math.sqrt(kmax / 4))))
+        cell = (np.minimum(pts[idx, 1] * g / 240, g - 1).astype(int) * g
+                + np.minimum(pts[idx, 0] * g / 320, g - 1).astype(int))
+        order = np.lexsort((-resp[idx], cell))
+        idx, cell = idx[order], cell[order]
+        rank = np.zeros(len(idx), int)
+        start = np.r_[0, np.nonzero(np.diff(cell))[0] + 1]
+        for s, e in zip(start, np.r_[start[1:], len(idx)]):
+            rank[s:e] = np.arange(e - s)
+        assert np.array_equal(got, idx[np.argsort(rank, kind="stable")[:kmax]])
