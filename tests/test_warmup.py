@@ -55,3 +55,12 @@ def test_surf_use_follows_the_config():
     assert surf_use(od, "klt") == "detect" and surf_use(od, "surf") == "describe"
     assert surf_use(replace(od, klt=replace(od.klt, points="shi-tomasi")), "klt") is None
     assert surf_use(replace(od, detector="orb"), "surf") is None
+
+
+def test_warm_up_calls_after_kernels_once_the_surf_kernels_are_loaded():
+    """The service drops LLVM's pages there (companion.service.memory): called once, between the
+    SURF kernels and the trackers' frames, and the VO still tracks after it."""
+    calls = []
+    res = warm_up(Config(), after_kernels=lambda: calls.append("called"))
+    assert calls == ["called"]
+    assert res["surf-kernels"]["tracked"] > 0 and all(v["tracked"] > 0 for v in res.values())

@@ -1,6 +1,8 @@
 """Give back the memory the VO's warm-up needed and the flight does not (issue 17: RSS <= 250 MB).
 
-Two things, once, after the warm-up (:meth:`companion.service.pipeline.FramePipeline.warm_up`):
+Two things, once, after the warm-up (:meth:`companion.service.pipeline.FramePipeline.warm_up`;
+the LLVM pages also once in its middle, when the SURF kernels are loaded, for a lower start-up
+peak):
 
 * **The C heap's free pages** (``malloc_trim(0)``, glibc): loading the numba kernels from the
   cache and the warm-up's throw-away VOs leave ~15 MB of freed blocks inside the heap, which
@@ -29,7 +31,7 @@ import sys
 
 log = logging.getLogger(__name__)
 
-__all__ = ["release_after_warmup", "rss_mb", "drop_library_pages"]
+__all__ = ["release_after_warmup", "rss_mb", "drop_library_pages", "trim_enabled"]
 
 MADV_DONTNEED = 4
 #: shared libraries whose code the flight does not run once the kernels are loaded
@@ -103,10 +105,15 @@ def drop_library_pages(names: tuple[str, ...] = IDLE_LIBRARIES) -> float:
     return max(0.0, before - rss_mb()["file_mb"])
 
 
+def trim_enabled() -> bool:
+    """False when ``COMPANION_TRIM=0`` is in the environment (to measure without it)."""
+    return os.environ.get("COMPANION_TRIM", "1") != "0"
+
+
 def release_after_warmup() -> dict:
     """gc, ``malloc_trim(0)`` and :func:`drop_library_pages`; returns the RSS before and after
     ({"before": rss_mb(), "after": rss_mb()}) or {} when disabled or not possible."""
-    if os.environ.get("COMPANION_TRIM", "1") == "0":
+    if not trim_enabled():
         return {}
     libc = _libc()
     if libc is None:

@@ -114,7 +114,11 @@ class FramePipeline:
         from companion.service.warmup import warm_up
         loop = asyncio.get_running_loop()
         t0 = time.monotonic()
-        fut = loop.run_in_executor(self.executor, warm_up, self.cfg)
+        import functools
+
+        from companion.service.memory import drop_library_pages, release_after_warmup, trim_enabled
+        fut = loop.run_in_executor(self.executor, functools.partial(
+            warm_up, self.cfg, after_kernels=drop_library_pages if trim_enabled() else None))
         wd = self.notifier.watchdog_s if self.notifier is not None else 0
         told = False
         while True:
@@ -135,7 +139,6 @@ class FramePipeline:
             log.info("VO kernels ready in %.1f s", time.monotonic() - t0)
         # what the warm-up needed and the flight does not: the C heap's free pages, numba's
         # LLVM code pages (companion.service.memory; issue 17's RSS target)
-        from companion.service.memory import release_after_warmup
         mem = await loop.run_in_executor(self.executor, release_after_warmup)
         if mem:
             b, a = mem["before"], mem["after"]

@@ -21,7 +21,8 @@ import time
 __all__ = ["warm_up", "surf_use", "main"]
 
 
-def warm_up(config=None, n_frames: int = 8, trackers: tuple[str, ...] | None = None) -> dict:
+def warm_up(config=None, n_frames: int = 8, trackers: tuple[str, ...] | None = None,
+            after_kernels=None) -> dict:
     """Run ``n_frames`` synthetic frames through a throw-away ``VisualOdometry`` per tracker.
 
     config: a :class:`companion.config.Config` (None = defaults); its camera size and odometry
@@ -32,7 +33,10 @@ def warm_up(config=None, n_frames: int = 8, trackers: tuple[str, ...] | None = N
     (:func:`companion.core.surf.warm.warm_kernels`; "tracked" = keypoints found; orientation and
     descriptors only when a tracker describes). The baseline estimator (``output.estimator = baseline``)
     needs no warm-up (OpenCV only). Never raises for a bad frame (the VO does not); a broken
-    install raises what the import raises."""
+    install raises what the import raises. after_kernels: called (no argument) once the SURF
+    kernels are loaded, before the trackers' frames (the service passes
+    :func:`companion.service.memory.drop_library_pages`: LLVM's pages touched by the kernel
+    loading leave before the VO's buffers arrive, which lowers the start-up peak)."""
     from companion.config import Config
     from companion.core.geometry import Camera
     from companion.core.odometry import VisualOdometry
@@ -54,6 +58,8 @@ def warm_up(config=None, n_frames: int = 8, trackers: tuple[str, ...] | None = N
         described = warm_kernels(cfg.surf, cfg.adaptive, (cam.height, cam.width),
                                  describe="describe" in uses)
         out["surf-kernels"] = {"s": round(time.perf_counter() - t0, 3), "tracked": described}
+    if after_kernels is not None:
+        after_kernels()
     for tr in trackers:
         c = dataclasses.replace(cfg, odometry=dataclasses.replace(cfg.odometry, tracker=tr))
         vo = VisualOdometry(c, clock=None)
