@@ -390,7 +390,7 @@ def _bench_child(frames, args, tmpdir, name, tracker=None, env=None, start_timeo
     peer = _Peer(start_timeout + args.seconds + 10.0, tmpdir, stoppable=True)
     logdir = os.path.join(tmpdir, f"log-{time.monotonic_ns()}")
     w, h = args.width, args.height
-    sets = [f"output.time_base='companion'", "output.fill='none'", f"camera.width={w}",
+    sets = ["output.time_base='companion'", "output.fill='none'", f"camera.width={w}",
             f"camera.height={h}", f"camera.fx={0.78 * w}", f"camera.fy={0.78 * w}",
             f"camera.cx={(w - 1) / 2}", f"camera.cy={(h - 1) / 2}", f"frames.fps={args.fps}"]
     if tracker:
