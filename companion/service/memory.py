@@ -38,9 +38,12 @@ MADV_DONTNEED = 4
 IDLE_LIBRARIES = ("libllvmlite.so",)
 
 
-def rss_mb(pid: int | str = "self") -> dict:
-    """VmRSS and its parts (RssAnon, RssFile, RssShmem) of a process, MiB (NaN if unreadable)."""
+def rss_mb(pid: int | str = "self", peak: bool = False) -> dict:
+    """VmRSS and its parts (RssAnon, RssFile, RssShmem) of a process, MiB (NaN if unreadable);
+    ``peak``: also its peak VmHWM as ``peak_rss_mb``."""
     keys = {"VmRSS": "rss_mb", "RssAnon": "anon_mb", "RssFile": "file_mb", "RssShmem": "shmem_mb"}
+    if peak:
+        keys["VmHWM"] = "peak_rss_mb"
     out = dict.fromkeys(keys.values(), float("nan"))
     try:
         with open(f"/proc/{pid}/status") as f:

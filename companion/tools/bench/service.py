@@ -342,18 +342,8 @@ FRAME_KEY = "companion/bench/camera/down"
 
 def _proc_mem_mb(pid: int) -> dict:
     """Another process's VmRSS / RssAnon / RssFile / RssShmem and its peak VmHWM, MiB."""
-    keys = {"VmRSS": "rss_mb", "RssAnon": "anon_mb", "RssFile": "file_mb", "RssShmem": "shmem_mb",
-            "VmHWM": "peak_rss_mb"}
-    out = dict.fromkeys(keys.values(), float("nan"))
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                k = line.split(":", 1)[0]
-                if k in keys:
-                    out[keys[k]] = int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return out
+    from companion.service.memory import rss_mb
+    return rss_mb(pid, peak=True)
 
 
 def _proc_cpu(pid: int) -> float:
