@@ -43,6 +43,34 @@ def rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now (the OS picks it; a race with other processes is
+    possible but harmless for a benchmark)."""
+    import socket
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def paced(rate_hz: float, stop, emit: Callable[[int, float], object]) -> None:
+    """``emit(i, t)`` at ``rate_hz`` (i = 0, 1, ...; t = time.monotonic() at the call), on a
+    fixed schedule (a late call does not shift the next ones), until ``stop`` (a
+    threading.Event) is set: a camera stand-in's clock."""
+    import time
+    period = 1.0 / rate_hz
+    t_next = time.monotonic()
+    i = 0
+    while not stop.is_set():
+        wait = t_next - time.monotonic()
+        if wait > 0:
+            stop.wait(wait)
+        emit(i, time.monotonic())
+        i += 1
+        t_next += period
+
+
 def cpu_model() -> str:
     """The CPU's model name as Linux reports it (x86: "model name"; arm64: the board "Model"
     line when there is one, e.g. "Raspberry Pi 4 Model B Rev 1.4", plus the core type from

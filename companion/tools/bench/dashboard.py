@@ -22,14 +22,13 @@ from __future__ import annotations
 import json
 import math
 import os
-import socket
 import statistics
 import subprocess
 import sys
 import threading
 import time
 
-from companion.tools.bench.common import environment, table
+from companion.tools.bench.common import environment, free_port, table
 
 
 def add_arguments(p):
@@ -41,14 +40,6 @@ def add_arguments(p):
                    help="the dashboard's --history (vo messages kept per vehicle); the warm-up "
                         "lasts until it is full (5 s + history / hz), so that flat RSS means no leak")
     p.add_argument("--screenshot", metavar="PNG", help="also save the page at the end")
-
-
-def _free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
 
 
 def _proc(pid: int) -> tuple[float, float]:
@@ -126,7 +117,7 @@ def run(args) -> dict:
         why = "needs chromium (apt-get install chromium; `make test` installs it as root)"
         print(f"companion bench dashboard: skipped: {why}", file=sys.stderr)
         return dict(skipped=why, args=vars(args), environment=environment())
-    zport, hport = _free_port(), _free_port()
+    zport, hport = free_port(), free_port()
     dash = subprocess.Popen([sys.executable, "-m", "companion.cli", "dashboard",
                              "--listen", f"tcp/127.0.0.1:{zport}", "--http", f"127.0.0.1:{hport}",
                              "--history", str(args.history)],
@@ -139,7 +130,7 @@ def run(args) -> dict:
     ep = [f"tcp/127.0.0.1:{zport}"]
     # the baseline subscriber listens like the dashboard; the vehicles connect to both (Zenoh
     # peers do not relay for each other here)
-    blisten = f"tcp/127.0.0.1:{_free_port()}"
+    blisten = f"tcp/127.0.0.1:{free_port()}"
     base = open_session([blisten])
     base_lag: list[float] = []
     tels = [Telemetry(f"bench{i + 1}", connect=ep + [blisten], rate_hz=1e6) for i in range(args.vehicles)]

@@ -43,7 +43,8 @@ import time
 
 import numpy as np
 
-from companion.tools.bench.common import environment, single_thread, table
+from companion.service.memory import rss_mb
+from companion.tools.bench.common import environment, free_port, paced, single_thread, table
 
 
 def add_arguments(p):
@@ -162,17 +163,7 @@ def _camera_source(frames, fps, w, h):
         kind = "bench-camera"
 
         def _run(self, stop):
-            period = 1.0 / fps
-            t_next = time.monotonic()
-            i = 0
-            while not stop.is_set():
-                wait = t_next - time.monotonic()
-                if wait > 0:
-                    stop.wait(wait)
-                t = time.monotonic()
-                self._emit(frames[i % len(frames)], t, CLOCK_LOCAL, t)
-                i += 1
-                t_next += period
+            paced(fps, stop, lambda i, t: self._emit(frames[i % len(frames)], t, CLOCK_LOCAL, t))
     return Camera("bench", w, h)
 
 
@@ -194,17 +185,7 @@ def _mem_mb() -> dict:
     ``anon_mb`` private memory (heap, arrays, the loaded numba kernels' code), ``file_mb`` pages
     of files mapped (the libraries' code: shared with other processes, and the kernel may drop
     them; numba's LLVM alone is ~100 MB of it), ``shmem_mb`` shared memory (Zenoh's pools)."""
-    keys = {"VmRSS": "rss_mb", "RssAnon": "anon_mb", "RssFile": "file_mb", "RssShmem": "shmem_mb"}
-    out = dict.fromkeys(keys.values(), float("nan"))
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                k = line.split(":", 1)[0]
-                if k in keys:
-                    out[keys[k]] = int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return out
+    return rss_mb()
 
 
 def _summary(name, lat, n_frames, wall, cpu, extra=None) -> dict:
@@ -340,25 +321,11 @@ SERVICE_ENV = {"MALLOC_ARENA_MAX": "2", "PYTHONUNBUFFERED": "1"}
 FRAME_KEY = "companion/bench/camera/down"
 
 
-def _proc_mem_mb(pid: int) -> dict:
-    """Another process's VmRSS / RssAnon / RssFile / RssShmem and its peak VmHWM, MiB."""
-    from companion.service.memory import rss_mb
-    return rss_mb(pid, peak=True)
-
-
 def _proc_cpu(pid: int) -> float:
     """utime + stime of another process (all its threads), seconds."""
     with open(f"/proc/{pid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def _free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def _bench_child(frames, args, tmpdir, name, tracker=None, env=None, start_timeout=300.0) -> dict:
@@ -374,7 +341,7 @@ def _bench_child(frames, args, tmpdir, name, tracker=None, env=None, start_timeo
     from companion.io import framewire
     from companion.io.zenoh_session import open_session
 
-    ep = f"tcp/127.0.0.1:{_free_port()}"
+    ep = f"tcp/127.0.0.1:{free_port()}"
     session = open_session([ep])
     pub = session.declare_publisher(FRAME_KEY)
     peer = _Peer(start_timeout + args.seconds + 10.0, tmpdir, stoppable=True)
@@ -409,18 +376,10 @@ def _bench_child(frames, args, tmpdir, name, tracker=None, env=None, start_timeo
     published = [0]
 
     def publish():                      # the camera stand-in, 30 fps, from the start (warm-up
-        period = 1.0 / args.fps         # included: a camera does not wait for the service)
-        t_next = time.monotonic()
-        i = 0
-        while not stop.is_set():
-            wait = t_next - time.monotonic()
-            if wait > 0:
-                stop.wait(wait)
-            t = time.monotonic()
+        def put(i, t):                  # included: a camera does not wait for the service)
             pub.put(framewire.encode(frames[i % len(frames)], int(t * 1e6), i))
             published[0] += 1
-            i += 1
-            t_next += period
+        paced(args.fps, stop, put)
     cam = threading.Thread(target=publish, daemon=True)
     cam.start()
     out: dict = {}
@@ -433,7 +392,7 @@ def _bench_child(frames, args, tmpdir, name, tracker=None, env=None, start_timeo
         n0, c0, w0 = published[0], _proc_cpu(child.pid), time.monotonic()
         time.sleep(args.seconds)
         out.update(wall=time.monotonic() - w0, cpu=_proc_cpu(child.pid) - c0,
-                   frames=published[0] - n0, t0=w0, mem=_proc_mem_mb(child.pid),
+                   frames=published[0] - n0, t0=w0, mem=rss_mb(child.pid, peak=True),
                    threads=_proc_threads(child.pid), smaps=_smaps_top(child.pid))
     finally:
         stop.set()
