@@ -46,7 +46,12 @@ def pytest_unconfigure(config):
 def pytest_sessionstart(session):
     if session.config.option.collectonly:
         return
+    from companion.service import memory
     from companion.service.warmup import warm_up
+    # the services the tests run in this process leave the garbage collector as it is
+    # (companion.service.memory.freeze_heap): freezing the test runner's objects would keep
+    # later tests' cycles alive; the `companion run` subprocesses freeze as on a vehicle
+    memory.FREEZE = False
     t0 = time.monotonic()
     print("conftest: compiling / loading the VO kernels (minutes on the first run after an "
           "install) ...", file=sys.stderr, flush=True)

@@ -83,3 +83,39 @@ def test_only_clean_readonly_mappings_are_dropped(tmp_path):
 def test_rss_mb_of_this_process():
     m = memory.rss_mb()
     assert m["rss_mb"] > 0 and abs(m["anon_mb"] + m["file_mb"] + m["shmem_mb"] - m["rss_mb"]) < 1.0
+
+
+FREEZE_PROBE = r"""
+import gc, json, weakref
+from companion.service.memory import freeze_heap
+class Node: pass
+def cycle():
+    a, b = Node(), Node()
+    a.b, b.a = b, a
+    return weakref.ref(a)
+before = cycle()                 # garbage before the freeze: collected by it, not frozen
+n = freeze_heap()
+after = cycle()                  # garbage made after: the collector still frees it
+gc.collect()
+print(json.dumps({"n": n, "count": gc.get_freeze_count(), "before_freed": before() is None,
+                  "after_freed": after() is None}))
+"""
+
+
+def _freeze(env):
+    r = subprocess.run([sys.executable, "-c", FREEZE_PROBE], capture_output=True, text=True,
+                       timeout=120, env={**os.environ, **env})
+    assert r.returncode == 0, r.stderr[-3000:]
+    import json
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def test_freeze_heap_freezes_the_live_objects_and_garbage_is_still_collected():
+    res = _freeze({"COMPANION_GC_FREEZE": "1"})
+    assert res["n"] > 1000 and res["count"] == res["n"], res      # the interpreter's own objects
+    assert res["before_freed"] and res["after_freed"], res
+
+
+def test_freeze_heap_can_be_switched_off_for_measuring():
+    res = _freeze({"COMPANION_GC_FREEZE": "0"})
+    assert res["n"] == 0 and res["count"] == 0 and res["after_freed"], res

@@ -61,6 +61,9 @@ def test_sigterm_while_frames_flow_stops_cleanly():
         assert proc.poll() is None, proc.stderr.read()
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=60.0) == 0, proc.stderr.read()
+        # after the warm-up the program's objects left the garbage collector's walks
+        # (companion.service.memory.freeze_heap: its full passes stalled frames)
+        assert "frozen out of the garbage collector" in proc.stderr.read()
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -19,6 +19,16 @@ peak):
 
 Linux + glibc only; elsewhere (or ``COMPANION_TRIM=0`` in the environment, to measure without
 it) nothing is done. Never raises.
+
+And one thing for the latency, not the memory (:func:`freeze_heap`): **the Python objects alive
+after the warm-up are moved out of the cyclic garbage collector's view** (``gc.freeze()``). The
+interpreter holds ~80 000 of them by then (numba, LLVM bindings, OpenCV, Zenoh, the config); a
+full (generation-2) collection walks them all: 30-150 ms here, in whichever thread happens to
+allocate when the thresholds trip -- often the VO's, in the middle of a frame, which made the
+service's p99 capture -> wire latency. Frozen, they are never walked again (they are the
+program, not garbage: a cycle among them would have been freed by the collection just before);
+what the flight allocates is collected as before. ``COMPANION_GC_FREEZE=0`` leaves the collector
+as Python sets it (to measure without it).
 """
 from __future__ import annotations
 
@@ -31,9 +41,12 @@ import sys
 
 log = logging.getLogger(__name__)
 
-__all__ = ["release_after_warmup", "rss_mb", "drop_library_pages", "trim_enabled"]
+__all__ = ["release_after_warmup", "rss_mb", "drop_library_pages", "trim_enabled", "freeze_heap"]
 
 MADV_DONTNEED = 4
+#: :func:`freeze_heap` in this process (tests/conftest.py clears it: the test runner runs many
+#: services in one process, and freezing its objects would keep later tests' cycles alive)
+FREEZE = True
 #: shared libraries whose code the flight does not run once the kernels are loaded
 IDLE_LIBRARIES = ("libllvmlite.so",)
 
@@ -130,6 +143,21 @@ def release_after_warmup() -> dict:
     except Exception as e:  # noqa: BLE001 - an optimisation; never fatal
         log.debug("release_after_warmup: %r", e)
         return {}
+
+
+def freeze_heap() -> int:
+    """``gc.collect()``, then ``gc.freeze()`` (see the module docstring): the objects alive now
+    are never walked by the cyclic collector again. Returns how many were frozen (0 when
+    ``COMPANION_GC_FREEZE=0`` is in the environment). Never raises."""
+    if not FREEZE or os.environ.get("COMPANION_GC_FREEZE", "1") == "0":
+        return 0
+    try:
+        gc.collect()
+        gc.freeze()
+        return gc.get_freeze_count()
+    except Exception as e:  # noqa: BLE001 - an optimisation; never fatal
+        log.debug("freeze_heap: %r", e)
+        return 0
 
 
 def steps() -> list[tuple[str, dict]]:

@@ -104,15 +104,19 @@ class FramePipeline:
         """Compile / load the VO's numba kernels before the first frame (companion.service.warmup):
         on a cold cache the first tracked frame would otherwise stall for 10-70 s, just after
         take-off. In the VO's executor; the systemd watchdog is fed meanwhile. Only for our
-        VisualOdometry (the baseline and injected estimators need none)."""
+        VisualOdometry (the baseline and injected estimators need none). Then, for any estimator,
+        the program's objects are frozen out of the garbage collector's walks
+        (:func:`companion.service.memory.freeze_heap`)."""
         try:
             from companion.core.odometry import VisualOdometry
         except ImportError:  # pragma: no cover
             return
+        from companion.service.memory import freeze_heap
+        loop = asyncio.get_running_loop()
         if not isinstance(self.estimator, VisualOdometry):
+            await loop.run_in_executor(self.executor, freeze_heap)
             return
         from companion.service.warmup import warm_up
-        loop = asyncio.get_running_loop()
         t0 = time.monotonic()
         import functools
 
@@ -144,6 +148,11 @@ class FramePipeline:
             b, a = mem["before"], mem["after"]
             log.info("memory after the warm-up: RSS %.0f -> %.0f MB (anon %.0f -> %.0f, file %.0f -> %.0f)",
                      b["rss_mb"], a["rss_mb"], b["anon_mb"], a["anon_mb"], b["file_mb"], a["file_mb"])
+        # the objects alive now (the program: ~80 000) out of the cyclic collector's walks, whose
+        # full passes took 30-150 ms in the middle of frames (companion.service.memory)
+        n = await loop.run_in_executor(self.executor, freeze_heap)
+        if n:
+            log.info("%d objects of the warmed-up program frozen out of the garbage collector", n)
 
     def _vo_time(self, t_frame: float, t_read: float | None = None) -> float:
         """The frame's time for the VO: its own clock, shifted forward when that clock
