@@ -23,6 +23,9 @@ def test_bench_service_reports_rows_and_memory_parts(tmp_path):
         parts = row["anon_mb"] + row["file_mb"] + row["shmem_mb"]
         assert not math.isnan(parts) and abs(parts - row["rss_mb"]) < 1.0, row   # the parts add up
     assert res["frames_mb"] > 0
+    # the garbage collector's passes in the service row's window are reported
+    svc = rows["service, no VO"]
+    assert svc["gc_full"] >= 0 and svc["gc_max_ms"] >= 0.0 and "gc_max_ms" in r.stdout
 
 
 def test_bench_service_own_process_row_is_the_child_service(tmp_path):

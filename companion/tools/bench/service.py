@@ -200,6 +200,37 @@ def _summary(name, lat, n_frames, wall, cpu, extra=None) -> dict:
     return row
 
 
+class _GcLog:
+    """The garbage collector's passes while installed (``with``): (start monotonic s, generation,
+    ms) of each, summarised over a time window by :meth:`summary`."""
+
+    def __init__(self):
+        self.passes: list[tuple[float, int, float]] = []
+        self._t0 = None
+
+    def _cb(self, phase, info):
+        if phase == "start":
+            self._t0 = time.monotonic()
+        elif self._t0 is not None:
+            self.passes.append((self._t0, info["generation"], (time.monotonic() - self._t0) * 1e3))
+
+    def __enter__(self):
+        import gc
+        gc.callbacks.append(self._cb)
+        return self
+
+    def __exit__(self, *exc):
+        import gc
+        gc.callbacks.remove(self._cb)
+
+    def summary(self, t0: float, t1: float) -> dict:
+        """``gc_full``: full (generation-2) passes started in [t0, t1]; ``gc_max_ms``: the
+        longest pass of any generation there (it stalls whichever thread runs it)."""
+        w = [p for p in self.passes if t0 <= p[0] <= t1]
+        return {"gc_full": sum(1 for p in w if p[1] == 2),
+                "gc_max_ms": max((p[2] for p in w), default=0.0)}
+
+
 def _bench_raw(frames, args, tmpdir) -> dict:
     from pymavlink.dialects.v20 import ardupilotmega as M
     peer = _Peer(args.seconds + 1.0, tmpdir)
@@ -279,6 +310,8 @@ def _bench_service(frames, args, tmpdir, estimator, name, tracker=None, telemetr
     src = _camera_source(frames, args.fps, args.width, args.height)
     out = {}
 
+    gc_log = _GcLog()
+
     async def main():
         svc = Service(cfg, estimator=estimator, frames=src)
         stop = asyncio.Event()
@@ -293,7 +326,8 @@ def _bench_service(frames, args, tmpdir, estimator, name, tracker=None, telemetr
                    kf_ms=[v for t, v in getattr(svc.pipeline, "keyframe_times", ()) if t >= w0])
         stop.set()
         await task
-    asyncio.run(main())
+    with gc_log:
+        asyncio.run(main())
     res = peer.result()
     lat = [l for l, u in zip(res["latency_ms"], res["usec"]) if out["t0"] <= u / 1e6 <= out["t0"] + out["wall"]]
     vo = np.asarray(out["vo_ms"]) if out["vo_ms"] else np.array([math.nan])
@@ -302,7 +336,8 @@ def _bench_service(frames, args, tmpdir, estimator, name, tracker=None, telemetr
              # the keyframe builds the service ran after sending (VisualOdometry.finish)
              "keyframe_builds": len(out["kf_ms"]),
              "keyframe_p50_ms": float(np.median(out["kf_ms"])) if out["kf_ms"] else math.nan,
-             "keyframe_max_ms": float(np.max(out["kf_ms"])) if out["kf_ms"] else math.nan}
+             "keyframe_max_ms": float(np.max(out["kf_ms"])) if out["kf_ms"] else math.nan,
+             **gc_log.summary(out["t0"], out["t0"] + out["wall"])}
     if sub is not None:
         sub.stdin.write("\n")
         sub.stdin.flush()
@@ -501,11 +536,14 @@ def run(args) -> dict:
             "cpu_pct", "rss_mb", "anon_mb", "file_mb", "dropped", "vo_p50_ms", "vo_p99_ms"]
     if args.telemetry:
         cols += ["received_vo", "received_frames"]
-    cols += ["keyframe_builds", "keyframe_p50_ms"]
+    cols += ["keyframe_builds", "keyframe_p50_ms", "gc_full", "gc_max_ms"]
     print(table(rows, cols, f"service latency capture -> VPE on the wire, {args.width}x{args.height} "
                             f"@ {args.fps:g} fps, {args.seconds:g} s per row (targets: p99 <= 25 ms, "
                             f"cpu <= 60 %)"))
     frames_mb = sum(f.nbytes for f in frames) / 2 ** 20
+    print("gc_full / gc_max_ms: the garbage collector's full passes in the row's window / its "
+          "longest pass of any generation (the service freezes the warmed-up program out of its "
+          "walks: companion.service.memory.freeze_heap; COMPANION_GC_FREEZE=0 to compare)")
     print(f"RSS = this process after each row (rows accumulate); {frames_mb:.0f} MiB of its anon "
           f"are the {len(frames)} pre-rendered frames, which the service on a vehicle does not hold")
     for r in rows:
