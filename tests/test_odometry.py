@@ -542,6 +542,24 @@ def test_nadir_parallax_finds_the_ground_point_under_the_camera_over_hills():
     assert np.all(nadir_parallax(Hn, src[far], dst[far], c_nad, 40.0, 8) == 0.0)
 
 
+def test_nadir_parallax_kernel_equals_the_numpy_sums(monkeypatch):
+    """The numba kernel of nadir_parallax against the numpy expression it replaced (sums in
+    another order: equal to ~1e-12 px), also with too few points near the nadir."""
+    from companion.core.odometry import metric
+    rng = np.random.default_rng(5)
+    src = rng.uniform(0, 640, (250, 2))
+    Hn = np.array([[1.02, 0.01, 3.0], [-0.012, 0.99, -2.0], [2e-5, -1e-5, 1.0]])
+    dst = metric.apply(Hn, src) + rng.normal(0, 0.5, (250, 2))
+    c_nad = np.array([330.0, 250.0])
+    for radius, mn in ((40.0, 8), (80.0, 8), (5.0, 8)):
+        got = metric.nadir_parallax(Hn, src, dst, c_nad, radius, mn)
+        monkeypatch.setattr(metric, "_parallax_nb", None)
+        ref = metric.nadir_parallax(Hn, src, dst, c_nad, radius, mn)
+        monkeypatch.undo()
+        assert np.allclose(got, ref, rtol=0, atol=1e-12), (radius, got, ref)
+    assert np.all(metric.nadir_parallax(Hn, src, dst, c_nad, 5.0, 8) == 0.0)   # too few near
+
+
 def test_coarse_pass_subset_stays_inside_the_view(world, monkeypatch):
     """The KLT coarse pass tracks its 32-point subset among the keyframe points predicted inside
     the current view, so late in a keyframe (the overlap shrinking) it does not lose the subset

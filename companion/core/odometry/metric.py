@@ -64,11 +64,49 @@ def nadir_parallax(Hn: np.ndarray, src: np.ndarray, dst: np.ndarray, c_nad: np.n
     average the tracking noise)."""
     if len(src) < max(min_points, 1):
         return np.zeros(2)
-    q = src - apply(np.linalg.inv(Hn), dst)
-    w = np.exp(-0.5 * ((dst - c_nad) ** 2).sum(1) / (radius_px * radius_px))
-    if np.count_nonzero(w > 0.1) < min_points:
+    Hi = np.linalg.inv(Hn)
+    if _parallax_nb is None:  # pragma: no cover - numba is a core dependency
+        q = src - apply(Hi, dst)
+        w = np.exp(-0.5 * ((dst - c_nad) ** 2).sum(1) / (radius_px * radius_px))
+        if np.count_nonzero(w > 0.1) < min_points:
+            return np.zeros(2)
+        return (w[:, None] * q).sum(0) / w.sum()
+    out = np.empty(3)
+    n_near = _parallax_nb(np.ascontiguousarray(Hi), np.ascontiguousarray(src, np.float64),
+                          np.ascontiguousarray(dst, np.float64), float(c_nad[0]), float(c_nad[1]),
+                          float(radius_px) * float(radius_px), out)
+    if n_near < min_points:
         return np.zeros(2)
-    return (w[:, None] * q).sum(0) / w.sum()
+    return out[:2] / out[2]
+
+
+def _parallax_py(Hi, src, dst, cx, cy, r2, out):
+    """Kernel of :func:`nadir_parallax`: one pass over the inliers for the weighted sums of
+    ``src - Hi(dst)`` (out[0:2]) and of the weights (out[2]); returns how many weights are > 0.1.
+    The same arithmetic as the numpy version, summed in order (numpy sums pairwise: the results
+    differ in the last bits, ~1e-16 relative)."""
+    sx = sy = sw = 0.0
+    near = 0
+    for i in range(src.shape[0]):
+        x, y = dst[i, 0], dst[i, 1]
+        z = Hi[2, 0] * x + Hi[2, 1] * y + Hi[2, 2]
+        qx = src[i, 0] - (Hi[0, 0] * x + Hi[0, 1] * y + Hi[0, 2]) / z
+        qy = src[i, 1] - (Hi[1, 0] * x + Hi[1, 1] * y + Hi[1, 2]) / z
+        w = np.exp(-0.5 * ((x - cx) ** 2 + (y - cy) ** 2) / r2)
+        if w > 0.1:
+            near += 1
+        sx += w * qx
+        sy += w * qy
+        sw += w
+    out[0], out[1], out[2] = sx, sy, sw
+    return near
+
+
+try:  # numba is a core dependency; the numpy path only keeps imports working without it
+    from numba import njit as _njit
+    _parallax_nb = _njit(cache=True, nogil=True)(_parallax_py)
+except ImportError:  # pragma: no cover
+    _parallax_nb = None
 
 
 @dataclass
