@@ -22,7 +22,7 @@ it) nothing is done. Never raises.
 
 And one thing for the latency, not the memory (:func:`freeze_heap`): **the Python objects alive
 after the warm-up are moved out of the cyclic garbage collector's view** (``gc.freeze()``). The
-interpreter holds ~80 000 of them by then (numba, LLVM bindings, OpenCV, Zenoh, the config); a
+interpreter holds ~136 000 of them by then (numba, LLVM bindings, OpenCV, Zenoh, the config); a
 full (generation-2) collection walks them all: 30-150 ms here, in whichever thread happens to
 allocate when the thresholds trip -- often the VO's, in the middle of a frame, which made the
 service's p99 capture -> wire latency. Frozen, they are never walked again (they are the

@@ -148,7 +148,7 @@ class FramePipeline:
             b, a = mem["before"], mem["after"]
             log.info("memory after the warm-up: RSS %.0f -> %.0f MB (anon %.0f -> %.0f, file %.0f -> %.0f)",
                      b["rss_mb"], a["rss_mb"], b["anon_mb"], a["anon_mb"], b["file_mb"], a["file_mb"])
-        # the objects alive now (the program: ~80 000) out of the cyclic collector's walks, whose
+        # the objects alive now (the program: ~136 000) out of the cyclic collector's walks, whose
         # full passes took 30-150 ms in the middle of frames (companion.service.memory)
         n = await loop.run_in_executor(self.executor, freeze_heap)
         if n:
