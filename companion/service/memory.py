@@ -24,8 +24,9 @@ And one thing for the latency, not the memory (:func:`freeze_heap`): **the Pytho
 after the warm-up are moved out of the cyclic garbage collector's view** (``gc.freeze()``). The
 interpreter holds ~136 000 of them by then (numba, LLVM bindings, OpenCV, Zenoh, the config); a
 full (generation-2) collection walks them all: 30-150 ms here, in whichever thread happens to
-allocate when the thresholds trip -- often the VO's, in the middle of a frame, which made the
-service's p99 capture -> wire latency. Frozen, they are never walked again (they are the
+allocate when the thresholds trip -- often the VO's, in the middle of a frame, whose estimate then
+goes out that much later (seen in ``companion bench service``: a 127 ms pass in the VO's thread
+inside the measured window). Frozen, they are never walked again (they are the
 program, not garbage: a cycle among them would have been freed by the collection just before);
 what the flight allocates is collected as before. ``COMPANION_GC_FREEZE=0`` leaves the collector
 as Python sets it (to measure without it).
