@@ -24,7 +24,8 @@ import cv2
 import numpy as np
 
 from .estimators import apply, estimate, fit_homography_ls
-from .tracker import track_klt
+from .lk import LkTemplates, lk_templates
+from .tracker import pyramid, track_klt
 
 __all__ = ["highpass", "spread", "view_homography", "KltImages", "KltTracker", "min_eigenvalue",
            "snap_to_corners"]
@@ -84,6 +85,29 @@ class KltImages:
         self._kc = kc
         self._fine = self._coarse = self._coarse_half = None
         self._half = self._quarter = None
+        self._pyr = {}
+        self._lk = {}
+
+    def pyramid(self, which: str, levels: int, window: int) -> list[np.ndarray]:
+        """:func:`.tracker.pyramid` of the version ``which`` ("fine", "coarse_half"), made once."""
+        key = (which, levels, window)
+        p = self._pyr.get(key)
+        if p is None:
+            p = self._pyr[key] = pyramid(getattr(self, which), levels, window)
+        return p
+
+    def templates(self, which: str, pts: np.ndarray, idx: np.ndarray | None, window: int,
+                  levels: int, scale: float = 1.0) -> list[LkTemplates]:
+        """Per level of :meth:`pyramid`, the LK templates (:func:`.lk.lk_templates`) of
+        ``pts[idx] * scale`` (``idx`` None: all), each point's made once (the keyframe's
+        points: once per keyframe, on first use)."""
+        key = (which, levels, window, scale)
+        c = self._lk.get(key)
+        if c is None or not (c.pts is pts or (c.pts.shape == pts.shape
+                                               and np.array_equal(c.pts, pts))):
+            c = self._lk[key] = _TemplateCache(self.pyramid(which, levels, window), pts,
+                                               window, scale)
+        return c.get(idx)
 
     @property
     def half(self) -> np.ndarray:
@@ -123,6 +147,52 @@ class KltImages:
         return self._coarse_half
 
 
+class _TemplateCache:
+    """LK templates of one points array on each level of one pyramid, made per point on first
+    use (:meth:`KltImages.templates`)."""
+
+    def __init__(self, pyr, pts, window, scale):
+        self.pyr, self.pts, self.window, self.scale = pyr, pts, window, scale
+        self.have = [np.zeros(len(pts), bool) for _ in pyr]
+        self.full = [None] * len(pyr)
+        self.complete = [len(pts) == 0] * len(pyr)
+
+    def get(self, idx):
+        out = []
+        for lev, img in enumerate(self.pyr):
+            full = self.full[lev]
+            have = self.have[lev]
+            if not self.complete[lev]:
+                miss = np.flatnonzero(~have) if idx is None else idx[~have[idx]]
+                if len(miss):
+                    full = self._make(lev, img, miss, full)
+                    have[miss] = True
+                    self.complete[lev] = bool(have.all())
+            if idx is None:
+                out.append(full)
+            else:
+                out.append(LkTemplates(full.pts[idx], self.window, full.tpl, full.gx, full.gy,
+                                       full.g, full.ok, idx))      # rows idx of full
+        return out
+
+    def _make(self, lev, img, miss, full):
+        n = len(self.pts)
+        s = np.float32(self.scale / (1 << lev))
+        t = lk_templates(img, self.pts[miss] * s, self.window)
+        if len(miss) == n:
+            full = t
+        else:
+            if full is None:
+                a = self.window * self.window
+                full = LkTemplates(self.pts * s, self.window, np.zeros((n, a), np.float32),
+                                   np.zeros((n, a), np.float32), np.zeros((n, a), np.float32),
+                                   np.zeros((n, 3)), np.zeros(n, bool))
+            for name in ("tpl", "gx", "gy", "g", "ok"):
+                getattr(full, name)[miss] = getattr(t, name)
+        self.full[lev] = full
+        return full
+
+
 class KltTracker:
     """The KLT passes of :mod:`companion.core.odometry.klt`. ``kc``: the [odometry.klt] config;
     ``estimator``, ``inlier_px``: the coarse pass's robust fit ([odometry])."""
@@ -145,14 +215,20 @@ class KltTracker:
         cur = image if isinstance(image, KltImages) else KltImages(image, kc)
         Mr = Mp
         Mp = self._refine(kfi, pts, cur, Mp)
-        tracked, ok = track_klt(kfi.fine, cur.fine, pts, apply(Mp, pts), kc.fine_window,
-                                kc.fine_levels, kc.fb_px)
+        if kc.lk == "numba":   # the keyframe's pyramid and templates kept with the keyframe
+            fw, fl = kc.fine_window, kc.fine_levels
+            tracked, ok = track_klt(kfi.pyramid("fine", fl, fw), cur.pyramid("fine", fl, fw),
+                                    pts, apply(Mp, pts), fw, fl, kc.fb_px, "numba",
+                                    kfi.templates("fine", pts, None, fw, fl))
+        else:
+            tracked, ok = track_klt(kfi.fine, cur.fine, pts, apply(Mp, pts), kc.fine_window,
+                                    kc.fine_levels, kc.fb_px, "cv2")
         if np.count_nonzero(ok) < kc.retry_frac * len(pts):
             # the fine pass lost most points (a bad refined prediction, a sudden
             # attitude/velocity change): all points with the full pyramid from the motion
             # prediction, kept if it tracks more
             tr_r, ok_r = track_klt(kfi.coarse, cur.coarse, pts, apply(Mr, pts), kc.window,
-                                   kc.levels, kc.coarse_fb_px)
+                                   kc.levels, kc.coarse_fb_px, "cv2")
             if np.count_nonzero(ok_r) > np.count_nonzero(ok):
                 tracked, ok = tr_r, ok_r
         return tracked, ok
@@ -167,24 +243,28 @@ class KltTracker:
         h, w = cur.image.shape
         inside = np.flatnonzero((q[:, 0] >= mg) & (q[:, 1] >= mg)
                                 & (q[:, 0] < w - mg) & (q[:, 1] < h - mg))
-        if len(inside) >= nc:
-            sub, guess = pts[inside[:nc]], q[inside[:nc]]
-        else:
-            sub = pts[:nc]
-            guess = apply(Mp, sub)
+        sel = inside[:nc] if len(inside) >= nc else np.arange(nc)
+        sub, guess = pts[sel], q[sel]
         if kc.levels >= 1:
             # forward only: this pass only refines the prediction, through a robust fit whose
             # gate removes a failed track (the backward pass cost as much as the forward one)
-            tr_c, ok_c = track_klt(kfi.coarse_half, cur.coarse_half, sub * 0.5, guess * 0.5,
-                                   kc.window, kc.levels - 1, None)
+            lv, win = kc.levels - 1, kc.window
+            if kc.lk == "numba":   # the keyframe's pyramid and templates kept with the keyframe
+                tr_c, ok_c = track_klt(kfi.pyramid("coarse_half", lv, win),
+                                       cur.pyramid("coarse_half", lv, win), sub * 0.5,
+                                       guess * 0.5, win, lv, None, "numba",
+                                       kfi.templates("coarse_half", pts, sel, win, lv, 0.5))
+            else:
+                tr_c, ok_c = track_klt(kfi.coarse_half, cur.coarse_half, sub * 0.5, guess * 0.5,
+                                       win, lv, None, "cv2")
             tr_c = tr_c * 2.0
         else:
             tr_c, ok_c = track_klt(kfi.coarse, cur.coarse, sub, guess, kc.window, kc.levels,
-                                   kc.coarse_fb_px)
+                                   kc.coarse_fb_px, "cv2")
         if np.count_nonzero(ok_c) < 16:
             sub = pts
             tr_c, ok_c = track_klt(kfi.coarse, cur.coarse, sub, apply(Mp, sub), kc.window,
-                                   kc.levels, kc.coarse_fb_px)
+                                   kc.levels, kc.coarse_fb_px, "cv2")
         if np.count_nonzero(ok_c) >= 8:
             fc = estimate(self.estimator, sub[ok_c].astype(np.float64),
                           tr_c[ok_c].astype(np.float64), self.inlier_px, Mp, 6)
