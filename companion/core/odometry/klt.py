@@ -248,15 +248,12 @@ class KltTracker:
         if kc.levels >= 1:
             # forward only: this pass only refines the prediction, through a robust fit whose
             # gate removes a failed track (the backward pass cost as much as the forward one)
-            lv, win = kc.levels - 1, kc.window
-            if kc.lk == "numba":   # the keyframe's pyramid and templates kept with the keyframe
-                tr_c, ok_c = track_klt(kfi.pyramid("coarse_half", lv, win),
-                                       cur.pyramid("coarse_half", lv, win), sub * 0.5,
-                                       guess * 0.5, win, lv, None, "numba",
-                                       kfi.templates("coarse_half", pts, sel, win, lv, 0.5))
-            else:
-                tr_c, ok_c = track_klt(kfi.coarse_half, cur.coarse_half, sub * 0.5, guess * 0.5,
-                                       win, lv, None, "cv2")
+            # cv2's LK: the numba one here too (32 points, 3 levels, keyframe templates cached;
+            # ~0.3 ms a frame less) moved tilt30-s2's ATE from 0.184 to 0.196 m (one event at
+            # 32 s, where this pass steers the fit; cv2 with a 0.0199 px stopping step instead
+            # of 0.02: 0.184 m), the other flights as cv2 (/work/notes/s8/lk.md)
+            tr_c, ok_c = track_klt(kfi.coarse_half, cur.coarse_half, sub * 0.5, guess * 0.5,
+                                   kc.window, kc.levels - 1, None, "cv2")
             tr_c = tr_c * 2.0
         else:
             tr_c, ok_c = track_klt(kfi.coarse, cur.coarse, sub, guess, kc.window, kc.levels,

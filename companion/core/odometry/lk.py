@@ -7,8 +7,10 @@ cv2 computes the Scharr derivatives of the WHOLE first image on every call (and 
 images into bordered buffers); the fine KLT pass uses a 9 x 9 window around ~300 points. Here:
 
 * :func:`lk_templates` -- per point, the template: the first image bilinearly interpolated at
-  the window's subpixel position and its Scharr derivatives (computed on the (window + 1)^2 pixels
-  the bilinear interpolation reads, from a (window + 3)^2 patch), and the 2 x 2 gradient matrix;
+  the window's subpixel position and its Scharr derivatives there (inside the image: Scharr of
+  the interpolated window grown by a pixel; near the border: the derivatives of the
+  (window + 1)^2 pixels the interpolation reads, 0 outside the image, interpolated), and the
+  2 x 2 gradient matrix;
   a point whose matrix' smaller eigenvalue / window area is below ``min_eig`` (OpenCV's
   ``minEigThreshold`` default 1e-4, same units) or that is off the image has no template. The
   keyframe's templates do not depend on the frame: the caller may keep them per keyframe.
@@ -24,8 +26,9 @@ Scharr 3-10-3 derivatives (32 x the gradient), intensities scaled by 32, the gra
 the residual vector scaled by 2^-20, the same eigenvalue test, the same termination.
 Approximated: OpenCV rounds the bilinear weights to 14-bit fixed point, the interpolated
 intensities to 1/32 grey level and the interpolated derivatives to integers (int16) and sums in
-integers; here everything is float32 (the sums float64), without those roundings -- results
-differ from cv2 by rounding noise (well below 0.01 px on textured points), not bit-identical.
+integers; here everything is float32 (the window sums too; the gradient matrix's rows added
+in float64), without those roundings -- results differ from cv2 by rounding noise (median
+0.001 px, below 0.01 px at the 95th percentile on textured points), not bit-identical.
 """
 from __future__ import annotations
 
@@ -110,6 +113,11 @@ def _templates_loop(img, pts, win, min_eig, tpl, gx, gy, g, ok):
     patch = np.empty((m, m), np.float32)
     dxp = np.empty((win + 1, win + 1), np.float32)
     dyp = np.empty((win + 1, win + 1), np.float32)
+    m1 = win + 2
+    hbuf = np.zeros((m1 + 1) * m1, np.float32)
+    flat = np.zeros(m1 * m1 + 2, np.float32)
+    fdx = np.zeros(win * m1, np.float32)
+    fdy = np.zeros(win * m1, np.float32)
     for i in range(pts.shape[0]):
         px = pts[i, 0] - half
         py = pts[i, 1] - half
@@ -131,29 +139,38 @@ def _templates_loop(img, pts, win, min_eig, tpl, gx, gy, g, ok):
         s12 = 0.0
         s22 = 0.0
         if ix >= 1 and iy >= 1 and ix + win + 1 < w and iy + win + 1 < h:
-            # inside: the image interpolated on the window grown by one pixel, then Scharr on
-            # that (Scharr is linear: the same as interpolating the pixels' derivatives)
-            for r in range(m - 1):
-                for c in range(m - 1):
-                    patch[r, c] = (w00 * np.float32(img[iy - 1 + r, ix - 1 + c])
-                                   + w01 * np.float32(img[iy - 1 + r, ix + c])
-                                   + w10 * np.float32(img[iy + r, ix - 1 + c])
-                                   + w11 * np.float32(img[iy + r, ix + c]))
+            # inside: the image interpolated on the window grown by one pixel (separable:
+            # rows in x, then in y), then Scharr on that (Scharr is linear: the same as
+            # interpolating the pixels' derivatives); flat loops of stride m1 = win + 2 (the
+            # last two columns of each row are not used), which LLVM vectorises
+            for r in range(m1 + 1):
+                jr = img[iy - 1 + r, ix - 1:ix + m1]
+                hr = hbuf[r * m1:(r + 1) * m1]
+                for c in range(m1):
+                    j0 = np.float32(jr[c])
+                    hr[c] = j0 + a * (np.float32(jr[c + 1]) - j0)
+            for k in range(m1 * m1):
+                h0 = hbuf[k]
+                flat[k] = h0 + b * (hbuf[k + m1] - h0)
+            for k in range(win * m1):
+                fdx[k] = (_F3 * (flat[k + 2] - flat[k] + flat[k + 2 + 2 * m1] - flat[k + 2 * m1])
+                          + _F10 * (flat[k + 2 + m1] - flat[k + m1]))
+                fdy[k] = (_F3 * (flat[k + 2 * m1] - flat[k] + flat[k + 2 + 2 * m1] - flat[k + 2])
+                          + _F10 * (flat[k + 1 + 2 * m1] - flat[k + 1]))
+            ti = tpl[i]
+            gxi = gx[i]
+            gyi = gy[i]
             for r in range(win):
-                t11 = np.float32(0.0)      # per-row float32 sums (vectorised), float64 total
+                t11 = np.float32(0.0)      # per-row float32 sums, float64 total
                 t12 = np.float32(0.0)
                 t22 = np.float32(0.0)
                 for c in range(win):
-                    k = r * win + c
-                    ddx = (_F3 * (patch[r, c + 2] - patch[r, c] + patch[r + 2, c + 2]
-                                  - patch[r + 2, c])
-                           + _F10 * (patch[r + 1, c + 2] - patch[r + 1, c]))
-                    ddy = (_F3 * (patch[r + 2, c] - patch[r, c] + patch[r + 2, c + 2]
-                                  - patch[r, c + 2])
-                           + _F10 * (patch[r + 2, c + 1] - patch[r, c + 1]))
-                    tpl[i, k] = _F32 * patch[r + 1, c + 1]
-                    gx[i, k] = ddx
-                    gy[i, k] = ddy
+                    k = r * m1 + c
+                    ddx = fdx[k]
+                    ddy = fdy[k]
+                    ti[r * win + c] = _F32 * flat[k + 1 + m1]
+                    gxi[r * win + c] = ddx
+                    gyi[r * win + c] = ddy
                     t11 += ddx * ddx
                     t12 += ddx * ddy
                     t22 += ddy * ddy
@@ -213,6 +230,7 @@ def _track_loop(img, tpl, gx, gy, g, ok, rows, win, max_iter, eps2, out, status)
     half = (win - 1) * 0.5
     xs = np.empty(win + 1, np.int64)
     ys = np.empty(win + 1, np.int64)
+    hrow = np.empty((win + 1) * win, np.float32)
     for n in range(out.shape[0]):
         i = rows[n]            # the template's row
         if not ok[i]:
@@ -236,56 +254,39 @@ def _track_loop(img, tpl, gx, gy, g, ok, rows, win, max_iter, eps2, out, status)
                 break
             ix = int(fx)
             iy = int(fy)
-            a = np.float32(nx - fx)
-            b = np.float32(ny - fy)
-            w00 = (np.float32(1.0) - a) * (np.float32(1.0) - b)
-            w01 = a * (np.float32(1.0) - b)
-            w10 = (np.float32(1.0) - a) * b
-            w11 = a * b
-            b1 = 0.0
-            b2 = 0.0
+            a = np.float32(nx - fx)      # float32 bilinear weights (OpenCV: 14-bit fixed
+            b = np.float32(ny - fy)      # point, rounded; approximated)
+            # separable bilinear: each of the win + 1 rows interpolated in x once, then one
+            # flat loop over the window (interpolation in y, residual, sums: float32, which
+            # LLVM vectorises)
             if ix >= 0 and iy >= 0 and ix + win < w and iy + win < h:
-                ti = tpl[i]
-                gxi = gx[i]
-                gyi = gy[i]
-                for r in range(win):
-                    # row views: indices from 0 (no negative-index wraparound in the loop, so
-                    # LLVM vectorises it)
-                    j0 = img[iy + r, ix:ix + win + 1]
-                    j1 = img[iy + r + 1, ix:ix + win + 1]
-                    tr = ti[r * win:(r + 1) * win]
-                    xr = gxi[r * win:(r + 1) * win]
-                    yr = gyi[r * win:(r + 1) * win]
-                    s1 = np.float32(0.0)
-                    s2 = np.float32(0.0)
+                for r in range(win + 1):
+                    jr = img[iy + r, ix:ix + win + 1]
+                    hr = hrow[r * win:(r + 1) * win]
                     for c in range(win):
-                        v = (w00 * np.float32(j0[c]) + w01 * np.float32(j0[c + 1])
-                             + w10 * np.float32(j1[c]) + w11 * np.float32(j1[c + 1]))
-                        diff = _F32 * v - tr[c]
-                        s1 += diff * xr[c]
-                        s2 += diff * yr[c]
-                    b1 += s1
-                    b2 += s2
+                        j0 = np.float32(jr[c])
+                        hr[c] = j0 + a * (np.float32(jr[c + 1]) - j0)
             else:      # the window reaches past the frame: reflected indices
                 for c in range(win + 1):
                     xs[c] = _reflect(ix + c, w)
                     ys[c] = _reflect(iy + c, h)
-                for r in range(win):
-                    r0 = ys[r]
-                    r1 = ys[r + 1]
-                    k0 = r * win
-                    s1 = np.float32(0.0)
-                    s2 = np.float32(0.0)
+                for r in range(win + 1):
+                    jr = img[ys[r]]
                     for c in range(win):
-                        x0 = xs[c]
-                        x1 = xs[c + 1]
-                        v = (w00 * np.float32(img[r0, x0]) + w01 * np.float32(img[r0, x1])
-                             + w10 * np.float32(img[r1, x0]) + w11 * np.float32(img[r1, x1]))
-                        diff = _F32 * v - tpl[i, k0 + c]
-                        s1 += diff * gx[i, k0 + c]
-                        s2 += diff * gy[i, k0 + c]
-                    b1 += s1
-                    b2 += s2
+                        j0 = np.float32(jr[xs[c]])
+                        hrow[r * win + c] = j0 + a * (np.float32(jr[xs[c + 1]]) - j0)
+            ti = tpl[i]
+            gxi = gx[i]
+            gyi = gy[i]
+            s1 = np.float32(0.0)
+            s2 = np.float32(0.0)
+            for k in range(win * win):
+                h0 = hrow[k]
+                diff = _F32 * (h0 + b * (hrow[k + win] - h0)) - ti[k]
+                s1 += diff * gxi[k]
+                s2 += diff * gyi[k]
+            b1 = np.float64(s1)
+            b2 = np.float64(s2)
             b1 *= _SCALE
             b2 *= _SCALE
             dx = (a12 * b2 - a22 * b1) * dinv
