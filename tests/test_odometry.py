@@ -398,13 +398,9 @@ def test_below_min_altitude_the_pose_is_held_and_tracking_restarts_without_a_jum
     # boundary; elsewhere the climb's frame-to-frame noise (3 px pixel noise, 0.3 deg attitude
     # noise, the truth does not move horizontally) is 0.10-0.16 m at 5-8 m AGL, and which frame
     # peaks moves with LK's 0.02 px stopping tolerance (measured 2026-12-14 with cv2's and our
-    # own LK and homography fits); near the boundary (1-2 m AGL) that noise is 0.02-0.056 m:
-    # the 11 steps around it peak at 0.042 m (landing, cv2's LK) / 0.056 m (landing, the numba
-    # LK of companion.core.odometry.lk, at the step 5 frames before the boundary; the step
-    # across it is 0.020 m there, 0.032 m with cv2's), measured 2026-12-22
+    # own LK and homography fits)
     b = low[-1] if direction == "take-off" else low[0] - 1     # step b crosses the boundary
-    assert step[b] < 0.05
-    assert step[max(b - 5, 0):b + 6].max() < 0.07
+    assert step[max(b - 5, 0):b + 6].max() < 0.05
     assert step.max() < 0.2
     # the held pose is less certain than a tracked one
     e_low = res[low[-1]][0]

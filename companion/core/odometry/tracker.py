@@ -106,6 +106,11 @@ def _track_own(kf_image, image, p0, p1, window, levels, fb_px, templates):
     inside = (q[:, 0] >= 0) & (q[:, 1] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] <= h - 1)
     if fb_px is None:
         return q, st1 & inside
-    p0b, st2 = _lk_pyr(curp, kfp, q, p0, window, None)
-    fb = np.sqrt(((p0b - p0) ** 2).sum(-1))
-    return q, st1 & st2 & (fb < fb_px) & inside & np.isfinite(fb)
+    # the backward pass only for the points the forward pass kept (the others fail anyway)
+    keep = np.flatnonzero(st1 & inside)
+    ok = np.zeros(len(p0), bool)
+    if len(keep):
+        p0b, st2 = _lk_pyr(curp, kfp, q[keep], p0[keep], window, None)
+        fb = np.sqrt(((p0b - p0[keep]) ** 2).sum(-1))
+        ok[keep] = st2 & (fb < fb_px) & np.isfinite(fb)
+    return q, ok
