@@ -770,6 +770,37 @@ def test_view_ncc_on_the_pyramid_reduced_views_still_separates(world):
     assert not got >= lim                           # NaN (flat): not judged, never passes
 
 
+def test_view_ncc_on_pyramid_views_leaves_their_darkened_rims_out():
+    """Two cv2.pyrDown blur the black outside a view ~1.5 reduced px into it: those darkened
+    rims correlate between any two views with the same border. Two unrelated frames of noise
+    with one black border correlated 0.3-0.4 in the VO (a keyframe made of noise, then a frame
+    of noise); with border_px = 2 (what the VO passes for these views) the rims are left out:
+    noise on noise ~0, and a true fit's NCC comes back to the INTER_AREA one's."""
+    import cv2
+
+    from companion.core.odometry.photometric import pyramid_reduce, reduce, view_ncc
+    rng = np.random.default_rng(11)
+    a = rng.integers(1, 256, (480, 640), dtype=np.uint8)
+    b = rng.integers(1, 256, (480, 640), dtype=np.uint8)
+    for img in (a, b):                              # one invalid border, as a rectified view has
+        img[:, :90] = 0
+        img[:40, :] = 0
+    H = np.eye(3)
+    raw = view_ncc(a, b, H, kf_small=pyramid_reduce(a), small=pyramid_reduce(b))
+    trimmed = view_ncc(a, b, H, kf_small=pyramid_reduce(a), small=pyramid_reduce(b), border_px=2)
+    assert raw > 0.05 and abs(trimmed) < 0.03, (raw, trimmed)
+    # a smooth textured view shifted by a few pixels: trimmed pyramid NCC ~ the INTER_AREA one
+    tex = cv2.GaussianBlur(rng.integers(0, 256, (480, 640), dtype=np.uint8), (0, 0), 3)
+    tex = np.clip(tex.astype(np.int16) * 4 - 380, 1, 255).astype(np.uint8)
+    tex[:, :90] = 0
+    Hs = np.array([[1.0, 0.0, 6.0], [0.0, 1.0, -4.0], [0.0, 0.0, 1.0]])
+    cur = cv2.warpPerspective(tex, Hs, (640, 480))
+    ref = view_ncc(tex, cur, Hs, kf_small=reduce(tex))
+    got = view_ncc(tex, cur, Hs, kf_small=pyramid_reduce(tex), small=pyramid_reduce(cur),
+                   border_px=2)
+    assert got > 0.9 and abs(got - ref) < 0.05, (got, ref)
+
+
 def test_snap_kernel_picks_the_reference_loops_pixel():
     """The row-wise snapping kernel (a vectorised maximum per row) returns what the reference
     loop (one comparison per pixel, the first maximum in row-major order) returns: on the

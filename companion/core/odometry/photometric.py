@@ -11,10 +11,14 @@ views cover. A true fit of a textured ground correlates well above 0.5; unrelate
 The KLT tracker's frames are reduced by :func:`pyramid_reduce` (two cv2.pyrDown, the first of
 which the KLT coarse pass makes anyway: ~0.03 ms instead of an INTER_AREA resize's ~0.2 ms);
 that is a Gaussian rather than a block average, so its NCC differs slightly from the
-INTER_AREA one (both views are reduced the same way; the pyrDown blur reaches ~1.5 reduced
-pixels into the black outside the view where a block reaches 1, so the pixels along the
-overlap's edge, which the 3 x 3 erosion keeps, are a little darkened -- a small bias toward a
-lower NCC, not toward passing an unrelated image).
+INTER_AREA one (both views are reduced the same way). The pyrDown blur reaches ~1.5 reduced
+pixels into the black outside the view where a block reaches 1, so the pixels along each view's
+edge, which the 3 x 3 erosion kept, are darkened: the VO passes ``border_px = 2`` for these views,
+which leaves them out. Without it the darkened rims correlated between any two views with the
+same border (a keyframe of noise and a frame of noise: NCC 0.29-0.40, passing a threshold of
+0.3) and pulled true fits down (the rendered long route at 100 m: median 0.91 against 0.96 with
+INTER_AREA, true frames in turns down to 0.46, lost at the 0.5 threshold and re-initialised
+~2 m off; notes/s8/route.md).
 """
 from __future__ import annotations
 
@@ -40,17 +44,34 @@ def pyramid_reduce(image: np.ndarray, half: np.ndarray | None = None) -> np.ndar
     return cv2.pyrDown(cv2.pyrDown(image) if half is None else half)
 
 
+def _trim(img: np.ndarray, px: int) -> np.ndarray:
+    """``img`` with the pixels within ``px`` of its invalid (0) region set to 0."""
+    # a pixel's (2 px + 1)^2 minimum is > 0 iff no invalid pixel is within px of it (outside
+    # the image does not count: borderValue 255)
+    m = cv2.erode(img, np.ones((2 * px + 1, 2 * px + 1), np.uint8), borderType=cv2.BORDER_CONSTANT,
+                  borderValue=255)
+    return cv2.bitwise_and(img, cv2.threshold(m, 0, 255, cv2.THRESH_BINARY)[1])
+
+
 def view_ncc(kf_image: np.ndarray, image: np.ndarray, H: np.ndarray, scale: int = 4,
-             kf_small: np.ndarray | None = None, small: np.ndarray | None = None) -> float:
+             kf_small: np.ndarray | None = None, small: np.ndarray | None = None,
+             border_px: int = 0) -> float:
     """NCC of ``kf_image`` and ``image`` (both (h, w) uint8 views, 0 = outside the view) after
     mapping ``image`` into the keyframe by ``H`` (3, 3: keyframe pixel -> image pixel), at
     1/``scale`` resolution; NaN when fewer than 100 pixels overlap or the overlap is flat.
     ``kf_small``, ``small``: ``kf_image``, ``image`` already reduced ``scale`` times (by
     :func:`reduce` if not given; :func:`pyramid_reduce` for scale 4 is the cheap alternative --
-    reduce both views the same way)."""
+    reduce both views the same way). ``border_px``: first drop (set to 0) the reduced views'
+    pixels within this many pixels of their invalid region (2 for :func:`pyramid_reduce`'d
+    views, whose blur darkened that rim)."""
     a = reduce(kf_image, scale) if kf_small is None else kf_small
     sh, sw = a.shape
     b = reduce(image, scale) if small is None else small
+    if border_px > 0:
+        # reduced views whose blur reached into the black outside (pyramid_reduce: ~1.5 px):
+        # those darkened rims are left out, else they correlate between any two views with
+        # the same border (noise on noise: 0.3-0.4) and lower a true fit's NCC
+        a, b = _trim(a, border_px), _trim(b, border_px)
     # S^-1 H S with S = diag(scale, scale, 1): the same map between the reduced views
     Hs = np.array(H, np.float64)
     Hs[:2, 2] /= scale

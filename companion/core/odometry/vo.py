@@ -247,14 +247,15 @@ class VisualOdometry:
                               f"{oc.min_inliers})", sw, features=obs.features,
                               threshold=obs.threshold, inliers=sim.n_inliers)
         if oc.min_view_ncc > 0:
+            trim = 0
             if obs.klt is not None:               # both views by two pyrDown (photometric.py)
-                small, kf_small = obs.klt.quarter, kf.klt.quarter
+                small, kf_small, trim = obs.klt.quarter, kf.klt.quarter, 2
             else:
                 if self._kf_small[0] is not kf:   # the keyframe's reduced view, once
                     self._kf_small = (kf, reduce_view(kf.image))
                 small, kf_small = None, self._kf_small[1]
             ncc = view_ncc(kf.image, obs.rf.image, mo.H if obs.V is None else obs.V @ mo.H,
-                           kf_small=kf_small, small=small)
+                           kf_small=kf_small, small=small, border_px=trim)
             if ncc < oc.min_view_ncc:       # NaN (flat or too small an overlap): not judged
                 return self._lost(inp.t, f"the fitted motion does not explain the image (view "
                                   f"NCC {ncc:.2f} < min_view_ncc {oc.min_view_ncc:g}): the points "
