@@ -242,10 +242,12 @@ class KltConfig:
                              "prediction): few levels keep coarse-level windows off the moving "
                              "black border of the rectified view", "", min=0, max=6)
     fine_window: int = param(9, "window side of the fine pass", "px", min=5, max=63)
-    lk: str = param("numba", "LK of the fine pass: 'numba' (the same LK as OpenCV's, in float32, "
+    lk: str = param("cv2", "LK of the fine pass: 'numba' (the same LK as OpenCV's, in float32, "
                     "derivatives only in the windows, the keyframe's templates kept per "
                     "keyframe: companion.core.odometry.lk) or 'cv2' (cv2.calcOpticalFlowPyrLK, "
-                    "which the coarse pass, the retry and the all-points fallback always use)",
+                    "which the coarse pass, the retry and the all-points fallback always use; "
+                    "the default: with 'numba' the SITL's procedural-terrain flights gave fewer "
+                    "positions, not yet understood, docs/results.md issue 17 session 8)",
                     choices=("numba", "cv2"))
     highpass_px: int = param(9, "the fine pass tracks on 128 + 2 (image - box mean of this "
                              "side), insensitive to exposure steps/drift", "px", min=3)

@@ -207,3 +207,23 @@ def test_keyframe_template_cache_equals_fresh_templates():
     c = kfi._lk[("coarse_half", 2, 15, 0.5)]
     assert all(c.complete) and all(h.all() for h in c.have)
     assert kfi.templates("fine", pts, None, 9, 0)[0] is kfi.templates("fine", pts, None, 9, 0)[0]
+
+
+def test_the_vo_with_the_numba_fine_pass_tracks_like_cv2s():
+    """[odometry.klt] lk = "numba" through the whole VO (the keyframe's templates cached, the
+    backward pass on the kept points): every frame of a synthetic tilted line tracked, positions
+    within a few cm of the cv2 path's."""
+    from companion.config import Config
+    from companion.core.geometry import Camera
+    from companion.core.odometry import VisualOdometry
+    from companion.core.odometry.synthetic import PlanarWorld, make_flight, procedural_texture
+    world = PlanarWorld(procedural_texture(1536, seed=4), 0.05)
+    cam = Camera.from_config(Config().camera)
+    seq = make_flight("line", 60, cam, world, seed=1, speed=6.0, altitude=22.0, tilt_deg=6.0)
+    pos = {}
+    for lk in ("numba", "cv2"):
+        vo = VisualOdometry(Config().replace(odometry={"klt": {"lk": lk}}), cam)
+        est = [vo.process(s.frame, s.t, s.attitude, s.altitude) for s in seq]
+        assert all(e.status.value in ("ok", "init") for e in est), [e.message for e in est]
+        pos[lk] = np.array([e.position[:2] for e in est])
+    assert np.abs(pos["numba"] - pos["cv2"]).max() < 0.05
