@@ -134,10 +134,15 @@ def test_two_sitl_vehicles_live_then_bad_input_then_gone(tmp_path):
     sub = sess.declare_subscriber("companion/*/vo", on_vo)
     try:
         with open_page(url, 1400, 1100) as page:
+            # (the top view's positions lag the results -- a result without a position, e.g.
+            # before tracking starts after take-off, adds none: wait for them too, not just
+            # assert; on a slow machine the assert below came 3-13 positions short)
             wait_page(page, """(() => { const a = dash.shown('uav1'), b = dash.shown('uav2');
                 return a && b && a.points > 30 && b.points > 30 && a.topTruth > 10 && b.topTruth > 10
+                       && a.topPoints > 30 && b.topPoints > 30
                        && a.err != null && a.frameLoaded && a.map; })()""",
-                      what="both vehicles with 30 results, truth, error, a frame and the map")
+                      what="both vehicles with 30 results and 30 positions, truth, error, a frame "
+                           "and the map")
             page.wait_for_timeout(500)
             page.screenshot(path=str(tmp_path / "dashboard.png"), full_page=True)
             shutil.copy(tmp_path / "dashboard.png", ARTIFACTS / "dashboard.png")
