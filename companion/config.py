@@ -246,8 +246,8 @@ class KltConfig:
                     "derivatives only in the windows, the keyframe's templates kept per "
                     "keyframe: companion.core.odometry.lk) or 'cv2' (cv2.calcOpticalFlowPyrLK, "
                     "which the coarse pass, the retry and the all-points fallback always use; "
-                    "the default: with 'numba' the SITL's procedural-terrain flights gave fewer "
-                    "positions, not yet understood, docs/results.md issue 17 session 8)",
+                    "the default until 'numba' is judged on the SITL flights: docs/results.md, "
+                    "issue 17, session 8)",
                     choices=("numba", "cv2"))
     highpass_px: int = param(9, "the fine pass tracks on 128 + 2 (image - box mean of this "
                              "side), insensitive to exposure steps/drift", "px", min=3)
